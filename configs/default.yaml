@@ -1,0 +1,25 @@
+# The main job (`make run`): small enough to finish on a 2-core CPU in minutes.
+seed: 0
+workdir: outputs
+sim:
+  camera: {width: 320, height: 288, fx: 252.0, fy: 252.0, depth_scale_m: 0.0001}
+  train:
+    n_scenes: 6
+    frames_per_scene: 40
+    n_distractors: [2, 5]
+    light_intensity: [0.8, 1.2]
+  stages:
+    # Captured stages differ from the simulation and from each other in light,
+    # object appearance (hue, saturation, specular) and colour temperature.
+    - name: stage1
+      n_frames: 120
+      seed: 1
+      appearance: {light_intensity: 0.55, hue_shift_deg: 8.0, saturation: 0.8, specular: 0.3, color_temperature_shift: 0.3, rgb_noise: 0.02}
+    - name: stage2
+      n_frames: 120
+      seed: 2
+      appearance: {light_intensity: 1.5, hue_shift_deg: -6.0, saturation: 1.2, specular: 0.5, color_temperature_shift: -0.3, rgb_noise: 0.015}
+    - name: stage3
+      n_frames: 120
+      seed: 3
+      appearance: {light_intensity: 0.8, hue_shift_deg: 12.0, saturation: 0.9, specular: 0.2, color_temperature_shift: 0.5, rgb_noise: 0.025}

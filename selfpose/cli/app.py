@@ -1,0 +1,49 @@
+"""``selfpose`` entry point: one typer app, one verb per module in this package.
+
+Bad input (:class:`selfpose.errors.InputError`) is printed as one line on stderr and
+the process exits with status 2 (DESIGN.md §5).
+"""
+
+from __future__ import annotations
+
+import sys
+
+import typer
+
+from selfpose.errors import InputError
+
+app = typer.Typer(
+    name="selfpose",
+    help="Self-learning 6DoF object pose estimation for RGB-D data.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+# Each verb module registers its commands on ``app`` when imported.
+from selfpose.cli import synth  # noqa: E402,F401
+
+
+def main() -> None:
+    """Console entry point: run the app, turning bad input into one line and exit 2."""
+    try:
+        app(standalone_mode=False)
+    except InputError as err:
+        print(f"selfpose: error: {err}", file=sys.stderr)
+        sys.exit(2)
+    except typer.Exit as e:
+        sys.exit(e.exit_code)
+    except typer.Abort:
+        print("selfpose: aborted", file=sys.stderr)
+        sys.exit(130)
+    except Exception as err:  # click usage errors
+        import click
+
+        if isinstance(err, click.ClickException):
+            err.show()
+            sys.exit(2)
+        raise
+
+
+if __name__ == "__main__":
+    main()

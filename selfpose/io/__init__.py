@@ -1,0 +1,1 @@
+"""Input/output: BOP scenes and models, the Parquet artifact store, atomic files."""
