@@ -110,6 +110,76 @@ class SimTrainConfig(Strict):
     seed: int = 1000
 
 
+class AnnotateConfig(Strict):
+    """The annotation module (``selfpose annotate``, stages 1-7); lengths in metres."""
+
+    # 1 collect
+    min_valid_depth_fraction: float = Field(0.05, ge=0, le=1, description="frames with less valid depth are rejected")
+    depth_min_m: float = Field(0.1, gt=0, description="depth below this counts as missing")
+    depth_max_m: float = Field(6.0, gt=0, description="depth above this counts as missing")
+    # 2-3 boxes, initial pose, segmentation from the model at the initial pose
+    box_margin_px: int = Field(12, ge=0, description="boxes from initial poses grow by this")
+    seg_distance_m: float = Field(0.08, gt=0, description="depth points this close to the posed model are segmented")
+    # 4 selection
+    min_confidence: float = Field(0.3, ge=0, le=1)
+    min_mask_px: int = Field(150, ge=1, description="masks smaller than this are not selected")
+    min_mask_depth_fraction: float = Field(0.3, ge=0, le=1, description="share of mask pixels with valid depth")
+    # 5 local ICP (Eq. 1), multi-scale, Tukey kernel, point-to-plane against the model's normals
+    icp_model_points: int = Field(20000, ge=100, description="points sampled on the model surface")
+    icp_voxel_m: float = Field(0.006, gt=0, description="observed points are voxel-downsampled by this")
+    icp_thresholds_m: tuple[float, ...] = Field((0.06, 0.025, 0.01), description="correspondence distance per scale")
+    icp_iterations: tuple[int, ...] = Field((20, 15, 10), description="iterations per scale")
+    icp_min_points: int = Field(60, ge=3, description="fewer segmented points: the view is rejected")
+    icp_min_fitness: float = Field(0.5, ge=0, le=1, description="lower final fitness: ICP failed")
+    icp_max_rmse_m: float = Field(0.006, gt=0)
+    # 6 camera poses, fusion, global ICP (Eq. 2)
+    camera_poses: Literal["slam", "device"] = "slam"
+    odometry_method: Literal["point_to_plane", "hybrid", "intensity"] = "point_to_plane"
+    odometry_scale: int = Field(2, ge=1, description="depth images are subsampled by this for odometry")
+    odometry_iterations: tuple[int, ...] = Field((10, 6, 4), description="per pyramid level, coarse last")
+    odometry_max_depth_m: float = Field(4.0, gt=0)
+    odometry_max_motion_m: float = Field(0.3, gt=0, description="larger frame-to-frame motion: lost track")
+    odometry_min_fitness: float = Field(0.3, ge=0, le=1, description="lower overlap: lost track")
+    loop_closure_stride: int = Field(10, ge=1, description="keyframe spacing for loop-closure candidates")
+    loop_closure_min_gap: int = Field(30, ge=2, description="frames apart for a loop-closure edge")
+    loop_closure_max_distance_m: float = Field(0.5, gt=0)
+    loop_closure_max_angle_deg: float = Field(30.0, gt=0)
+    refine_camera_poses: int = Field(2, ge=0, description="rounds of frame-to-map ICP after the pose graph")
+    map_voxel_m: float = Field(0.01, gt=0, description="voxel of the scene map used to refine camera poses")
+    map_pixel_stride: int = Field(3, ge=1, description="depth pixels sampled per frame for the map")
+    map_icp_threshold_m: tuple[float, ...] = Field((0.03, 0.01), description="frame-to-map ICP per scale")
+    fusion_distance_m: float = Field(0.012, gt=0, description="view points this close to the local pose are fused")
+    fusion_voxel_m: float = Field(0.003, gt=0)
+    outlier_rotation_deg: float = Field(10.0, gt=0, description="views farther from the consensus are outliers")
+    outlier_translation_m: float = Field(0.03, gt=0)
+    global_icp_thresholds_m: tuple[float, ...] = Field((0.02, 0.008, 0.004))
+    global_icp_iterations: tuple[int, ...] = Field((20, 20, 20))
+    global_min_fitness: float = Field(0.5, ge=0, le=1)
+    # 7 labels (Eq. 3) and their checks against observed depth
+    visib_delta_m: float = Field(0.015, gt=0, description="BOP depth test tolerance for mask_visib")
+    agree_tolerance_m: float = Field(0.02, gt=0, description="|observed - rendered| within this agrees")
+    min_depth_inlier_fraction: float = Field(0.6, ge=0, le=1, description="fewer agreeing visible px: rejected")
+    max_see_through_fraction: float = Field(0.25, ge=0, le=1, description="more px seen behind the model: rejected")
+    min_visib_fract: float = Field(0.05, ge=0, le=1, description="less visible: object out of view, rejected")
+    min_visib_px: int = Field(50, ge=1)
+    seed: int = 0
+
+    @model_validator(mode="after")
+    def _scales_match(self) -> AnnotateConfig:
+        if len(self.icp_thresholds_m) != len(self.icp_iterations) or not self.icp_thresholds_m:
+            raise ValueError("icp_thresholds_m and icp_iterations must be non-empty and of equal length")
+        if len(self.global_icp_thresholds_m) != len(self.global_icp_iterations) or not self.global_icp_thresholds_m:
+            raise ValueError("global_icp_thresholds_m and global_icp_iterations must match in length")
+        if self.depth_min_m >= self.depth_max_m:
+            raise ValueError("depth_min_m must be below depth_max_m")
+        return self
+
+    def digest(self) -> str:
+        """Content hash (sha256 hex, 16 chars) of this section: the stage cache keys use it."""
+        payload = json.dumps(self.model_dump(mode="json"), sort_keys=True)
+        return hashlib.sha256(payload.encode()).hexdigest()[:16]
+
+
 class SimConfig(Strict):
     """Everything the simulator (``selfpose synth``) needs."""
 
@@ -133,6 +203,7 @@ class SelfposeConfig(Strict):
     seed: int = 0
     workdir: Path = Path("outputs")
     sim: SimConfig = SimConfig()
+    annotate: AnnotateConfig = AnnotateConfig()
 
     def digest(self) -> str:
         """Content hash (sha256 hex, 16 chars) of the canonical JSON of this config."""

@@ -26,6 +26,17 @@ def write_yaml(tmp_path: Path, data: dict, name: str = "c.yaml") -> Path:
     return p
 
 
+def assert_rejected_at(tmp_path: Path, data: dict, key: str) -> None:
+    """Loading ``data`` fails with one line naming the file and the dotted ``key``."""
+    p = write_yaml(tmp_path, data)
+    with pytest.raises(InputError) as err:
+        load_config(p)
+    msg = str(err.value)
+    assert msg.startswith(f"{p}: ")
+    assert f"{key}:" in msg
+    assert "\n" not in msg
+
+
 @pytest.mark.parametrize("name", ["default", "tiny", "paper"])
 def test_shipped_configs_load(name: str) -> None:
     cfg = named_config(name)
@@ -80,13 +91,7 @@ def test_configs_are_frozen() -> None:
     ],
 )
 def test_unknown_keys_are_rejected_with_their_path(tmp_path: Path, data: dict, key: str) -> None:
-    p = write_yaml(tmp_path, data)
-    with pytest.raises(InputError) as err:
-        load_config(p)
-    msg = str(err.value)
-    assert msg.startswith(f"{p}: ")
-    assert f"{key}:" in msg
-    assert "\n" not in msg
+    assert_rejected_at(tmp_path, data, key)
 
 
 @pytest.mark.parametrize(
@@ -104,12 +109,7 @@ def test_unknown_keys_are_rejected_with_their_path(tmp_path: Path, data: dict, k
     ],
 )
 def test_bad_values_name_their_key(tmp_path: Path, data: dict, key: str) -> None:
-    p = write_yaml(tmp_path, data)
-    with pytest.raises(InputError) as err:
-        load_config(p)
-    msg = str(err.value)
-    assert msg.startswith(f"{p}: ")
-    assert f"{key}:" in msg
+    assert_rejected_at(tmp_path, data, key)
 
 
 def test_principal_point_outside_image_names_cx() -> None:

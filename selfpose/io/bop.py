@@ -133,6 +133,8 @@ def read_scene_gt(path: str | Path) -> dict[int, list[GtInstance]]:
         for inst in insts:
             if not isinstance(inst, dict) or "obj_id" not in inst:
                 raise InputError(path, f"frame {fid}: instance lacks 'obj_id'")
+            if not isinstance(inst["obj_id"], int) or isinstance(inst["obj_id"], bool):
+                raise InputError(path, f"frame {fid}: obj_id must be an integer, got {inst['obj_id']!r}")
             R = _floats(path, fid, inst, "cam_R_m2c", 9).reshape(3, 3)
             t = _floats(path, fid, inst, "cam_t_m2c", 3) / MM_PER_M
             out.append(GtInstance(obj_id=int(inst["obj_id"]), T_cam_obj=make_transform(R, t)))
@@ -163,7 +165,7 @@ def read_scene_gt_info(path: str | Path) -> dict[int, list[GtInfo]]:
     try:
         return {
             _frame_key(path, k): [GtInfo(**{f: e[f] for f in GtInfo.__dataclass_fields__}) for e in v]
-            for k, v in sorted(raw.items(), key=lambda kv: int(kv[0]))
+            for k, v in sorted(raw.items(), key=lambda kv: _frame_key(path, kv[0]))
         }
     except (KeyError, TypeError, AttributeError) as err:
         raise InputError(path, f"malformed gt_info entry ({err})") from None
