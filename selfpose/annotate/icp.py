@@ -1,0 +1,153 @@
+"""Stage 5, local ICP optimisation (Eq. 1): each selected view's segmented depth points are
+registered to the object model, starting from the initial pose.
+
+Source: the view's segmented points (camera frame, voxel-downsampled); target: points
+sampled on the model with its exact normals (object frame), so the point-to-plane error
+uses good normals everywhere. Multi-scale (shrinking correspondence distance) with a Tukey
+robust kernel. The estimate is ``T_cam_obj = inv(T_obj_cam)``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from selfpose.annotate.collect import frame_rows, load_frame
+from selfpose.annotate.masks import decode_mask
+from selfpose.annotate.modelset import PreparedModel
+from selfpose.annotate.records import StageRecord
+from selfpose.camera import backproject_depth
+from selfpose.config import AnnotateConfig
+from selfpose.geometry import invert_transform, transform_from_list, transform_to_list
+from selfpose.io.schemas import LOCAL_ICP, PREDICTIONS, SELECTION
+from selfpose.io.store import read_table, to_table, write_table
+
+reg = o3d.pipelines.registration
+
+
+@dataclass
+class IcpResult:
+    """T_target_source (4, 4), fitness (share of source points with a correspondence within
+    the last threshold), inlier RMSE (metres), number of source points."""
+
+    T: NDArray[np.float64]
+    fitness: float
+    inlier_rmse: float
+    n_points: int
+
+
+def multiscale_icp(
+    source_pts: NDArray[np.float64],
+    target: o3d.geometry.PointCloud,
+    T_init: NDArray[np.float64],
+    thresholds: Sequence[float],
+    iterations: Sequence[int],
+    target_tree: cKDTree | None = None,
+) -> IcpResult:
+    """Point-to-plane ICP of (N, 3) ``source_pts`` onto ``target`` (which must have normals),
+    Tukey kernel with k = the scale's threshold; returns the final transform and quality."""
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(source_pts, dtype=np.float64)))
+    T = np.asarray(T_init, dtype=np.float64).copy()
+    for thr, it in zip(thresholds, iterations, strict=True):
+        est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=thr))
+        res = reg.registration_icp(src, target, thr, T, est, reg.ICPConvergenceCriteria(max_iteration=it))
+        T = np.asarray(res.transformation)
+    fitness, rmse = point_to_plane_quality(np.asarray(src.points), target, T, thresholds[-1], target_tree)
+    return IcpResult(T, fitness, rmse, len(src.points))
+
+
+def point_to_plane_quality(
+    source_pts: NDArray[np.float64],
+    target: o3d.geometry.PointCloud,
+    T: NDArray[np.float64],
+    threshold: float,
+    target_tree: cKDTree | None = None,
+) -> tuple[float, float]:
+    """(fitness, inlier RMSE in metres) of ``T @ source`` against ``target``, measured along the
+    target normals: a sparse sample of a surface gives point-to-point distances of half its
+    spacing even at the exact pose, the point-to-plane residual does not. A point is an
+    inlier if its nearest target point lies within 3 x ``threshold`` and its residual along
+    that point's normal within ``threshold``."""
+    tp, tn = np.asarray(target.points), np.asarray(target.normals)
+    tree = target_tree if target_tree is not None else cKDTree(tp)
+    p = source_pts @ T[:3, :3].T + T[:3, 3]
+    if len(p) == 0:
+        return 0.0, float("nan")
+    _, idx = tree.query(p)
+    diff = p - tp[idx]
+    near = np.linalg.norm(diff, axis=1) < 3 * threshold
+    res = np.abs(np.einsum("nd,nd->n", diff, tn[idx]))
+    inl = near & (res < threshold)
+    if not inl.any():
+        return 0.0, float("nan")
+    return float(inl.mean()), float(np.sqrt(np.mean(res[inl] ** 2)))
+
+
+def local_icp(
+    depth: NDArray[np.float32],
+    K: NDArray[np.float64],
+    mask: NDArray[np.bool_],
+    model: PreparedModel,
+    T_cam_obj_init: NDArray[np.float64],
+    cfg: AnnotateConfig,
+) -> tuple[NDArray[np.float64], IcpResult | None, str]:
+    """Eq. 1 for one view: (T_cam_obj, ICP result or None, reject reason or "")."""
+    pts, _ = backproject_depth(depth, K, mask)
+    if len(pts) >= cfg.icp_min_points:
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(cfg.icp_voxel_m)
+        pts = np.asarray(pcd.points)
+    if len(pts) < cfg.icp_min_points:
+        return T_cam_obj_init, None, f"too few segmented depth points ({len(pts)} < {cfg.icp_min_points})"
+    res = multiscale_icp(pts, model.o3d_cloud, invert_transform(T_cam_obj_init), cfg.icp_thresholds_m,
+                         cfg.icp_iterations, model.kdtree)
+    T = invert_transform(res.T)
+    if not np.all(np.isfinite(T)):
+        return T_cam_obj_init, None, "ICP diverged (non-finite pose)"
+    if res.fitness < cfg.icp_min_fitness:
+        return T, res, f"ICP failed: fitness {res.fitness:.2f} < {cfg.icp_min_fitness}"
+    if res.inlier_rmse > cfg.icp_max_rmse_m:
+        return T, res, f"ICP failed: inlier RMSE {res.inlier_rmse * 1000:.1f} mm > {cfg.icp_max_rmse_m * 1000:.1f}"
+    return T, res, ""
+
+
+def run_local_icp(
+    frames_path: str | Path,
+    predictions_path: str | Path,
+    selection_path: str | Path,
+    store_root: str | Path,
+    cfg: AnnotateConfig,
+    models: Mapping[int, PreparedModel],
+) -> StageRecord:
+    """Stage 5: the local_icp table, one row per selected prediction."""
+    t0 = time.perf_counter()
+    rows_f = {int(r["frame_id"]): r for r in frame_rows(frames_path)}
+    sel = {(int(s["frame_id"]), int(s["inst_id"])) for s in read_table(selection_path, SELECTION).to_pylist()
+           if s["selected"]}
+    preds = [p for p in read_table(predictions_path, PREDICTIONS).to_pylist()
+             if (int(p["frame_id"]), int(p["inst_id"])) in sel]
+    out = []
+    frame_cache: dict[int, object] = {}
+    for p in preds:
+        fid = int(p["frame_id"])
+        if fid not in frame_cache:
+            frame_cache.clear()
+            frame_cache[fid] = load_frame(rows_f[fid], cfg, with_rgb=False)
+        f = frame_cache[fid]
+        T0 = transform_from_list(p["T_cam_obj"])
+        T, res, reason = local_icp(f.depth, f.K, decode_mask(p["mask_png"]), models[int(p["obj_id"])], T0, cfg)
+        out.append({
+            "scene_id": p["scene_id"], "frame_id": fid, "inst_id": p["inst_id"], "obj_id": p["obj_id"],
+            "T_cam_obj_init": p["T_cam_obj"], "T_cam_obj": transform_to_list(T),
+            "fitness": res.fitness if res else 0.0, "inlier_rmse": res.inlier_rmse if res else float("nan"),
+            "n_points": res.n_points if res else 0, "converged": reason == "", "reject_reason": reason,
+        })
+    ref = write_table(store_root, "local_icp", to_table(out, LOCAL_ICP))
+    return StageRecord("local_icp", {"local_icp": ref}, time.perf_counter() - t0, len({r["frame_id"] for r in out}),
+                       {"n_converged": sum(r["converged"] for r in out)})
