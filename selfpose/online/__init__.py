@@ -1,0 +1,1 @@
+"""Online phase: per-frame pose tracking and the AR assembly-guidance overlay."""
