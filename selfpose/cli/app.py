@@ -20,6 +20,12 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 
+
+@app.callback()
+def _root() -> None:
+    """Keep ``selfpose VERB`` a group even while one verb is registered (typer would
+    otherwise collapse a single command into the bare program)."""
+
 # Each verb module registers its commands on ``app`` when imported.
 from selfpose.cli import synth  # noqa: E402,F401
 
@@ -36,14 +42,20 @@ def main() -> None:
     except typer.Abort:
         print("selfpose: aborted", file=sys.stderr)
         sys.exit(130)
-    except Exception as err:  # click usage errors
+    except Exception as err:  # usage errors
         import click
 
-        if isinstance(err, click.ClickException):
+        # typer >= 0.29 raises its vendored click's exceptions (typer._click), not click's.
+        usage_errors = (click.ClickException, getattr(typer, "TyperException", click.ClickException))
+        if isinstance(err, usage_errors) and hasattr(err, "show"):
             err.show()
             sys.exit(2)
         raise
 
 
 if __name__ == "__main__":
-    main()
+    # Under ``python -m`` this file runs as __main__, but the verb modules register on the
+    # imported ``selfpose.cli.app``: run that one.
+    from selfpose.cli.app import main as _main
+
+    _main()
