@@ -220,65 +220,78 @@ def render_frame(
 
 
 class SceneWriter:
-    """Writes one BOP scene; PNG encodes run on a small thread pool."""
+    """Renders and writes the frames of one BOP scene on a small thread pool (``workers``
+    frames in flight; ray casting, numpy and PNG encoding release the GIL). Each frame has
+    its own random stream seeded by (``seed``, frame id), so output does not depend on
+    the thread schedule."""
 
-    def __init__(self, scene_dir: Path, depth_scale_m: float, workers: int) -> None:
+    def __init__(self, scene_dir: Path, world: World, cfg: SelfposeConfig, seed: int) -> None:
         self.dir = Path(scene_dir)
         if (self.dir / "scene_camera.json").exists():  # a previous generation: replace it
             shutil.rmtree(self.dir)
-        self.depth_scale_m = depth_scale_m
-        self.pool = ThreadPoolExecutor(max_workers=workers)
-        self.futures: list[Future] = []
+        self.world, self.cfg, self.seed = world, cfg, seed
+        self.K, self.width, self.height = camera_matrix(cfg)
+        self.depth_scale_m = cfg.sim.camera.depth_scale_m
+        self.pool = ThreadPoolExecutor(max_workers=cfg.sim.write_workers)
+        self.futures: dict[int, Future] = {}
         self.cams: dict[int, FrameCamera] = {}
-        self.gt: dict[int, list[GtInstance]] = {}
-        self.info: dict[int, list[GtInfo]] = {}
         self.gt_cam: dict[int, NDArray[np.float64]] = {}
-        self.rows: list[dict] = []
 
-    def add(self, fid: int, fr: FrameRender, cam: FrameCamera, T_world_cam_gt: NDArray[np.float64] | None) -> None:
-        sub = self.pool.submit
-        self.futures.append(sub(write_rgb, self.dir, fid, fr.rgb))
-        self.futures.append(sub(write_depth, self.dir, fid, fr.depth, self.depth_scale_m))
+    def _frame(self, fid: int, T_world_cam: NDArray[np.float64]) -> tuple[FrameRender, float]:
+        rng = np.random.default_rng([self.seed, fid])
+        fr = render_frame(self.world, self.K, self.width, self.height, T_world_cam, self.cfg.sim.noise, rng)
+        write_rgb(self.dir, fid, fr.rgb)
+        write_depth(self.dir, fid, fr.depth, self.depth_scale_m)
         for g, (m, mv) in enumerate(zip(fr.masks, fr.masks_visib, strict=True)):
-            self.futures.append(sub(write_mask, self.dir, fid, g, m, False))
-            self.futures.append(sub(write_mask, self.dir, fid, g, mv, True))
-        self.cams[fid] = cam
-        self.gt[fid] = fr.gt
-        self.info[fid] = fr.gt_info
-        if T_world_cam_gt is not None:
-            self.gt_cam[fid] = T_world_cam_gt
-        h, w = fr.depth.shape
-        self.rows.append(
-            {
-                "scene_id": self.dir.name,
-                "frame_id": fid,
-                "rgb_path": str(rgb_path(self.dir, fid).resolve()),
-                "depth_path": str(depth_path(self.dir, fid).resolve()),
-                "width": w,
-                "height": h,
-                "cam_K": [float(x) for x in cam.K.reshape(9)],
-                "depth_scale_m": self.depth_scale_m,
-                "T_world_cam": None if cam.T_world_cam is None else transform_to_list(cam.T_world_cam),
-                "valid_depth_fraction": float((fr.depth > 0).mean()),
-                "accepted": True,
-                "reject_reason": None,
-            }
-        )
+            write_mask(self.dir, fid, g, m, False)
+            write_mask(self.dir, fid, g, mv, True)
+        return fr, float((fr.depth > 0).mean())
 
-    def close(self) -> list[dict]:
-        """Wait for the PNGs, write the JSON files; returns the frames-table rows."""
-        for f in self.futures:
-            f.result()
+    def add(self, fid: int, T_world_cam: NDArray[np.float64], T_world_cam_written: NDArray[np.float64] | None,
+            keep_gt_camera: bool) -> None:
+        """Queue frame ``fid`` seen from ``T_world_cam`` (true pose); scene_camera.json gets
+        ``T_world_cam_written`` (device pose, true pose or None); ``keep_gt_camera`` adds the
+        true pose to groundtruth_camera_poses.json."""
+        self.futures[fid] = self.pool.submit(self._frame, fid, T_world_cam)
+        self.cams[fid] = FrameCamera(self.K, self.depth_scale_m, T_world_cam_written)
+        if keep_gt_camera:
+            self.gt_cam[fid] = T_world_cam
+
+    def close(self, show_progress: bool = False) -> list[dict]:
+        """Wait for the frames, write the JSON files; returns the frames-table rows."""
+        gt: dict[int, list[GtInstance]] = {}
+        info: dict[int, list[GtInfo]] = {}
+        rows = []
+        for fid in _progress(sorted(self.futures), self.dir.name, show_progress):
+            fr, valid = self.futures[fid].result()
+            gt[fid], info[fid] = fr.gt, fr.gt_info
+            cam = self.cams[fid]
+            rows.append(
+                {
+                    "scene_id": self.dir.name,
+                    "frame_id": fid,
+                    "rgb_path": str(rgb_path(self.dir, fid).resolve()),
+                    "depth_path": str(depth_path(self.dir, fid).resolve()),
+                    "width": self.width,
+                    "height": self.height,
+                    "cam_K": [float(x) for x in self.K.reshape(9)],
+                    "depth_scale_m": self.depth_scale_m,
+                    "T_world_cam": None if cam.T_world_cam is None else transform_to_list(cam.T_world_cam),
+                    "valid_depth_fraction": valid,
+                    "accepted": True,
+                    "reject_reason": None,
+                }
+            )
         self.pool.shutdown()
         write_scene_camera(self.dir, self.cams)
-        write_scene_gt(self.dir / "scene_gt.json", self.gt)
-        write_scene_gt_info(self.dir / "scene_gt_info.json", self.info)
+        write_scene_gt(self.dir / "scene_gt.json", gt)
+        write_scene_gt_info(self.dir / "scene_gt_info.json", info)
         if self.gt_cam:
             atomic_write_json(
                 self.dir / "groundtruth_camera_poses.json",
                 {str(k): {"T_world_cam": transform_to_list(T)} for k, T in sorted(self.gt_cam.items())},
             )
-        return self.rows
+        return rows
 
 
 def camera_matrix(cfg: SelfposeConfig) -> tuple[NDArray[np.float64], int, int]:
@@ -325,7 +338,6 @@ def _training_scenes(
 ) -> tuple[list[Path], list[dict]]:
     tc = cfg.sim.train
     models = _scene_models(models_dir)
-    K, w, h = camera_matrix(cfg)
     paths, rows = [], []
     for i in range(tc.n_scenes):
         rng = np.random.default_rng([tc.seed, i])
@@ -336,11 +348,10 @@ def _training_scenes(
         centre = world.targets[0][1][:3, 3]
         cams = random_training_cameras(tc, rng, centre, tc.frames_per_scene)
         scene_dir = dataset_dir / "scenes" / f"sim_{i:04d}"
-        writer = SceneWriter(scene_dir, cfg.sim.camera.depth_scale_m, cfg.sim.write_workers)
-        for fid in _progress(list(range(len(cams))), f"sim_{i:04d}", show_progress):
-            fr = render_frame(world, K, w, h, cams[fid], cfg.sim.noise, rng)
-            writer.add(fid, fr, FrameCamera(K, cfg.sim.camera.depth_scale_m, cams[fid]), None)
-        rows += writer.close()
+        writer = SceneWriter(scene_dir, world, cfg, int(rng.integers(2**31)))
+        for fid, T in enumerate(cams):
+            writer.add(fid, T, T, keep_gt_camera=False)
+        rows += writer.close(show_progress)
         paths.append(scene_dir)
     return paths, rows
 
@@ -349,7 +360,6 @@ def _stage_scene(
     cfg: SelfposeConfig, stage: StageConfig, models_dir: Path, dataset_dir: Path, show_progress: bool
 ) -> tuple[Path, list[dict]]:
     models = _scene_models(models_dir)
-    K, w, h = camera_matrix(cfg)
     rng = np.random.default_rng([stage.seed, 77])
     half = max(3.0, stage.radius_m[1] + 1.0)
     world = _drop_world(models, stage.n_distractors, rng, cfg.sim.physics_steps, stage.appearance, True, half)
@@ -357,11 +367,10 @@ def _stage_scene(
     gt_cams = head_mounted_trajectory(stage, centre)
     dev = device_poses(gt_cams, stage.device_drift_m_per_frame, stage.device_drift_deg_per_frame, stage.seed + 1)
     scene_dir = dataset_dir / "scenes" / stage.name
-    writer = SceneWriter(scene_dir, cfg.sim.camera.depth_scale_m, cfg.sim.write_workers)
-    for fid in _progress(list(range(len(gt_cams))), stage.name, show_progress):
-        fr = render_frame(world, K, w, h, gt_cams[fid], cfg.sim.noise, rng)
-        writer.add(fid, fr, FrameCamera(K, cfg.sim.camera.depth_scale_m, dev[fid]), gt_cams[fid])
-    return scene_dir, writer.close()
+    writer = SceneWriter(scene_dir, world, cfg, int(rng.integers(2**31)))
+    for fid, (T, T_dev) in enumerate(zip(gt_cams, dev, strict=True)):
+        writer.add(fid, T, T_dev, keep_gt_camera=True)
+    return scene_dir, writer.close(show_progress)
 
 
 def generate_training_scenes(

@@ -145,20 +145,24 @@ def surface_albedo(
     geo = result.geometry.reshape(-1)
     albedo = np.empty((h * w, 3), dtype=np.float32)
     albedo[:] = scene.background
-    hit = np.flatnonzero(geo >= 0)
-    rows = scene.face_offset[geo[hit]] + result.primitive.reshape(-1)[hit]
-    uv = result.uv.reshape(-1, 2)[hit]
+    textured = np.zeros(len(scene.face_offset) + 1, dtype=bool)  # last entry: no hit (-1)
+    textured[list(scene.textures)] = True
+    plain = np.flatnonzero(~textured[geo])
+    plain = plain[geo[plain] >= 0]
+    rows = scene.face_offset[geo[plain]] + result.primitive.reshape(-1)[plain]
+    uv = result.uv.reshape(-1, 2)[plain]
     cc = scene.corner_colors[rows]
     a, b = uv[:, 0:1], uv[:, 1:2]
-    albedo[hit] = cc[:, 0] + a * (cc[:, 1] - cc[:, 0]) + b * (cc[:, 2] - cc[:, 0])
+    albedo[plain] = cc[:, 0] + a * (cc[:, 1] - cc[:, 0]) + b * (cc[:, 2] - cc[:, 0])
     if scene.textures:
         depth = result.depth.reshape(-1)
+        rays_z = unit_rays(K, w, h)[:, 2]
+        origin = T[:3, 3].astype(np.float32)
         for tex, members in _texture_groups(scene.textures):
-            sel = np.flatnonzero(np.isin(geo, members)) if len(members) > 1 else np.flatnonzero(geo == members[0])
+            sel = np.flatnonzero(np.isin(geo, members))
             if len(sel):
-                # view has unit length and depth is z along the axis: scale by the ray's z.
-                ray_len = depth[sel] / unit_rays(K, w, h)[sel, 2]
-                pts = T[:3, 3].astype(np.float32) + view[sel] * ray_len[:, None]
+                # view rays have unit length and depth is z: the hit lies depth / ray_z along.
+                pts = origin + view[sel] * (depth[sel] / rays_z[sel])[:, None]
                 albedo[sel] = tex.sample(pts)
     return albedo, view
 
