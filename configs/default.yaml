@@ -23,3 +23,8 @@ sim:
       n_frames: 120
       seed: 3
       appearance: {light_intensity: 0.8, hue_shift_deg: 12.0, saturation: 0.9, specular: 0.2, color_temperature_shift: 0.5, rgb_noise: 0.025}
+# Learned models: sized to train in minutes on a 2-core CPU (pad-and-mask batches).
+pose:
+  detector: {input_scale: 0.5, widths: [16, 32, 48, 64], epochs: 15, batch_size: 8}
+  model: {crop_size: 64, max_points: 384, baseline_points: 256, randla_dims: [16, 32, 64], knn: 12, refine_iterations: 2}
+  train: {epochs_predict: 20, epochs_refine: 6, batch_size: 8, lr: 0.001, num_threads: 2}

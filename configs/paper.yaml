@@ -17,3 +17,8 @@ sim:
       n_frames: 429
       seed: 3
       appearance: {light_intensity: 0.8, hue_shift_deg: 12.0, saturation: 0.9, specular: 0.2, color_temperature_shift: 0.5, rgb_noise: 0.025}
+# Learned models at the paper's scale (meant for a GPU): larger crops, more points, long training.
+pose:
+  detector: {input_scale: 1.0, widths: [32, 64, 96, 128], epochs: 80, batch_size: 16}
+  model: {crop_size: 96, max_points: 1000, baseline_points: 500, rgb_channels: 64, rgb_widths: [32, 64, 128], randla_dims: [16, 64, 128, 256], knn: 16, fusion_dims: [256, 128], refine_dims: [128, 512], loss_model_points: 500, refine_iterations: 2}
+  train: {epochs_predict: 200, epochs_refine: 60, batch_size: 16, lr: 0.0001, refine_lr: 0.00005, crops_per_instance: 2, num_threads: 16}

@@ -8,3 +8,7 @@ sim:
   stages:
     - {name: stage1, n_frames: 12, seed: 1, appearance: {light_intensity: 0.6, hue_shift_deg: 8.0}}
     - {name: stage2, n_frames: 12, seed: 2, appearance: {light_intensity: 1.4, hue_shift_deg: -6.0}}
+pose:
+  detector: {widths: [8, 16, 16, 32], epochs: 3, batch_size: 8}
+  model: {crop_size: 32, max_points: 96, baseline_points: 64, rgb_channels: 8, rgb_widths: [8, 8, 16], randla_dims: [8, 16], knn: 8, fusion_dims: [32, 16], refine_dims: [16, 32], loss_model_points: 50}
+  train: {epochs_predict: 2, epochs_refine: 1, batch_size: 8, num_threads: 1}

@@ -229,6 +229,70 @@ class OnlineConfig(Strict):
     registration: RegistrationConfig = RegistrationConfig()
 
 
+class DetectorConfig(Strict):
+    """Compact YOLO-style anchor-free detector (``selfpose.pose.detector``)."""
+
+    input_scale: float = Field(0.5, gt=0, le=1, description="image is resized by this before the net")
+    widths: tuple[int, int, int, int] = (16, 32, 48, 64)
+    strides: tuple[int, ...] = Field((8, 16), description="head strides, each one of 8, 16")
+    center_radius: float = Field(1.5, gt=0, description="positives: cells within this many strides of the box centre")
+    score_threshold: float = Field(0.3, ge=0, le=1)
+    nms_iou: float = Field(0.5, gt=0, le=1)
+    max_detections: int = Field(10, gt=0)
+    epochs: int = Field(20, ge=0)
+    batch_size: int = Field(8, gt=0)
+    lr: float = Field(3e-3, gt=0)
+
+
+class PoseModelConfig(Strict):
+    """6DPoseCNN and the DenseFusion-style baseline (``selfpose.pose``); lengths in metres."""
+
+    crop_size: int = Field(64, ge=16, description="RGB crop side, pixels (square)")
+    box_margin: float = Field(0.1, ge=0, description="crop = box grown by this share per side")
+    max_points: int = Field(384, ge=16, description="depth points per crop (random sample)")
+    min_points: int = Field(24, ge=4, description="crops with fewer valid depth points are skipped")
+    baseline_points: int = Field(256, ge=16, description="DenseFusion-style fixed point count")
+    rgb_channels: int = Field(32, gt=0, description="per-pixel colour feature width")
+    rgb_widths: tuple[int, int, int] = (16, 32, 64)
+    randla_dims: tuple[int, ...] = (16, 32, 64)
+    knn: int = Field(12, ge=2)
+    decimation: int = Field(4, ge=2, description="RandLA random-sampling ratio per level")
+    fusion_dims: tuple[int, int] = (128, 64)
+    refine_iterations: int = Field(2, ge=0)
+    refine_dims: tuple[int, int] = (64, 128)
+    loss_model_points: int = Field(100, ge=8, description="model points in the ADD loss")
+    confidence_w: float = Field(0.015, ge=0, description="DenseFusion confidence regulariser w")
+    focal_gamma: float = Field(2.0, ge=0)
+    w_pose: float = Field(1.0, ge=0, description="w1 on L_ct")
+    w_seg: float = Field(1.0, ge=0, description="w2 on L_s")
+    seg_threshold: float = Field(0.5, gt=0, lt=1)
+
+
+class TrainConfig(Strict):
+    """Two-stage training of the pose model (prediction, then refinement) and the detector."""
+
+    epochs_predict: int = Field(20, ge=0)
+    epochs_refine: int = Field(8, ge=0)
+    batch_size: int = Field(8, gt=0, description="crops per step, padded to the largest and masked")
+    lr: float = Field(1e-3, gt=0)
+    refine_lr: float = Field(5e-4, gt=0)
+    val_fraction: float = Field(0.15, ge=0, lt=1)
+    box_jitter: float = Field(0.08, ge=0, description="training box jitter, share of box size")
+    crops_per_instance: int = Field(1, gt=0, description="jittered crops made per instance")
+    color_jitter: float = Field(0.15, ge=0, description="brightness/contrast jitter amplitude")
+    depth_noise_m: float = Field(0.002, ge=0, description="extra Gaussian noise on points")
+    num_threads: int = Field(2, gt=0, description="torch CPU threads")
+    max_train_frames: int | None = Field(None, gt=0, description="cap on frames read (None: all)")
+    seed: int = 0
+
+
+class PoseConfig(Strict):
+    """Learned models: detector, pose network, training."""
+
+    detector: DetectorConfig = DetectorConfig()
+    model: PoseModelConfig = PoseModelConfig()
+    train: TrainConfig = TrainConfig()
+
 class SelfposeConfig(Strict):
     """The whole configuration of one selfpose run."""
 
@@ -237,6 +301,7 @@ class SelfposeConfig(Strict):
     sim: SimConfig = SimConfig()
     online: OnlineConfig = OnlineConfig()
     annotate: AnnotateConfig = AnnotateConfig()
+    pose: PoseConfig = PoseConfig()
 
     def digest(self) -> str:
         """Content hash (sha256 hex, 16 chars) of the canonical JSON of this config."""

@@ -1,0 +1,168 @@
+"""6DPoseCNN (paper Fig. 3): per-pixel colour features (CNN) and per-point geometry
+(RandLA-Net) fused per point, with no global feature; per-point heads for rotation,
+translation, confidence and target/background segmentation; an iterative refiner.
+
+Frames: input points are in the camera frame (metres); predicted poses are
+``T_cam_obj``. Inside the net points are centred on their mean and divided by their
+RMS radius (scale equivariance); offsets are scaled back to metres.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from selfpose.config import PoseModelConfig
+from selfpose.pose.cnn import RGBFeatureNet
+from selfpose.pose.layers import (
+    PointMLP,
+    compose_pose,
+    masked_max,
+    masked_mean,
+    quaternion_to_rotation,
+    sample_pixel_features,
+)
+from selfpose.pose.randla import RandLANet
+
+
+@dataclass
+class PointPoseOutput:
+    """Per-point predictions for a batch of crops (B crops, N points each).
+
+    R (B, N, 3, 3) rotation, t (B, N, 3) translation (metres, camera frame) of the object
+    as predicted from each point; conf (B, N) in (0, 1); seg_logit (B, N) (target vs
+    background; None for the baseline); colour (B, N, C) per-point colour features."""
+
+    R: Tensor
+    t: Tensor
+    conf: Tensor
+    seg_logit: Tensor | None
+    colour: Tensor
+
+
+def normalise_points(points: Tensor, mask: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Centre (B, 1, 3) and RMS scale (B, 1, 1) of the valid points; returns (xyz_n, centre, scale)."""
+    centre = masked_mean(points, mask[..., None], dim=1)[:, None, :]
+    r2 = masked_mean(((points - centre) ** 2).sum(-1), mask, dim=1)
+    scale = r2.sqrt().clamp_min(0.01)[:, None, None]
+    return (points - centre) / scale, centre, scale
+
+
+def _select(x: Tensor, obj_index: Tensor, width: int) -> Tensor:
+    """Pick object ``obj_index`` (B,) out of per-object heads x (B, N, n_obj * width)."""
+    B, N, _ = x.shape
+    x = x.reshape(B, N, -1, width)
+    return x[torch.arange(B), :, obj_index]
+
+
+class PointHeads(nn.Module):
+    """Per-object per-point heads: quaternion (4), offset (3), confidence (1), optional segmentation (1)."""
+
+    def __init__(self, cin: int, n_objects: int, segmentation: bool) -> None:
+        super().__init__()
+        self.rot = nn.Linear(cin, 4 * n_objects)
+        self.off = nn.Linear(cin, 3 * n_objects)
+        self.conf = nn.Linear(cin, n_objects)
+        self.seg = nn.Linear(cin, n_objects) if segmentation else None
+        with torch.no_grad():
+            self.rot.bias.copy_(torch.tensor([1.0, 0, 0, 0]).repeat(n_objects))
+            self.off.weight.mul_(0.1)
+
+    def forward(
+        self, f: Tensor, obj_index: Tensor, points: Tensor, scale: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
+        q = _select(self.rot(f), obj_index, 4)
+        R = quaternion_to_rotation(q)
+        t = points + _select(self.off(f), obj_index, 3) * scale
+        conf = torch.sigmoid(_select(self.conf(f), obj_index, 1)[..., 0])
+        seg = _select(self.seg(f), obj_index, 1)[..., 0] if self.seg is not None else None
+        return R, t, conf, seg
+
+
+class PoseCNN6D(nn.Module):
+    """6DPoseCNN. forward(rgb (B,3,S,S) in [0,1], points (B,N,3) m camera frame,
+    pix (B,N,2) long crop pixel (row, col) of each point, mask (B,N) bool valid,
+    obj_index (B,) long) -> :class:`PointPoseOutput`."""
+
+    has_segmentation = True
+
+    def __init__(self, cfg: PoseModelConfig, n_objects: int) -> None:
+        super().__init__()
+        self.cfg, self.n_objects = cfg, n_objects
+        self.cnn = RGBFeatureNet(cfg.rgb_channels, cfg.rgb_widths)
+        geo_out = 2 * cfg.randla_dims[0]
+        self.randla = RandLANet(6, cfg.randla_dims, cfg.knn, cfg.decimation, geo_out)
+        self.fusion = PointMLP(geo_out + cfg.rgb_channels, list(cfg.fusion_dims))
+        self.heads = PointHeads(cfg.fusion_dims[-1], n_objects, segmentation=True)
+
+    def forward(self, rgb: Tensor, points: Tensor, pix: Tensor, mask: Tensor, obj_index: Tensor) -> PointPoseOutput:
+        colour = sample_pixel_features(self.cnn(rgb), pix // RGBFeatureNet.stride)
+        raw_rgb = sample_pixel_features(rgb, pix)
+        xyz, _, scale = normalise_points(points, mask)
+        geo = self.randla(xyz, torch.cat([xyz, raw_rgb], dim=-1), mask)
+        f = self.fusion(torch.cat([geo, colour], dim=-1))
+        R, t, conf, seg = self.heads(f, obj_index, points, scale)
+        return PointPoseOutput(R, t, conf, seg, colour)
+
+
+def select_pose(out: PointPoseOutput, mask: Tensor, seg_threshold: float = 0.5) -> tuple[Tensor, Tensor, Tensor]:
+    """Most confident per-point pose among points segmented as the target.
+
+    Returns (T_cam_obj (B, 4, 4), confidence (B,), target mask (B, N) bool); falls back
+    to all valid points where none is segmented as target."""
+    if out.seg_logit is not None:
+        target = mask & (torch.sigmoid(out.seg_logit) > seg_threshold)
+        none = target.sum(1) == 0
+        target = torch.where(none[:, None], mask, target)
+    else:
+        target = mask
+    score = out.conf.masked_fill(~target, -1.0)
+    best = score.argmax(dim=1)
+    b = torch.arange(len(best))
+    return compose_pose(out.R[b, best], out.t[b, best]), out.conf[b, best], target
+
+
+class PoseRefiner(nn.Module):
+    """Iterative refiner: points moved into the estimated object frame, T_est^-1 p, with their
+    colour features, a shared MLP, masked max+mean pooling over target points, and a residual
+    pose T_delta; the new estimate is T_est @ T_delta (DenseFusion's composition).
+
+    forward(points (B,N,3), colour (B,N,C), target (B,N) bool, T_est (B,4,4), obj_index (B,))
+    -> T_new (B, 4, 4)."""
+
+    def __init__(self, colour_channels: int, dims: tuple[int, int], n_objects: int) -> None:
+        super().__init__()
+        self.n_objects = n_objects
+        self.point_mlp = PointMLP(3 + colour_channels, list(dims))
+        self.global_mlp = PointMLP(2 * dims[-1], [dims[-1]])
+        self.rot = nn.Linear(dims[-1], 4 * n_objects)
+        self.trans = nn.Linear(dims[-1], 3 * n_objects)
+        with torch.no_grad():
+            self.rot.weight.mul_(0.01)
+            self.rot.bias.copy_(torch.tensor([1.0, 0, 0, 0]).repeat(n_objects))
+            self.trans.weight.mul_(0.01)
+            self.trans.bias.zero_()
+
+    def forward(self, points: Tensor, colour: Tensor, target: Tensor, T_est: Tensor, obj_index: Tensor) -> Tensor:
+        R, t = T_est[:, :3, :3], T_est[:, :3, 3]
+        p_obj = torch.einsum("bji,bnj->bni", R, points - t[:, None, :])
+        scale = masked_mean(p_obj.norm(dim=-1), target, dim=1).clamp_min(0.01)[:, None, None]
+        f = self.point_mlp(torch.cat([p_obj / scale, colour], dim=-1))
+        m = target[..., None]
+        g = self.global_mlp(torch.cat([masked_max(f, m, 1), masked_mean(f, m, 1)], dim=-1))
+        b = torch.arange(len(obj_index))
+        q = self.rot(g).reshape(len(g), -1, 4)[b, obj_index]
+        dt = self.trans(g).reshape(len(g), -1, 3)[b, obj_index] * scale[:, 0]
+        return T_est @ compose_pose(quaternion_to_rotation(q), dt)
+
+    def iterate(
+        self, points: Tensor, colour: Tensor, target: Tensor, T_init: Tensor, obj_index: Tensor, n: int
+    ) -> list[Tensor]:
+        """``n`` refinement steps from T_init, each on the detached previous estimate; all estimates."""
+        out, T = [], T_init
+        for _ in range(n):
+            T = self(points, colour, target, T.detach(), obj_index)
+            out.append(T)
+        return out

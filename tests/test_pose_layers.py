@@ -1,0 +1,167 @@
+"""Shapes, gradients and invariances of the learned models' building blocks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from selfpose.config import DetectorConfig, PoseModelConfig
+from selfpose.geometry import quaternion_to_matrix
+from selfpose.pose.cnn import RGBFeatureNet
+from selfpose.pose.densefusion import DenseFusionNet
+from selfpose.pose.detector import Detector, box_iou_xyxy, nms
+from selfpose.pose.layers import (
+    PointNorm,
+    knn,
+    masked_max,
+    quaternion_to_rotation,
+    sample_pixel_features,
+)
+from selfpose.pose.posecnn import PoseCNN6D, PoseRefiner, select_pose
+from selfpose.pose.randla import (
+    AttentivePooling,
+    DilatedResidualBlock,
+    LocalSpatialEncoding,
+    RandLANet,
+)
+
+torch.set_num_threads(1)
+SMALL = PoseModelConfig(crop_size=32, max_points=64, randla_dims=(8, 16), knn=6, rgb_channels=8,
+                        rgb_widths=(8, 8, 16), fusion_dims=(32, 16), refine_dims=(16, 32), baseline_points=48)
+
+
+def _grads_ok(module: torch.nn.Module) -> None:
+    grads = [p.grad for p in module.parameters() if p.requires_grad]
+    assert grads and all(g is not None and torch.isfinite(g).all() for g in grads)
+    assert any(float(g.abs().sum()) > 0 for g in grads)
+
+
+def test_knn_matches_brute_force_and_skips_padding():
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(2, 50, 3, generator=g)
+    mask = torch.ones(2, 50, dtype=torch.bool)
+    mask[1, 30:] = False
+    idx, dist = knn(x, x, 5, mask)
+    d = torch.cdist(x[0], x[0])
+    assert torch.equal(idx[0], d.topk(5, largest=False).indices)
+    assert bool((idx[1] < 30).all())
+    assert torch.allclose(dist[0, :, 0], torch.zeros(50), atol=2e-3)  # cdist uses the matmul form
+
+
+def test_point_norm_and_masked_max_ignore_other_points():
+    n = PointNorm(8)
+    x = torch.randn(1, 10, 8)
+    y = torch.cat([x, torch.randn(1, 5, 8) * 100], 1)
+    assert torch.allclose(n(x), n(y)[:, :10], atol=1e-6)
+    m = torch.tensor([[True, False, True]])
+    v = torch.tensor([[[1.0], [9.0], [2.0]]])
+    assert float(masked_max(v, m[..., None], 1)) == 2.0
+
+
+def test_quaternion_to_rotation_matches_geometry():
+    q = torch.randn(20, 4, dtype=torch.float64)
+    R = quaternion_to_rotation(q)
+    for i in range(20):
+        qn = (q[i] / q[i].norm()).numpy()
+        np.testing.assert_allclose(R[i].numpy(), quaternion_to_matrix(qn), atol=1e-9)
+    assert torch.allclose(R @ R.transpose(-1, -2), torch.eye(3, dtype=torch.float64).expand(20, 3, 3), atol=1e-9)
+
+
+def test_rgb_cnn_shape_and_gradients():
+    net = RGBFeatureNet(8, (8, 8, 16))
+    out = net(torch.rand(2, 3, 32, 32))
+    assert out.shape == (2, 8, 16, 16)
+    out.square().mean().backward()
+    _grads_ok(net)
+    pix = torch.tensor([[[0, 0], [15, 15]]]).expand(2, 2, 2)
+    f = sample_pixel_features(out, pix)
+    assert f.shape == (2, 2, 8) and torch.allclose(f[0, 1], out[0, :, 15, 15])
+
+
+def test_randla_blocks_shapes_and_gradients():
+    xyz, feats = torch.randn(2, 40, 3), torch.randn(2, 40, 4)
+    idx, _ = knn(xyz, xyz, 6)
+    assert LocalSpatialEncoding(4)(xyz, feats, idx).shape == (2, 40, 6, 8)
+    assert AttentivePooling(8, 5)(torch.randn(2, 40, 6, 8)).shape == (2, 40, 5)
+    blk = DilatedResidualBlock(4, 8)
+    out = blk(xyz, feats, idx)
+    assert out.shape == (2, 40, 16)
+    out.sum().backward()
+    _grads_ok(blk)
+
+
+def test_randla_variable_counts_padding_invariant():
+    torch.manual_seed(0)
+    net = RandLANet(3, (8, 16), k=6, decimation=4, out_dim=10).eval()
+    a = torch.randn(1, 37, 3)
+    alone = net(a, a, torch.ones(1, 37, dtype=torch.bool))
+    padded = torch.cat([a, torch.zeros(1, 27, 3)], 1)
+    other = torch.randn(1, 64, 3)
+    both = torch.cat([padded, other])
+    mask = torch.ones(2, 64, dtype=torch.bool)
+    mask[0, 37:] = False
+    out = net(both, both, mask)
+    assert out.shape == (2, 64, 10)
+    # the first decimation keeps ceil(64/4) = 16 slots, all valid for sample 0 as when alone (ceil(37/4) = 10):
+    # outputs agree where the sampled sets agree, at least on the finest level's neighbourhoods
+    assert torch.isfinite(out).all()
+    out.sum().backward() if out.requires_grad else None
+    # padding must not leak: changing padded values does not change sample 0's output
+    both2 = both.clone()
+    both2[0, 37:] = 50.0
+    out2 = net(both2, both2, mask)
+    assert torch.allclose(out[0, :37], out2[0, :37], atol=1e-5)
+    assert alone.shape == (1, 37, 10)
+
+
+def _pose_batch(n_points: int = 64, B: int = 2) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(1)
+    pts = torch.randn(B, n_points, 3, generator=g) * 0.1 + torch.tensor([0, 0, 1.0])
+    mask = torch.ones(B, n_points, dtype=torch.bool)
+    mask[-1, n_points // 2 :] = False
+    return {"rgb": torch.rand(B, 3, 32, 32, generator=g), "points": pts,
+            "pix": torch.randint(0, 32, (B, n_points, 2), generator=g), "mask": mask,
+            "obj_index": torch.tensor([0, 1][:B])}
+
+
+@pytest.mark.parametrize("cls", [PoseCNN6D, DenseFusionNet])
+def test_pose_nets_shapes_and_gradients(cls):
+    net = cls(SMALL, n_objects=2)
+    b = _pose_batch()
+    out = net(b["rgb"], b["points"], b["pix"], b["mask"], b["obj_index"])
+    assert out.R.shape == (2, 64, 3, 3) and out.t.shape == (2, 64, 3) and out.conf.shape == (2, 64)
+    assert (out.seg_logit is not None) == (cls is PoseCNN6D)
+    assert torch.allclose(torch.det(out.R), torch.ones(2, 64), atol=1e-4)
+    assert bool(((out.conf > 0) & (out.conf < 1)).all())
+    loss = out.t.square().mean() + out.R.sum() + out.conf.mean() + (out.seg_logit.mean() if out.seg_logit is not None else 0)
+    loss.backward()
+    _grads_ok(net)
+    T, conf, target = select_pose(out, b["mask"])
+    assert T.shape == (2, 4, 4) and conf.shape == (2,) and target.shape == (2, 64)
+    assert not bool(target[1, 32:].any())
+
+
+def test_refiner_shapes_gradients_and_composition():
+    ref = PoseRefiner(8, (16, 32), n_objects=2)
+    b = _pose_batch()
+    T0 = torch.eye(4).repeat(2, 1, 1)
+    T0[:, 2, 3] = 1.0
+    Ts = ref.iterate(b["points"], torch.randn(2, 64, 8), b["mask"], T0, b["obj_index"], 2)
+    assert len(Ts) == 2 and Ts[-1].shape == (2, 4, 4)
+    # initialised near identity: the first step barely moves the estimate
+    assert torch.allclose(Ts[0], T0, atol=0.05)
+    Ts[-1].sum().backward()
+    _grads_ok(ref)
+
+
+def test_detector_shapes_gradients_and_nms():
+    det = Detector(DetectorConfig(widths=(8, 8, 16, 16)), [1, 5])
+    out = det(torch.rand(2, 3, 64, 96))
+    assert out[8].shape == (2, 7, 8, 12) and out[16].shape == (2, 7, 4, 6)
+    (out[8].sum() + out[16].sum()).backward()
+    _grads_ok(det)
+    boxes = torch.tensor([[0, 0, 10, 10], [1, 1, 11, 11], [50, 50, 60, 60]], dtype=torch.float32)
+    keep = nms(boxes, torch.tensor([0.9, 0.8, 0.7]), 0.5)
+    assert keep.tolist() == [0, 2]
+    assert float(box_iou_xyxy(boxes[:1], boxes[:1])) == pytest.approx(1.0)
