@@ -36,12 +36,14 @@ class Intrinsics:
             raise InputError(source, f"cam_K must be a finite 3x3 matrix, got shape {K.shape}")
         if K[0, 0] <= 0 or K[1, 1] <= 0 or K[2, 2] != 1 or K[1, 0] != 0 or K[2, 0] != 0 or K[2, 1] != 0:
             raise InputError(source, f"cam_K is not a pinhole matrix: {K.tolist()}")
+        # A real principal point sits near the image centre; one outside the central half
+        # of the image means K belongs to another resolution (intrinsics/size mismatch).
         cx, cy = K[0, 2], K[1, 2]
-        if not (0 <= cx < self.width and 0 <= cy < self.height):
+        if not (0.25 * self.width <= cx <= 0.75 * self.width and 0.25 * self.height <= cy <= 0.75 * self.height):
             raise InputError(
                 source,
-                f"principal point ({cx:.1f}, {cy:.1f}) lies outside the {self.width}x{self.height} image "
-                "(intrinsics/size mismatch)",
+                f"principal point ({cx:.1f}, {cy:.1f}) is far from the centre of the {self.width}x{self.height} "
+                "image (intrinsics/size mismatch)",
             )
 
 

@@ -103,7 +103,7 @@ def test_depth_png_units_round_trip() -> None:
 def test_validate_rejects_bad_intrinsics() -> None:
     good = np.array([[252.0, 0, 159.5], [0, 252.0, 143.5], [0, 0, 1]])
     Intrinsics(good, 320, 288).validate()
-    with pytest.raises(InputError, match="outside the 120x100 image"):
+    with pytest.raises(InputError, match="centre of the 120x100 image"):
         Intrinsics(good, 120, 100).validate("cam.json")
     with pytest.raises(InputError, match="3x3"):
         Intrinsics(np.eye(2), 320, 288).validate()
@@ -146,3 +146,15 @@ def test_kitchen_depth_backprojects_exactly(kitchen_scene: Path) -> None:
     uv = project_points(pts, cam.K)
     np.testing.assert_allclose(uv, pix[:, ::-1].astype(np.float64), atol=1e-6)
     np.testing.assert_array_equal(np.round(uv).astype(np.int64), pix[:, ::-1])
+
+
+def test_intrinsics_of_another_resolution_are_rejected() -> None:
+    """K of a 320x288 sensor on a 160x144 image: cx = 159.5 lies inside the small image but
+    at its edge, which no real camera has."""
+    from selfpose.camera import Intrinsics
+    from selfpose.errors import InputError
+
+    K = Intrinsics.from_fov(320, 288, 252).K
+    with pytest.raises(InputError, match="mismatch"):
+        Intrinsics(K, 160, 144).validate("scene_camera.json")
+    Intrinsics(K, 320, 288).validate()
