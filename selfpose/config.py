@@ -135,7 +135,7 @@ class AnnotateConfig(Strict):
     # 6 camera poses, fusion, global ICP (Eq. 2)
     camera_poses: Literal["slam", "device"] = "slam"
     odometry_method: Literal["point_to_plane", "hybrid", "intensity"] = "point_to_plane"
-    odometry_scale: int = Field(2, ge=1, description="depth images are subsampled by this for odometry")
+    odometry_max_width: int = Field(200, ge=32, description="odometry images are subsampled to at most this width")
     odometry_iterations: tuple[int, ...] = Field((10, 6, 4), description="per pyramid level, coarse last")
     odometry_max_depth_m: float = Field(4.0, gt=0)
     odometry_max_motion_m: float = Field(0.3, gt=0, description="larger frame-to-frame motion: lost track")
@@ -148,6 +148,8 @@ class AnnotateConfig(Strict):
     map_voxel_m: float = Field(0.01, gt=0, description="voxel of the scene map used to refine camera poses")
     map_pixel_stride: int = Field(3, ge=1, description="depth pixels sampled per frame for the map")
     map_icp_threshold_m: tuple[float, ...] = Field((0.03, 0.01), description="frame-to-map ICP per scale")
+    map_icp_iterations: int = Field(8, ge=1, description="frame-to-map ICP iterations per scale")
+    map_source_voxel_m: float = Field(0.02, gt=0, description="frame points registered to the map: voxel")
     fusion_distance_m: float = Field(0.012, gt=0, description="view points this close to the local pose are fused")
     fusion_voxel_m: float = Field(0.003, gt=0)
     outlier_rotation_deg: float = Field(10.0, gt=0, description="views farther from the consensus are outliers")

@@ -1,0 +1,191 @@
+"""Stage 6b, point-cloud fusion and global ICP optimisation (Eq. 2).
+
+1. Every converged local-ICP view of a tracked camera gives a world estimate
+   ``T_world_obj = T_world_cam @ T_cam_obj``; estimates of one ``obj_id`` are grouped into
+   physical instances by position (closer than half the object's diameter).
+2. Robust first estimate per instance: the medoid view (most views agreeing with it), then
+   views farther than ``outlier_rotation_deg`` / ``outlier_translation_m`` from the consensus
+   are outliers; rotations of the inliers are averaged (chordal mean), translations too.
+3. The segmented points of all inlier views (depth points within ``fusion_distance_m`` of the
+   model at the view's local pose) are fused in the world frame (voxel grid) with colours.
+4. The model is registered to the fused cloud (multi-scale point-to-plane ICP, Tukey kernel,
+   Open3D), from the first estimate: ``T_world_obj`` (Eq. 2).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+from numpy.typing import NDArray
+
+from selfpose.annotate.collect import frame_rows, load_frame
+from selfpose.annotate.icp import multiscale_icp
+from selfpose.annotate.masks import decode_mask
+from selfpose.annotate.modelset import PreparedModel
+from selfpose.annotate.records import StageRecord
+from selfpose.camera import backproject_depth
+from selfpose.config import AnnotateConfig
+from selfpose.geometry import (
+    average_rotations,
+    invert_transform,
+    make_transform,
+    transform_from_list,
+    transform_points,
+    transform_to_list,
+)
+from selfpose.io.files import atomic_write_bytes
+from selfpose.io.schemas import CAMERA_POSES, FUSED_CLOUD, GLOBAL_POSE, LOCAL_ICP, PREDICTIONS
+from selfpose.io.store import read_table, to_table, write_table
+
+
+def group_instances(T_world: list[NDArray[np.float64]], diameter_m: float) -> list[int]:
+    """Instance index per world estimate (greedy: joins the first group whose running mean
+    position is within half the diameter)."""
+    centres: list[NDArray] = []
+    counts: list[int] = []
+    out = []
+    for T in T_world:
+        t = T[:3, 3]
+        d = [np.linalg.norm(t - c) for c in centres]
+        if d and min(d) < 0.5 * diameter_m:
+            k = int(np.argmin(d))
+            centres[k] = (centres[k] * counts[k] + t) / (counts[k] + 1)
+            counts[k] += 1
+        else:
+            k = len(centres)
+            centres.append(t.copy())
+            counts.append(1)
+        out.append(k)
+    return out
+
+
+def robust_pose(
+    T_world: list[NDArray[np.float64]], rot_deg: float, trans_m: float
+) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """Consensus of (M) 4x4 estimates: (T_world_obj, inlier mask (M,))."""
+    Ts = np.asarray(T_world)
+    R, t = Ts[:, :3, :3], Ts[:, :3, 3]
+
+    def agree(Rc, tc):
+        ang = np.rad2deg(np.arccos(np.clip((np.einsum("ij,mij->m", Rc, R) - 1) / 2, -1, 1)))
+        return (ang < rot_deg) & (np.linalg.norm(t - tc, axis=1) < trans_m)
+
+    sub = np.linspace(0, len(Ts) - 1, min(len(Ts), 60)).astype(int)
+    votes = [agree(R[i], t[i]).sum() for i in sub]
+    seed = sub[int(np.argmax(votes))]
+    Rc, tc = R[seed], t[seed]
+    inl = agree(Rc, tc)
+    for _ in range(3):
+        Rc = average_rotations(R[inl])
+        tc = np.median(t[inl], axis=0)
+        new = agree(Rc, tc)
+        if not new.any():
+            break
+        if np.array_equal(new, inl):
+            break
+        inl = new
+    return make_transform(Rc, tc), inl
+
+
+def write_ply(path: str | Path, points: NDArray, colors: NDArray, normals: NDArray) -> Path:
+    """Write a coloured point cloud with normals (metres) as a binary PLY, atomically."""
+    n = len(points)
+    header = ("ply\nformat binary_little_endian 1.0\n"
+              f"element vertex {n}\nproperty float x\nproperty float y\nproperty float z\n"
+              "property float nx\nproperty float ny\nproperty float nz\n"
+              "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+    rec = np.zeros(n, dtype=[("p", "<f4", 3), ("n", "<f4", 3), ("c", "u1", 3)])
+    rec["p"], rec["n"], rec["c"] = points, normals, colors
+    return atomic_write_bytes(path, header.encode() + rec.tobytes())
+
+
+def run_fusion(
+    frames_path: str | Path,
+    predictions_path: str | Path,
+    local_icp_path: str | Path,
+    camera_poses_path: str | Path,
+    store_root: str | Path,
+    out_dir: str | Path,
+    cfg: AnnotateConfig,
+    models: Mapping[int, PreparedModel],
+) -> StageRecord:
+    """Stage 6b: fused_cloud and global_pose tables, ``out_dir/fused_cloud.ply``."""
+    t0 = time.perf_counter()
+    rows_f = {int(r["frame_id"]): r for r in frame_rows(frames_path)}
+    cams = {int(c["frame_id"]): transform_from_list(c["T_world_cam"])
+            for c in read_table(camera_poses_path, CAMERA_POSES).to_pylist() if c["tracked"]}
+    loc = [r for r in read_table(local_icp_path, LOCAL_ICP).to_pylist()
+           if r["converged"] and int(r["frame_id"]) in cams]
+    masks = {(int(p["frame_id"]), int(p["inst_id"])): p["mask_png"]
+             for p in read_table(predictions_path, PREDICTIONS).select(["frame_id", "inst_id", "mask_png"]).to_pylist()}
+    scene_id = next(iter(rows_f.values()))["scene_id"] if rows_f else ""
+    pose_rows, cloud_p, cloud_c, cloud_n = [], [], [], []
+    instance = 0
+    for oid in sorted({int(r["obj_id"]) for r in loc}):
+        model = models[oid]
+        views = [r for r in loc if int(r["obj_id"]) == oid]
+        Tw = [cams[int(r["frame_id"])] @ transform_from_list(r["T_cam_obj"]) for r in views]
+        groups = group_instances(Tw, model.model.diameter_m)
+        for g in sorted(set(groups)):
+            idx = [i for i, gi in enumerate(groups) if gi == g]
+            T_first, inl = robust_pose([Tw[i] for i in idx], cfg.outlier_rotation_deg, cfg.outlier_translation_m)
+            pts_w, col_w = [], []
+            for i, ok in zip(idx, inl, strict=True):
+                if not ok:
+                    continue
+                r = views[i]
+                fid = int(r["frame_id"])
+                f = load_frame(rows_f[fid], cfg)
+                P, pix = backproject_depth(f.depth, f.K, decode_mask(masks[(fid, int(r["inst_id"]))]))
+                d, _ = model.kdtree.query(transform_points(invert_transform(transform_from_list(r["T_cam_obj"])), P),
+                                          distance_upper_bound=cfg.fusion_distance_m)
+                near = np.isfinite(d)
+                pts_w.append(transform_points(cams[fid], P[near]))
+                col_w.append(f.rgb[pix[near, 0], pix[near, 1]] / 255.0 if f.rgb is not None
+                             else np.full((near.sum(), 3), 0.5))
+            pcd = o3d.geometry.PointCloud()
+            if pts_w:
+                pcd.points = o3d.utility.Vector3dVector(np.concatenate(pts_w))
+                pcd.colors = o3d.utility.Vector3dVector(np.concatenate(col_w))
+                pcd = pcd.voxel_down_sample(cfg.fusion_voxel_m)
+                pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=4 * cfg.fusion_voxel_m, max_nn=30))
+            n_pts = len(pcd.points)
+            reason, T_final, fit, rmse = "", T_first, 0.0, float("nan")
+            if n_pts < cfg.icp_min_points:
+                reason = f"too few fused points ({n_pts})"
+            else:
+                res = multiscale_icp(np.asarray(pcd.points), model.o3d_cloud, invert_transform(T_first),
+                                     cfg.global_icp_thresholds_m, cfg.global_icp_iterations, model.kdtree)
+                T_final, fit, rmse = invert_transform(res.T), res.fitness, res.inlier_rmse
+                if fit < cfg.global_min_fitness:
+                    reason = f"global ICP failed: fitness {fit:.2f} < {cfg.global_min_fitness}"
+                pn = np.asarray(pcd.normals)
+                cams_c = np.mean([cams[int(views[i]["frame_id"])][:3, 3] for i in idx], axis=0)
+                flip = np.einsum("nd,nd->n", pn, cams_c - np.asarray(pcd.points)) < 0
+                pn[flip] *= -1
+                cloud_p.append(np.asarray(pcd.points))
+                cloud_c.append(np.asarray(pcd.colors))
+                cloud_n.append(pn)
+            pose_rows.append({
+                "scene_id": scene_id, "instance": instance, "obj_id": oid,
+                "T_world_obj_first": transform_to_list(T_first), "T_world_obj": transform_to_list(T_final),
+                "n_views": int(inl.sum()), "n_outlier_views": int((~inl).sum()), "fitness": fit,
+                "inlier_rmse": rmse, "n_fused_points": n_pts, "accepted": reason == "", "reject_reason": reason,
+            })
+            instance += 1
+    P = np.concatenate(cloud_p) if cloud_p else np.zeros((0, 3))
+    C = (np.concatenate(cloud_c) * 255).round().astype(np.uint8) if cloud_c else np.zeros((0, 3), np.uint8)
+    N = np.concatenate(cloud_n) if cloud_n else np.zeros((0, 3))
+    cloud = {c: P[:, i].astype(np.float32) for i, c in enumerate("xyz")}
+    cloud |= {c: C[:, i] for i, c in enumerate("rgb")}
+    cloud |= {c: N[:, i].astype(np.float32) for i, c in enumerate(("nx", "ny", "nz"))}
+    ref_c = write_table(store_root, "fused_cloud", to_table(cloud, FUSED_CLOUD))
+    ref_g = write_table(store_root, "global_pose", to_table(pose_rows, GLOBAL_POSE))
+    ply = write_ply(Path(out_dir) / "fused_cloud.ply", P, C, N)
+    return StageRecord("fusion", {"fused_cloud": ref_c, "global_pose": ref_g}, time.perf_counter() - t0,
+                       len({int(r["frame_id"]) for r in loc}),
+                       {"n_instances": len(pose_rows), "n_fused_points": len(P), "ply": str(ply)})

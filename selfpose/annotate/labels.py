@@ -1,0 +1,164 @@
+"""Stage 7, pose solution for each viewpoint (Eq. 3) with masks and boxes rendered from the
+model: ``T_cami_obj = inv(T_world_cami) @ T_world_obj``.
+
+Per frame and instance the model is ray-cast at the label pose (selfpose.render, pixel
+centres the OpenCV way): ``mask`` is every model pixel, ``mask_visib`` the ones that pass
+the BOP depth test against the observed depth (object depth <= observed + ``visib_delta_m``,
+or no observed depth). Each label is checked against the observed depth and rejected, with
+the reason, when the object is out of view, when too few visible pixels agree with the
+sensor, or when the sensor sees through the labelled object. Quality fields: global ICP
+fitness/RMSE, this view's local ICP fitness/RMSE, multi-view agreement (ADD between the
+label and this view's local ICP pose).
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from selfpose.annotate.collect import frame_rows, load_frame
+from selfpose.annotate.modelset import PreparedModel
+from selfpose.annotate.records import StageRecord
+from selfpose.config import AnnotateConfig
+from selfpose.geometry import invert_transform, transform_from_list, transform_to_list
+from selfpose.io import bop
+from selfpose.io.schemas import CAMERA_POSES, GLOBAL_POSE, LABELS, LOCAL_ICP
+from selfpose.io.store import read_table, to_table, write_table
+from selfpose.metrics import add
+from selfpose.render import SceneRenderer, mask_bbox
+
+NAN = float("nan")
+
+
+def depth_check(
+    d_model: NDArray[np.float32], d_obs: NDArray[np.float32], cfg: AnnotateConfig
+) -> dict:
+    """Masks, counts and depth agreement of one rendered label against the observed depth."""
+    full = d_model > 0
+    valid = d_obs > 0
+    visib = full & (~valid | (d_model - d_obs <= cfg.visib_delta_m))
+    vv = visib & valid
+    res = d_obs[vv] - d_model[vv]
+    n_full_valid = int((full & valid).sum())
+    see = full & valid & (d_obs > d_model + cfg.agree_tolerance_m)
+    return {
+        "mask": full, "mask_visib": visib,
+        "px_count_all": int(full.sum()), "px_count_valid": n_full_valid, "px_count_visib": int(visib.sum()),
+        "visib_fract": float(visib.sum() / full.sum()) if full.any() else 0.0,
+        "depth_inlier_fraction": float(np.mean(np.abs(res) < cfg.agree_tolerance_m)) if len(res) else 0.0,
+        "depth_see_through_fraction": float(see.sum() / n_full_valid) if n_full_valid else 0.0,
+        "depth_median_abs_residual_m": float(np.median(np.abs(res))) if len(res) else NAN,
+    }
+
+
+def reject_reason(chk: dict, cfg: AnnotateConfig) -> str:
+    """Why a rendered label must not be written ("" when it passes)."""
+    if chk["px_count_all"] == 0:
+        return "object out of view"
+    if chk["px_count_visib"] < cfg.min_visib_px or chk["visib_fract"] < cfg.min_visib_fract:
+        return f"object barely visible ({chk['px_count_visib']} px, visib_fract {chk['visib_fract']:.2f})"
+    if chk["depth_inlier_fraction"] < cfg.min_depth_inlier_fraction:
+        return (f"label disagrees with observed depth: {chk['depth_inlier_fraction']:.2f} of visible px agree "
+                f"(< {cfg.min_depth_inlier_fraction})")
+    if chk["depth_see_through_fraction"] > cfg.max_see_through_fraction:
+        return (f"label disagrees with observed depth: sensor sees behind the object on "
+                f"{chk['depth_see_through_fraction']:.2f} of its px")
+    return ""
+
+
+def run_labels(
+    frames_path: str | Path,
+    camera_poses_path: str | Path,
+    global_pose_path: str | Path,
+    local_icp_path: str | Path,
+    store_root: str | Path,
+    out_dir: str | Path,
+    cfg: AnnotateConfig,
+    models: Mapping[int, PreparedModel],
+) -> StageRecord:
+    """Stage 7: the labels table and the BOP labels in ``out_dir`` (scene_gt.json,
+    scene_gt_info.json, mask/, mask_visib/, scene_camera.json with the camera poses used)."""
+    t0 = time.perf_counter()
+    out_dir = Path(out_dir)
+    rows_f = frame_rows(frames_path)
+    cam_rows = {int(c["frame_id"]): c for c in read_table(camera_poses_path, CAMERA_POSES).to_pylist()}
+    insts = read_table(global_pose_path, GLOBAL_POSE).to_pylist()
+    loc: dict[int, list[dict]] = {}
+    for r in read_table(local_icp_path, LOCAL_ICP).to_pylist():
+        loc.setdefault(int(r["frame_id"]), []).append(r)
+    renderers = {}
+    for g in insts:
+        if g["accepted"]:
+            rr = SceneRenderer()
+            m = models[int(g["obj_id"])].model
+            rr.add_posed_mesh(m.vertices, m.faces, transform_from_list(g["T_world_obj"]))
+            renderers[int(g["instance"])] = rr
+    for sub in ("mask", "mask_visib"):
+        shutil.rmtree(out_dir / sub, ignore_errors=True)
+    rows, scene_gt, scene_info, cams_out = [], {}, {}, {}
+    for r in rows_f:
+        fid = int(r["frame_id"])
+        c = cam_rows.get(fid)
+        K = np.asarray(r["cam_K"], dtype=np.float64).reshape(3, 3)
+        tracked = c is not None and c["tracked"]
+        T_wc = transform_from_list(c["T_world_cam"]) if tracked else None
+        cams_out[fid] = bop.FrameCamera(K, float(r["depth_scale_m"]), T_wc)
+        f = load_frame(r, cfg, with_rgb=False) if tracked and renderers else None
+        gts, infos = [], []
+        for g in insts:
+            T_wo = transform_from_list(g["T_world_obj"])
+            row = {"scene_id": r["scene_id"], "frame_id": fid, "instance": g["instance"], "gt_id": -1,
+                   "obj_id": g["obj_id"], "T_cam_obj": transform_to_list(np.eye(4)),
+                   "bbox_obj": [-1.0] * 4, "bbox_visib": [-1.0] * 4, "px_count_all": 0, "px_count_valid": 0,
+                   "px_count_visib": 0, "visib_fract": 0.0, "global_icp_fitness": g["fitness"],
+                   "global_icp_rmse": g["inlier_rmse"], "local_icp_fitness": NAN, "local_icp_rmse": NAN,
+                   "multiview_agreement_m": NAN, "depth_inlier_fraction": 0.0, "depth_see_through_fraction": 0.0,
+                   "depth_median_abs_residual_m": NAN, "accepted": False, "reject_reason": ""}
+            if not g["accepted"]:
+                row["reject_reason"] = f"no global pose: {g['reject_reason']}"
+                rows.append(row)
+                continue
+            if not tracked:
+                row["reject_reason"] = f"no camera pose: {c['reject_reason'] if c else 'frame not tracked'}"
+                rows.append(row)
+                continue
+            T_co = invert_transform(T_wc) @ T_wo
+            row["T_cam_obj"] = transform_to_list(T_co)
+            d_model = renderers[int(g["instance"])].render(K, r["width"], r["height"], T_wc).depth
+            chk = depth_check(d_model, f.depth, cfg)
+            model = models[int(g["obj_id"])]
+            same = [lr for lr in loc.get(fid, []) if int(lr["obj_id"]) == int(g["obj_id"]) and lr["converged"]]
+            if same:
+                adds_ = [add(transform_from_list(lr["T_cam_obj"]), T_co, model.eval_points) for lr in same]
+                k = int(np.argmin(adds_))
+                row.update(local_icp_fitness=same[k]["fitness"], local_icp_rmse=same[k]["inlier_rmse"],
+                           multiview_agreement_m=float(adds_[k]))
+            row.update({k: v for k, v in chk.items() if k in LABELS.names})
+            row["bbox_obj"] = [float(v) for v in mask_bbox(chk["mask"])]
+            row["bbox_visib"] = [float(v) for v in mask_bbox(chk["mask_visib"])]
+            reason = reject_reason(chk, cfg)
+            row["reject_reason"] = reason
+            if not reason:
+                gt_id = len(gts)
+                row["gt_id"], row["accepted"] = gt_id, True
+                gts.append(bop.GtInstance(int(g["obj_id"]), T_co))
+                infos.append(bop.GtInfo([int(v) for v in row["bbox_obj"]], [int(v) for v in row["bbox_visib"]],
+                                        chk["px_count_all"], chk["px_count_valid"], chk["px_count_visib"],
+                                        chk["visib_fract"]))
+                bop.write_mask(out_dir, fid, gt_id, chk["mask"], visib=False)
+                bop.write_mask(out_dir, fid, gt_id, chk["mask_visib"], visib=True)
+            rows.append(row)
+        scene_gt[fid], scene_info[fid] = gts, infos
+    bop.write_scene_gt(out_dir / "scene_gt.json", scene_gt)
+    bop.write_scene_gt_info(out_dir / "scene_gt_info.json", scene_info)
+    bop.write_scene_camera(out_dir, cams_out)
+    ref = write_table(store_root, "labels", to_table(rows, LABELS))
+    n_acc = sum(r["accepted"] for r in rows)
+    return StageRecord("labels", {"labels": ref}, time.perf_counter() - t0, len(rows_f),
+                       {"n_labels": n_acc, "n_rejected": len(rows) - n_acc,
+                        "n_frames_labelled": len({r["frame_id"] for r in rows if r["accepted"]})})

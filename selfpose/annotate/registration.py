@@ -1,0 +1,78 @@
+"""Point-to-plane ICP against a target with a prebuilt KD-tree (numpy + scipy).
+
+Open3D's ``registration_icp`` rebuilds the target's KD-tree on every call; registering
+hundreds of frames to one scene map that way costs ~50 ms a call. Here the tree is built
+once and each Gauss-Newton step is a vectorised query plus a 6x6 solve.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from selfpose.geometry import axis_angle_to_matrix, make_transform
+
+
+@dataclass
+class IndexedTarget:
+    """Target surface: (M, 3) points, (M, 3) unit normals, a KD-tree over the points."""
+
+    points: NDArray[np.float64]
+    normals: NDArray[np.float64]
+    tree: cKDTree
+
+    @staticmethod
+    def build(points: NDArray, normals: NDArray) -> IndexedTarget:
+        p = np.asarray(points, dtype=np.float64)
+        return IndexedTarget(p, np.asarray(normals, dtype=np.float64), cKDTree(p))
+
+
+def point_to_plane_icp(
+    source: NDArray[np.float64],
+    target: IndexedTarget,
+    T_init: NDArray[np.float64],
+    thresholds: Sequence[float],
+    iterations: int = 10,
+    min_step: float = 1e-6,
+) -> tuple[NDArray[np.float64], float, float]:
+    """Register (N, 3) ``source`` to ``target``; returns (T_target_source (4, 4), fitness,
+    inlier RMSE m). Per scale, correspondences are nearest neighbours within the threshold,
+    weighted with a Tukey kernel (k = threshold) on the point-to-plane residual. Fitness is
+    the share of source points within the last threshold (point-to-plane, nearest point
+    within 3 x threshold)."""
+    src = np.asarray(source, dtype=np.float64)
+    T = np.asarray(T_init, dtype=np.float64).copy()
+    if len(src) == 0:
+        return T, 0.0, float("nan")
+    for thr in thresholds:
+        for _ in range(iterations):
+            p = src @ T[:3, :3].T + T[:3, 3]
+            d, idx = target.tree.query(p, distance_upper_bound=3 * thr)
+            ok = np.isfinite(d)
+            if ok.sum() < 6:
+                break
+            p, q, n = p[ok], target.points[idx[ok]], target.normals[idx[ok]]
+            r = np.einsum("nd,nd->n", p - q, n)
+            w = np.where(np.abs(r) < thr, (1 - (r / thr) ** 2) ** 2, 0.0)
+            J = np.concatenate([np.cross(p, n), n], axis=1)
+            H = (J * w[:, None]).T @ J
+            g = (J * w[:, None]).T @ r
+            try:
+                x = -np.linalg.solve(H + 1e-9 * np.eye(6), g)
+            except np.linalg.LinAlgError:
+                break
+            T = make_transform(axis_angle_to_matrix(x[:3]), x[3:]) @ T
+            if np.linalg.norm(x) < min_step:
+                break
+    p = src @ T[:3, :3].T + T[:3, 3]
+    d, idx = target.tree.query(p, distance_upper_bound=3 * thresholds[-1])
+    ok = np.isfinite(d)
+    r = np.full(len(p), np.inf)
+    r[ok] = np.abs(np.einsum("nd,nd->n", p[ok] - target.points[idx[ok]], target.normals[idx[ok]]))
+    inl = r < thresholds[-1]
+    rmse = float(np.sqrt(np.mean(r[inl] ** 2))) if inl.any() else float("nan")
+    return T, float(inl.mean()), rmse

@@ -1,0 +1,260 @@
+"""Stage 6a, camera poses: from the device (``scene_camera.json``) or from RGB-D SLAM.
+
+SLAM: Open3D tensor RGB-D odometry between consecutive frames (point-to-plane by default:
+it needs depth only, so it also works where RGB and depth are not registered), loop-closure
+edges between keyframes that the odometry places close together, pose-graph optimisation
+(Open3D, Levenberg-Marquardt with edge pruning), then rounds of frame-to-map refinement:
+every frame is registered (point-to-plane ICP) to a voxelised map fused from all frames at
+their current poses. Device poses get the same refinement (it removes their drift).
+
+A frame whose odometry fails (too little overlap, implausible motion, an exception) is tried
+against the frame before; if that fails too it is "lost" and recorded with the reason, and
+tracking resumes from the last tracked frame. A frame that disagrees with the map after
+refinement is rejected too. With one frame the camera is the world frame.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+from numpy.typing import NDArray
+
+from selfpose.annotate.collect import Frame, frame_rows, load_frame
+from selfpose.annotate.records import StageRecord
+from selfpose.annotate.registration import IndexedTarget, point_to_plane_icp
+from selfpose.camera import backproject_depth
+from selfpose.config import AnnotateConfig
+from selfpose.geometry import invert_transform, rotation_angle, transform_to_list
+from selfpose.io.schemas import CAMERA_POSES
+from selfpose.io.store import to_table, write_table
+
+odo = o3d.t.pipelines.odometry
+reg = o3d.pipelines.registration
+
+METHODS = {"point_to_plane": odo.Method.PointToPlane, "hybrid": odo.Method.Hybrid, "intensity": odo.Method.Intensity}
+
+
+@dataclass
+class CameraTrack:
+    """Camera poses of a sequence: ``T_world_cam`` {frame_id: (4, 4)} for tracked frames,
+    ``fitness`` {frame_id: float}, ``lost`` {frame_id: reason}, ``source`` (device|slam|identity)."""
+
+    T_world_cam: dict[int, NDArray[np.float64]]
+    fitness: dict[int, float]
+    lost: dict[int, str]
+    source: str
+
+
+@dataclass
+class OdoFrame:
+    """A frame prepared for odometry: subsampled RGB-D as Open3D tensors and its K."""
+
+    frame_id: int
+    rgbd: o3d.t.geometry.RGBDImage
+    depth: o3d.t.geometry.Image
+    K: o3d.core.Tensor
+
+
+def prepare_odometry_frame(f: Frame, scale: int) -> OdoFrame:
+    """Subsample by ``scale`` (pixel centres at integer coordinates: K scales by 1/scale)."""
+    d = np.ascontiguousarray(f.depth[::scale, ::scale], dtype=np.float32)
+    if f.rgb is not None:
+        c = np.ascontiguousarray(f.rgb[::scale, ::scale], dtype=np.float32) / 255.0
+    else:
+        c = np.repeat(np.clip(d / max(float(d.max()), 1e-6), 0, 1)[..., None], 3, axis=2)
+    K = f.K.copy()
+    K[:2] /= scale
+    depth = o3d.t.geometry.Image(o3d.core.Tensor(d))
+    rgbd = o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(o3d.core.Tensor(np.ascontiguousarray(c))), depth)
+    return OdoFrame(f.frame_id, rgbd, depth, o3d.core.Tensor(K))
+
+
+def odometry(
+    src: OdoFrame, dst: OdoFrame, init: NDArray[np.float64], cfg: AnnotateConfig
+) -> tuple[NDArray[np.float64] | None, float, NDArray[np.float64] | None, str]:
+    """RGB-D odometry of ``src`` into ``dst``: (T_dst_src or None, fitness, (6, 6) information,
+    failure reason or "")."""
+    crit = [odo.OdometryConvergenceCriteria(n) for n in cfg.odometry_iterations]
+    try:
+        res = odo.rgbd_odometry_multi_scale(
+            src.rgbd, dst.rgbd, src.K, o3d.core.Tensor(init), 1.0, cfg.odometry_max_depth_m, crit,
+            METHODS[cfg.odometry_method])
+    except RuntimeError as err:
+        return None, 0.0, None, f"odometry failed: {str(err).splitlines()[0][:80]}"
+    T = res.transformation.numpy().astype(np.float64)
+    fit = float(res.fitness)
+    if not np.all(np.isfinite(T)):
+        return None, fit, None, "odometry diverged"
+    if fit < cfg.odometry_min_fitness:
+        return None, fit, None, f"odometry overlap {fit:.2f} < {cfg.odometry_min_fitness}"
+    if np.linalg.norm(T[:3, 3] - init[:3, 3]) > cfg.odometry_max_motion_m:
+        return None, fit, None, f"implausible motion {np.linalg.norm(T[:3, 3]):.2f} m"
+    try:
+        info = odo.compute_odometry_information_matrix(
+            src.depth, dst.depth, src.K, o3d.core.Tensor(T), 0.02, 1.0, cfg.odometry_max_depth_m).numpy()
+    except RuntimeError:
+        info = np.eye(6)
+    return T, fit, info.astype(np.float64), ""
+
+
+def frame_points(f: Frame, stride: int) -> NDArray[np.float64]:
+    """(N, 3) camera-frame points of every ``stride``-th depth pixel (metres)."""
+    m = np.zeros(f.depth.shape, dtype=bool)
+    m[::stride, ::stride] = True
+    return backproject_depth(f.depth, f.K, m)[0]
+
+
+def slam_track(frames: Sequence[Frame], cfg: AnnotateConfig,
+               progress: Callable[[int, int], None] | None = None) -> CameraTrack:
+    """Odometry chain + loop closures + pose graph (no refinement; see :func:`refine_track`)."""
+    if not frames:
+        return CameraTrack({}, {}, {}, "slam")
+    scale = max(1, int(np.ceil(frames[0].depth.shape[1] / cfg.odometry_max_width)))
+    odf = {f.frame_id: prepare_odometry_frame(f, scale) for f in frames}
+    ids = [f.frame_id for f in frames]
+    poses: dict[int, NDArray[np.float64]] = {ids[0]: np.eye(4)}
+    fitness = {ids[0]: 1.0}
+    lost: dict[int, str] = {}
+    edges: list[tuple[int, int, NDArray, NDArray, bool]] = []  # (src, dst, T_dst_src, info, uncertain)
+    tracked = [ids[0]]
+    velocity = np.eye(4)
+    for k, fid in enumerate(ids[1:], start=1):
+        reason = ""
+        for back, prev in enumerate(tracked[-1:-3:-1]):
+            init = invert_transform(velocity) if back == 0 else np.eye(4)
+            T, fit, info, reason = odometry(odf[fid], odf[prev], init, cfg)
+            if T is not None:
+                poses[fid] = poses[prev] @ T
+                fitness[fid] = fit
+                edges.append((fid, prev, T, info, False))
+                velocity = invert_transform(T) if back == 0 else np.eye(4)
+                tracked.append(fid)
+                break
+        else:
+            lost[fid] = f"lost track: {reason}"
+            velocity = np.eye(4)
+        if progress is not None:
+            progress(k, len(ids))
+    # loop closures between keyframes the chain puts close together
+    keys = tracked[:: cfg.loop_closure_stride]
+    pos = {i: tracked.index(i) for i in keys}
+    for a_i, a in enumerate(keys):
+        for b in keys[a_i + 1:]:
+            if pos[b] - pos[a] < cfg.loop_closure_min_gap:
+                continue
+            T_ab = invert_transform(poses[a]) @ poses[b]
+            ang = np.rad2deg(rotation_angle(np.eye(3), T_ab[:3, :3]))
+            if np.linalg.norm(T_ab[:3, 3]) > cfg.loop_closure_max_distance_m or ang > cfg.loop_closure_max_angle_deg:
+                continue
+            T, fit, info, _ = odometry(odf[b], odf[a], T_ab, cfg)
+            if T is not None:
+                edges.append((b, a, T, info, True))
+    if any(e[4] for e in edges):
+        poses = optimise_pose_graph(tracked, poses, edges)
+    return CameraTrack(poses, fitness, lost, "slam")
+
+
+def optimise_pose_graph(
+    ids: Sequence[int], poses: dict[int, NDArray], edges: Sequence[tuple[int, int, NDArray, NDArray, bool]]
+) -> dict[int, NDArray[np.float64]]:
+    """Open3D pose-graph optimisation; nodes are T_world_cam, edges T_dst_src. Node ids[0] fixed."""
+    index = {fid: i for i, fid in enumerate(ids)}
+    pg = reg.PoseGraph()
+    for fid in ids:
+        pg.nodes.append(reg.PoseGraphNode(poses[fid]))
+    for s, t, T, info, unc in edges:
+        pg.edges.append(reg.PoseGraphEdge(index[s], index[t], T, info, uncertain=unc))
+    opt = reg.GlobalOptimizationOption(max_correspondence_distance=0.03, edge_prune_threshold=0.25,
+                                       preference_loop_closure=1.0, reference_node=0)
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        reg.global_optimization(pg, reg.GlobalOptimizationLevenbergMarquardt(),
+                                reg.GlobalOptimizationConvergenceCriteria(), opt)
+    return {fid: np.asarray(pg.nodes[index[fid]].pose).copy() for fid in ids}
+
+
+def build_map(frames: Sequence[Frame], poses: dict[int, NDArray], cfg: AnnotateConfig,
+              skip: int | None = None) -> o3d.geometry.PointCloud:
+    """World-frame voxel map (with normals) of the frames' depth at ``poses``."""
+    chunks = [frame_points(f, cfg.map_pixel_stride) @ poses[f.frame_id][:3, :3].T + poses[f.frame_id][:3, 3]
+              for f in frames if f.frame_id in poses and f.frame_id != skip]
+    pts = np.concatenate(chunks) if chunks else np.zeros((0, 3))
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(cfg.map_voxel_m)
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * cfg.map_voxel_m, max_nn=20))
+    return pcd
+
+
+def refine_track(frames: Sequence[Frame], track: CameraTrack, cfg: AnnotateConfig) -> CameraTrack:
+    """``cfg.refine_camera_poses`` rounds of frame-to-map point-to-plane ICP (see module doc)."""
+    poses = dict(track.T_world_cam)
+    fitness = dict(track.fitness)
+    lost = dict(track.lost)
+    if len(poses) < 2:
+        return track
+    thr = cfg.map_icp_threshold_m
+    pts = {f.frame_id: np.asarray(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(
+        frame_points(f, cfg.map_pixel_stride))).voxel_down_sample(cfg.map_source_voxel_m).points) for f in frames}
+    ref_id = next(iter(poses))
+    for _ in range(cfg.refine_camera_poses):
+        world = build_map(frames, poses, cfg)
+        target = IndexedTarget.build(np.asarray(world.points), np.asarray(world.normals))
+        new = {}
+        for fid, T in poses.items():
+            new[fid], fitness[fid], _ = point_to_plane_icp(pts[fid], target, T, thr, cfg.map_icp_iterations)
+        # keep the world frame where it was: re-anchor on the first frame
+        anchor = poses[ref_id] @ invert_transform(new[ref_id])
+        poses = {fid: anchor @ T for fid, T in new.items()}
+    for fid in list(poses):
+        if fitness[fid] < cfg.odometry_min_fitness:
+            lost[fid] = f"lost track: disagrees with the map (fitness {fitness[fid]:.2f})"
+            del poses[fid]
+    return CameraTrack(poses, fitness, lost, track.source)
+
+
+def device_track(frames: Sequence[Frame]) -> CameraTrack:
+    """Camera poses as the device gave them in scene_camera.json."""
+    poses = {f.frame_id: f.T_world_cam for f in frames if f.T_world_cam is not None}
+    lost = {f.frame_id: "no device camera pose in scene_camera.json" for f in frames if f.T_world_cam is None}
+    return CameraTrack(poses, {k: 1.0 for k in poses}, lost, "device")
+
+
+def track_to_rows(scene_id: str, frame_ids: Sequence[int], track: CameraTrack) -> list[dict]:
+    """Rows of the camera_poses table (schema CAMERA_POSES) for every frame id."""
+    rows = []
+    for fid in frame_ids:
+        T = track.T_world_cam.get(fid)
+        rows.append({"scene_id": scene_id, "frame_id": fid,
+                     "T_world_cam": transform_to_list(T) if T is not None else None,
+                     "source": track.source if len(frame_ids) > 1 else "identity", "tracked": T is not None,
+                     "fitness": float(track.fitness.get(fid, 0.0)), "reject_reason": track.lost.get(fid, "")})
+    return rows
+
+
+def estimate_camera_poses(frames: Sequence[Frame], cfg: AnnotateConfig, source: str,
+                          progress: Callable[[int, int], None] | None = None) -> CameraTrack:
+    """Camera poses of a sequence from ``source`` ("slam" or "device"), then refined."""
+    if len(frames) == 1:
+        return CameraTrack({frames[0].frame_id: np.eye(4)}, {frames[0].frame_id: 1.0}, {}, "identity")
+    track = device_track(frames) if source == "device" else slam_track(frames, cfg, progress)
+    return refine_track(frames, track, cfg)
+
+
+def run_camera_poses(
+    frames_path: str | Path, store_root: str | Path, cfg: AnnotateConfig, source: str | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> StageRecord:
+    """Stage 6a: the camera_poses table (all accepted frames; lost ones with the reason)."""
+    t0 = time.perf_counter()
+    rows_f = frame_rows(frames_path)
+    source = source or cfg.camera_poses
+    frames = [load_frame(r, cfg, with_rgb=cfg.odometry_method != "point_to_plane") for r in rows_f]
+    track = estimate_camera_poses(frames, cfg, source, progress)
+    scene_id = rows_f[0]["scene_id"] if rows_f else ""
+    rows = track_to_rows(scene_id, [f.frame_id for f in frames], track)
+    ref = write_table(store_root, "camera_poses", to_table(rows, CAMERA_POSES))
+    return StageRecord("camera_poses", {"camera_poses": ref}, time.perf_counter() - t0, len(frames),
+                       {"n_tracked": len(track.T_world_cam), "n_lost": len(track.lost), "source": source})
