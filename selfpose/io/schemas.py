@@ -164,3 +164,22 @@ LABELS = pa.schema(
         ("reject_reason", pa.string()),
     ]
 )
+
+# Online phase (selfpose overlay): one row per frame and tracked object.
+ONLINE_POSES = pa.schema(
+    [
+        ("scene_id", pa.string()),
+        ("frame_id", pa.int64()),
+        ("obj_id", pa.int32()),
+        ("T_cam_obj", TRANSFORM),  # null when the track is lost
+        ("quality", pa.string()),  # tracked | redetected | lost
+        ("reason", pa.string()),  # why the track was lost ('' when tracked)
+        ("fitness", pa.float64()),  # ICP: share of frame points matched
+        ("inlier_rmse_m", pa.float64()),
+        ("depth_agreement", pa.float64()),  # share of valid model pixels the depth confirms
+        ("visible_fraction", pa.float64()),
+        ("latency_s", pa.float64()),  # the whole tracking step
+        ("detect_s", pa.float64()),  # of which in the estimator
+        ("step", pa.int32()),  # guidance step drawn (null: none)
+    ]
+)

@@ -295,7 +295,8 @@ class TrackStep:
     T_cam_obj: (4, 4) pose, or None when lost; quality: tracked | redetected | lost;
     latency_s: wall time of the whole step (detection included); detect_s: time spent in
     the estimator; fitness / inlier_rmse (metres) of the last ICP; check: depth check of
-    the accepted (or last tried) pose; reason: why it was declared lost ('' otherwise).
+    the accepted (or last tried) pose; reason: why the track was lost (on lost and
+    redetected frames; '' on tracked ones).
     """
 
     T_cam_obj: NDArray[np.float64] | None
@@ -323,11 +324,15 @@ class Tracker:
     def __post_init__(self) -> None:
         self.geometry = ModelGeometry.from_model(self.model, self.config.model_spacing_m)
         self._T: NDArray[np.float64] | None = None
+        self._T_before: NDArray[np.float64] | None = None  # pose two frames back, if tracked
+        self._cam_prev: NDArray[np.float64] | None = None  # last frame's device T_world_cam
         self._lost_for = 0
 
     def reset(self) -> None:
         """Forget the previous pose: the next frame starts with detection."""
         self._T = None
+        self._T_before = None
+        self._cam_prev = None
         self._lost_for = 0
 
     @property
@@ -335,10 +340,28 @@ class Tracker:
         """The last accepted ``T_cam_obj`` (None if lost)."""
         return None if self._T is None else self._T.copy()
 
-    def _verify(self, depth_m, K, T) -> tuple[IcpResult, DepthCheck, str]:
+    def predicted_pose(self, T_world_cam: NDArray[np.float64] | None = None) -> NDArray[np.float64] | None:
+        """This frame's ``T_cam_obj`` predicted from the last accepted pose: carried by the
+        device's camera motion when this and the last frame have a device ``T_world_cam``
+        (a still object: T_cam_obj = inv(T_world_cam) @ T_world_cam_prev @ T_prev), else by
+        constant velocity from the last two accepted poses (the last pose alone if one)."""
+        if self._T is None:
+            return None
+        if T_world_cam is not None and self._cam_prev is not None:
+            return invert_transform(T_world_cam) @ self._cam_prev @ self._T
+        if self._T_before is None:
+            return self._T.copy()
+        return self._T @ invert_transform(self._T_before) @ self._T
+
+    def _accept(self, T: NDArray[np.float64] | None) -> None:
+        self._T_before = self._T if T is not None else None
+        self._T = T
+
+    def _verify(self, depth_m, K, T, levels: Sequence[float]) -> tuple[IcpResult, DepthCheck, str]:
         c = self.config
-        pts = frame_points_near(self.geometry, T, depth_m, K, c.crop_margin_m, c.roi_stride, c.max_source_points)
-        icp = icp_refine(self.geometry, pts, T, c.icp_distances_m, c.icp_iterations)
+        margin = max(c.crop_margin_m, levels[0])
+        pts = frame_points_near(self.geometry, T, depth_m, K, margin, c.roi_stride, c.max_source_points)
+        icp = icp_refine(self.geometry, pts, T, levels, c.icp_iterations)
         check = depth_check(self.geometry, icp.T_cam_obj, depth_m, K, c.agree_tol_m, c.roi_stride)
         reason = ""
         if check.model_px < c.min_visible_px:
@@ -351,9 +374,20 @@ class Tracker:
             reason = f"ICP RMSE {icp.inlier_rmse * 1000:.1f} mm"
         return icp, check, reason
 
-    def step(self, rgb: NDArray[np.uint8], depth_m: NDArray[np.float32], K: ArrayLike) -> TrackStep:
-        """Track one frame: rgb (H, W, 3) uint8, depth (H, W) float32 metres, K (3, 3)."""
+    def step(
+        self,
+        rgb: NDArray[np.uint8],
+        depth_m: NDArray[np.float32],
+        K: ArrayLike,
+        T_world_cam: ArrayLike | None = None,
+    ) -> TrackStep:
+        """Track one frame: rgb (H, W, 3) uint8, depth (H, W) float32 metres, K (3, 3), and
+        optionally the device's camera pose ``T_world_cam`` (4, 4; e.g. a headset's head
+        tracking, drift allowed) used only to predict the motion since the last frame."""
         t0 = time.perf_counter()
+        cam = None if T_world_cam is None else np.asarray(T_world_cam, dtype=np.float64)
+        T_pred = self.predicted_pose(cam)
+        self._cam_prev = cam
         K = np.asarray(K, dtype=np.float64)
         depth_m = np.asarray(depth_m, dtype=np.float32)
         detect_s = 0.0
@@ -361,29 +395,36 @@ class Tracker:
         check = DepthCheck(0, 0.0, 0.0, 0.0)
         reason = "no previous pose"
         if self._T is not None:
-            T0 = self._T
-            if self.refine_with_estimator and self.estimator is not None:
-                td = time.perf_counter()
-                T0 = np.asarray(self.estimator.refine(rgb, depth_m, K, self.model.obj_id, T0), dtype=np.float64)
-                detect_s += time.perf_counter() - td
-            icp, check, reason = self._verify(depth_m, K, T0)
-            if not reason:
-                self._T = icp.T_cam_obj
-                return TrackStep(icp.T_cam_obj, "tracked", time.perf_counter() - t0, detect_s,
-                                 icp.fitness, icp.inlier_rmse, check)
-            self._T = None
+            # The predicted pose first; if that fails, the last pose with a
+            # wider capture range; only then the (slow) detector.
+            starts = [(T_pred, self.config.icp_distances_m)]
+            if self._T_before is not None:
+                starts.append((self._T, (2 * self.config.icp_distances_m[0], *self.config.icp_distances_m)))
+            for T0, levels in starts:
+                if self.refine_with_estimator and self.estimator is not None:
+                    td = time.perf_counter()
+                    T0 = np.asarray(self.estimator.refine(rgb, depth_m, K, self.model.obj_id, T0), dtype=np.float64)
+                    detect_s += time.perf_counter() - td
+                icp, check, reason = self._verify(depth_m, K, T0, levels)
+                if not reason:
+                    self._accept(icp.T_cam_obj)
+                    return TrackStep(icp.T_cam_obj, "tracked", time.perf_counter() - t0, detect_s,
+                                     icp.fitness, icp.inlier_rmse, check)
+            self._accept(None)
             self._lost_for = 0
         if self.estimator is not None and self._lost_for % self.config.redetect_every == 0:
             td = time.perf_counter()
             preds = [p for p in self.estimator.predict(rgb, depth_m, K) if int(p.obj_id) == self.model.obj_id]
             detect_s += time.perf_counter() - td
             for p in sorted(preds, key=lambda p: -float(p.confidence)):
-                icp, check, why = self._verify(depth_m, K, np.asarray(p.T_cam_obj, dtype=np.float64))
+                icp, check, why = self._verify(
+                    depth_m, K, np.asarray(p.T_cam_obj, dtype=np.float64), self.config.icp_distances_m
+                )
                 if not why:
-                    self._T = icp.T_cam_obj
+                    self._accept(icp.T_cam_obj)
                     self._lost_for = 0
                     return TrackStep(icp.T_cam_obj, "redetected", time.perf_counter() - t0, detect_s,
-                                     icp.fitness, icp.inlier_rmse, check)
+                                     icp.fitness, icp.inlier_rmse, check, reason)
                 reason = f"detection rejected: {why}"
             if not preds:
                 reason = "nothing detected"
