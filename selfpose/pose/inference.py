@@ -1,0 +1,246 @@
+"""Inference API: one RGB-D frame in, per detected object a pose, confidence, mask and box.
+
+Consumed by the annotation module (stage 2: :meth:`PoseEstimator.detect`; stage 3:
+:meth:`PoseEstimator.predict`) and by online tracking (:meth:`PoseEstimator.refine`,
+which refines a given initial pose). Poses are ``T_cam_obj`` (4, 4) float64 in metres,
+camera frame OpenCV; boxes BOP [x, y, w, h] pixels; masks (H, W) bool.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from numpy.typing import ArrayLike, NDArray
+from scipy.ndimage import distance_transform_edt
+
+from selfpose.camera import project_points
+from selfpose.errors import InputError
+from selfpose.geometry import transform_points
+from selfpose.pose.data import Crop, make_crop
+from selfpose.pose.detector import Detection, Detector, decode_detections, prepare_images
+from selfpose.pose.train import (
+    DETECTOR_FORMAT,
+    POSE_FORMAT,
+    PoseSystem,
+    detector_from_checkpoint,
+    load_checkpoint,
+    pose_system_from_checkpoint,
+)
+
+
+@dataclass
+class Prediction:
+    """One object in a frame: ``T_cam_obj`` (4, 4) float64 m; confidence in (0, 1) (the pose
+    head's); mask (H, W) bool (points segmented as target, filled to their pixel
+    neighbourhood); box [x, y, w, h] pixels (the detector's or the given one); score: the
+    detector's score (1.0 for given boxes)."""
+
+    obj_id: int
+    T_cam_obj: NDArray[np.float64]
+    confidence: float
+    mask: NDArray[np.bool_]
+    box: list[float]
+    score: float = 1.0
+
+
+def _check_frame(rgb: NDArray, depth_m: NDArray, K: NDArray) -> None:
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+        raise InputError("rgb", f"expected (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
+    if depth_m.shape != rgb.shape[:2]:
+        raise InputError("depth", f"shape {depth_m.shape} differs from the rgb image {rgb.shape[:2]}")
+    if K.shape != (3, 3):
+        raise InputError("K", f"expected (3, 3), got {K.shape}")
+
+
+class PoseEstimator:
+    """Detector + pose net + refiner, on CPU (or ``device``), in eval mode.
+
+    Build with :meth:`load` (checkpoint files) or from objects. ``detector`` may be None
+    when boxes are always given."""
+
+    def __init__(self, system: PoseSystem, detector: Detector | None, meta: dict | None = None,
+                 device: str = "cpu") -> None:
+        self.system = system.eval().to(device)
+        self.detector = detector.eval().to(device) if detector is not None else None
+        self.meta = meta or {}
+        self.device = device
+        self.mcfg = system.mcfg
+        self.model_points = {int(k): np.asarray(v) for k, v in self.meta.get("model_points", {}).items()}
+        self.diameters = {int(k): float(v) for k, v in self.meta.get("diameters", {}).items()}
+
+    @classmethod
+    def load(cls, pose_checkpoint: str | Path, detector_checkpoint: str | Path | None = None,
+             device: str = "cpu") -> PoseEstimator:
+        """Load ``pose.pt`` and a detector checkpoint (default: ``detector.pt`` beside it, if present)."""
+        pose_checkpoint = Path(pose_checkpoint)
+        if pose_checkpoint.is_dir():
+            pose_checkpoint = pose_checkpoint / "pose.pt"
+        ck = load_checkpoint(pose_checkpoint, POSE_FORMAT)
+        if detector_checkpoint is None and (pose_checkpoint.parent / "detector.pt").is_file():
+            detector_checkpoint = pose_checkpoint.parent / "detector.pt"
+        det = detector_from_checkpoint(load_checkpoint(detector_checkpoint, DETECTOR_FORMAT)) \
+            if detector_checkpoint is not None else None
+        return cls(pose_system_from_checkpoint(ck), det, {k: v for k, v in ck.items() if k not in ("net", "refiner")},
+                   device)
+
+    @property
+    def obj_ids(self) -> list[int]:
+        return list(self.system.obj_ids)
+
+    @torch.no_grad()
+    def detect(self, rgb: ArrayLike) -> list[Detection]:
+        """Detector boxes of one (H, W, 3) uint8 frame (pixels of that frame), best first."""
+        if self.detector is None:
+            raise InputError("detector", "this estimator was loaded without a detector checkpoint")
+        import cv2
+
+        rgb = np.asarray(rgb)
+        s = self.detector.cfg.input_scale
+        h, w = rgb.shape[:2]
+        small = cv2.resize(rgb, (round(w * s), round(h * s)), interpolation=cv2.INTER_AREA) if s != 1 else rgb
+        out = self.detector(prepare_images([small]).to(self.device))
+        dets = decode_detections({k: v.cpu() for k, v in out.items()}, self.detector.cfg, self.detector.obj_ids, s)[0]
+        return [d for d in dets if d.obj_id in self.system.obj_ids]
+
+    def _crop(self, rgb: NDArray, depth: NDArray, K: NDArray, obj_id: int, box: list[float]) -> Crop:
+        rng = np.random.default_rng(0)
+        m = self.mcfg
+        if self.system.kind == "densefusion":
+            gate = self._depth_gate(depth, box, obj_id)
+            c = make_crop(rgb, depth, K, box, m.crop_size, m.box_margin, 4 * m.baseline_points, rng, point_mask=gate)
+            if len(c.points):
+                sel = rng.choice(len(c.points), m.baseline_points, replace=len(c.points) < m.baseline_points)
+                c = Crop(c.rgb, c.points[sel], c.pix[sel], c.image_pix[sel], None, c.square)
+            return c
+        return make_crop(rgb, depth, K, box, m.crop_size, m.box_margin, m.max_points, rng)
+
+    def _depth_gate(self, depth: NDArray, box: list[float], obj_id: int) -> NDArray[np.bool_]:
+        """The baseline's mask (it has no segmentation head): box pixels whose depth lies within
+        half a diameter of the median depth of the box's central half."""
+        x, y, w, h = box
+        H, W = depth.shape
+        cx0, cx1 = int(max(0, x + w / 4)), int(min(W, x + 3 * w / 4 + 1))
+        cy0, cy1 = int(max(0, y + h / 4)), int(min(H, y + 3 * h / 4 + 1))
+        centre = depth[cy0:cy1, cx0:cx1]
+        centre = centre[centre > 0]
+        gate = np.zeros_like(depth, dtype=bool)
+        if centre.size == 0:
+            return gate
+        z = float(np.median(centre))
+        r = 0.5 * self.diameters.get(obj_id, 0.5)
+        x0, x1, y0, y1 = int(max(0, x)), int(min(W, x + w + 1)), int(max(0, y)), int(min(H, y + h + 1))
+        sub = depth[y0:y1, x0:x1]
+        gate[y0:y1, x0:x1] = (sub > 0) & (np.abs(sub - z) < r)
+        return gate
+
+    def _batch(self, crops: list[Crop], obj_ids: list[int]) -> dict[str, torch.Tensor]:
+        n = max(max(len(c.points) for c in crops), 1)
+        B = len(crops)
+        S = self.mcfg.crop_size
+        b = {"rgb": torch.zeros(B, 3, S, S), "points": torch.zeros(B, n, 3), "pix": torch.zeros(B, n, 2, dtype=torch.long),
+             "mask": torch.zeros(B, n, dtype=torch.bool),
+             "obj_index": torch.tensor([self.system.obj_ids.index(o) for o in obj_ids])}
+        for i, c in enumerate(crops):
+            k = len(c.points)
+            b["rgb"][i] = torch.from_numpy(c.rgb.transpose(2, 0, 1).astype(np.float32) / 255.0)
+            b["points"][i, :k] = torch.from_numpy(c.points)
+            b["pix"][i, :k] = torch.from_numpy(c.pix)
+            b["mask"][i, :k] = True
+        return {k: v.to(self.device) for k, v in b.items()}
+
+    @staticmethod
+    def _mask_image(crop: Crop, target: NDArray[np.bool_], depth: NDArray) -> NDArray[np.bool_]:
+        """Full-resolution mask: each valid depth pixel of the crop square takes the label of
+        the nearest sampled point (pixel distance)."""
+        H, W = depth.shape
+        out = np.zeros((H, W), dtype=bool)
+        if len(crop.points) == 0:
+            return out
+        x0, y0, side = crop.square
+        u0, u1 = max(0, int(np.ceil(x0))), min(W, int(np.floor(x0 + side)) + 1)
+        v0, v1 = max(0, int(np.ceil(y0))), min(H, int(np.floor(y0 + side)) + 1)
+        lab = np.zeros((v1 - v0, u1 - u0), dtype=np.int8)
+        vv, uu = crop.image_pix[:, 0] - v0, crop.image_pix[:, 1] - u0
+        lab[vv, uu] = np.where(target, 1, -1)
+        _, (iv, iu) = distance_transform_edt(lab == 0, return_indices=True)
+        full = lab[iv, iu] == 1
+        out[v0:v1, u0:u1] = full & (depth[v0:v1, u0:u1] > 0)
+        return out
+
+    @torch.no_grad()
+    def predict(
+        self, rgb: ArrayLike, depth_m: ArrayLike, K: ArrayLike,
+        boxes: list[tuple[int, list[float]]] | None = None, refine: bool = True,
+    ) -> list[Prediction]:
+        """Poses of the objects in one frame.
+
+        rgb (H, W, 3) uint8; depth_m (H, W) float32 metres (0 = missing); K (3, 3).
+        ``boxes``: [(obj_id, [x, y, w, h])] to use instead of the detector. Crops with no
+        depth point are dropped. Returns one :class:`Prediction` per kept box."""
+        rgb, depth, K = np.asarray(rgb), np.asarray(depth_m, dtype=np.float32), np.asarray(K, dtype=np.float64)
+        _check_frame(rgb, depth, K)
+        if boxes is None:
+            cand = [(d.obj_id, d.box, d.score) for d in self.detect(rgb)]
+        else:
+            cand = [(int(o), list(map(float, b)), 1.0) for o, b in boxes if int(o) in self.system.obj_ids]
+        crops, keep = [], []
+        for o, b, s in cand:
+            c = self._crop(rgb, depth, K, o, b)
+            if len(c.points) >= 4:
+                crops.append(c)
+                keep.append((o, b, s))
+        if not crops:
+            return []
+        batch = self._batch(crops, [k[0] for k in keep])
+        est = self.system.estimate(batch, refine=refine)
+        preds = []
+        for i, (o, b, s) in enumerate(keep):
+            n = len(crops[i].points)
+            target = est["target"][i, :n].cpu().numpy()
+            preds.append(Prediction(o, est["T"][i].double().cpu().numpy(), float(est["conf"][i]),
+                                    self._mask_image(crops[i], target, depth), b, s))
+        return preds
+
+    def box_from_pose(self, obj_id: int, T_cam_obj: ArrayLike, K: ArrayLike, shape: tuple[int, int]) -> list[float]:
+        """Box [x, y, w, h] of the stored model points projected with ``T_cam_obj``, clipped to the image."""
+        if obj_id not in self.model_points:
+            raise InputError("checkpoint", f"no model points stored for obj_id {obj_id}")
+        pts = transform_points(T_cam_obj, self.model_points[obj_id])
+        pts = pts[pts[:, 2] > 1e-3]
+        if len(pts) == 0:
+            return [0.0, 0.0, 0.0, 0.0]
+        uv = project_points(pts, K)
+        H, W = shape
+        x0, y0 = np.clip(uv.min(0), 0, [W - 1, H - 1])
+        x1, y1 = np.clip(uv.max(0), 0, [W - 1, H - 1])
+        return [float(x0), float(y0), float(x1 - x0 + 1), float(y1 - y0 + 1)]
+
+    @torch.no_grad()
+    def refine(
+        self, rgb: ArrayLike, depth_m: ArrayLike, K: ArrayLike, obj_id: int, T_init: ArrayLike,
+        box: list[float] | None = None, iterations: int | None = None,
+    ) -> Prediction | None:
+        """Refine a given initial pose (tracking): crop around ``box`` (default: the model
+        projected with T_init), segment with the pose net, run the refiner from T_init.
+        None when the crop has no depth point."""
+        rgb, depth, K = np.asarray(rgb), np.asarray(depth_m, dtype=np.float32), np.asarray(K, dtype=np.float64)
+        _check_frame(rgb, depth, K)
+        if obj_id not in self.system.obj_ids:
+            raise InputError("obj_id", f"{obj_id} is not one of this model's objects {self.system.obj_ids}")
+        box = box if box is not None else self.box_from_pose(obj_id, T_init, K, depth.shape)
+        crop = self._crop(rgb, depth, K, obj_id, box)
+        if len(crop.points) < 4:
+            return None
+        batch = self._batch([crop], [obj_id])
+        out = self.system.net(batch["rgb"], batch["points"], batch["pix"], batch["mask"], batch["obj_index"])
+        from selfpose.pose.posecnn import select_pose
+
+        _, conf, target = select_pose(out, batch["mask"], self.mcfg.seg_threshold)
+        T0 = torch.as_tensor(np.asarray(T_init, dtype=np.float32))[None].to(self.device)
+        n = self.mcfg.refine_iterations if iterations is None else iterations
+        T = self.system.refiner.iterate(batch["points"], out.colour, target, T0, batch["obj_index"], n)[-1] if n else T0
+        t_np = target[0].cpu().numpy()
+        return Prediction(obj_id, T[0].double().cpu().numpy(), float(conf[0]), self._mask_image(crop, t_np, depth), box)

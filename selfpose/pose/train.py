@@ -1,0 +1,446 @@
+"""Training of the detector and of the pose models (pure library, no MLflow/Prefect).
+
+Pose training has the paper's two stages: (1) prediction: the CNN, RandLA-Net, fusion
+and heads with L = w1 L_ct + w2 L_s; (2) refinement: the refiner alone, everything else
+frozen, on the detached estimates of the frozen net. Adam, seeds fixed, data order and
+augmentation a function of (seed, epoch). Variable point counts are handled by
+pad-and-mask (see :mod:`selfpose.pose.data`), so batches of crops with different
+point counts run as one step.
+
+Checkpoints are ``torch.save`` dicts: state_dicts, the model/train configs, obj_ids,
+data hashes, the history and the optimiser state; the last one (``*.last.pt``) lets a
+run resume after an interruption at the next epoch. Each finished epoch is reported
+through an optional callback (MLflow logging hooks in there).
+"""
+
+from __future__ import annotations
+
+import io
+import random
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+from torch.utils.data import DataLoader
+
+from selfpose.config import DetectorConfig, PoseModelConfig, TrainConfig
+from selfpose.errors import InputError
+from selfpose.io.files import atomic_write_bytes
+from selfpose.io.models import ObjectModel
+from selfpose.pose.data import CropItem, DetectionItem, PoseCropDataset, collate_pose
+from selfpose.pose.densefusion import DenseFusionNet
+from selfpose.pose.detector import (
+    Detection,
+    Detector,
+    average_precision,
+    decode_detections,
+    detector_loss,
+    prepare_images,
+)
+from selfpose.pose.losses import pose_distance, pose_loss
+from selfpose.pose.posecnn import PoseCNN6D, PoseRefiner, select_pose
+
+POSE_FORMAT = "selfpose-pose-v1"
+DETECTOR_FORMAT = "selfpose-detector-v1"
+
+
+@dataclass
+class EpochReport:
+    """One finished epoch. ``model``: posecnn | densefusion | detector; ``stage``: predict |
+    refine | detect; ``epoch``: index within the stage; metrics: validation figures
+    (metres for add_*, shares 0-1 for acc_*)."""
+
+    model: str
+    stage: str
+    epoch: int
+    train_loss: float
+    metrics: dict[str, float] = field(default_factory=dict)
+    seconds: float = 0.0
+    samples_per_s: float = 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+EpochCallback = Callable[[EpochReport], None]
+
+
+def seed_everything(seed: int) -> None:
+    """Seed Python, NumPy and torch (CPU) RNGs."""
+    random.seed(seed)
+    np.random.seed(seed % (2**32))
+    torch.manual_seed(seed)
+
+
+class PoseSystem(nn.Module):
+    """A pose net (6DPoseCNN or the DenseFusion-style baseline) and its refiner."""
+
+    def __init__(self, kind: str, mcfg: PoseModelConfig, obj_ids: list[int]) -> None:
+        super().__init__()
+        if kind not in ("posecnn", "densefusion"):
+            raise ValueError(f"unknown pose model kind {kind!r}")
+        self.kind, self.mcfg, self.obj_ids = kind, mcfg, list(obj_ids)
+        cls = PoseCNN6D if kind == "posecnn" else DenseFusionNet
+        self.net = cls(mcfg, len(obj_ids))
+        self.refiner = PoseRefiner(mcfg.rgb_channels, mcfg.refine_dims, len(obj_ids))
+
+    @torch.no_grad()
+    def estimate(self, batch: dict[str, torch.Tensor], refine: bool = True) -> dict[str, torch.Tensor]:
+        """Poses for a collated batch: T (B, 4, 4) (refined when ``refine``), T_init, conf (B,),
+        target (B, N) bool points labelled target."""
+        out = self.net(batch["rgb"], batch["points"], batch["pix"], batch["mask"], batch["obj_index"])
+        T0, conf, target = select_pose(out, batch["mask"], self.mcfg.seg_threshold)
+        T = T0
+        if refine and self.mcfg.refine_iterations > 0:
+            T = self.refiner.iterate(batch["points"], out.colour, target, T0, batch["obj_index"],
+                                     self.mcfg.refine_iterations)[-1]
+        return {"T": T, "T_init": T0, "conf": conf, "target": target}
+
+
+def _save(path: Path, obj: dict[str, Any]) -> Path:
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+def load_checkpoint(path: str | Path, expected_format: str) -> dict[str, Any]:
+    """Load a checkpoint dict (CPU) and check its format; InputError otherwise."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "checkpoint not found")
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as err:  # noqa: BLE001 - any unpickling failure is bad input
+        raise InputError(path, f"not a readable torch checkpoint ({type(err).__name__})") from None
+    if not isinstance(ck, dict) or ck.get("format") != expected_format:
+        raise InputError(path, f"not a {expected_format} checkpoint")
+    return ck
+
+
+def pose_system_from_checkpoint(ck: dict[str, Any]) -> PoseSystem:
+    """Rebuild a :class:`PoseSystem` from a loaded pose checkpoint dict."""
+    sys_ = PoseSystem(ck["kind"], PoseModelConfig.model_validate(ck["model_config"]), ck["obj_ids"])
+    sys_.net.load_state_dict(ck["net"])
+    sys_.refiner.load_state_dict(ck["refiner"])
+    return sys_.eval()
+
+
+@torch.no_grad()
+def evaluate_crops(system: PoseSystem, ds: PoseCropDataset, batch_size: int = 16) -> dict[str, float]:
+    """Validation figures on crops: mean ADD(-S) of the initial and refined pose (m), share < 2 cm,
+    and point segmentation accuracy (6DPoseCNN)."""
+    system.eval()
+    d_init, d_ref, seg_ok, seg_n = [], [], 0, 0
+    for batch in DataLoader(ds, batch_size=batch_size, shuffle=False, collate_fn=collate_pose):
+        est = system.estimate(batch, refine=True)
+        d_init.append(pose_distance(est["T_init"], batch["model_points"], batch["T_gt"], batch["symmetric"]))
+        d_ref.append(pose_distance(est["T"], batch["model_points"], batch["T_gt"], batch["symmetric"]))
+        if system.net.has_segmentation:
+            pred = est["target"]
+            lab = batch["labels"].bool()
+            seg_ok += int(((pred == lab) & batch["mask"]).sum())
+            seg_n += int(batch["mask"].sum())
+    di, dr = torch.cat(d_init).numpy(), torch.cat(d_ref).numpy()
+    out = {"add_init": float(di.mean()), "add_refined": float(dr.mean()),
+           "acc2cm_init": float((di < 0.02).mean()), "acc2cm_refined": float((dr < 0.02).mean())}
+    if seg_n:
+        out["seg_acc"] = seg_ok / seg_n
+    return out
+
+
+def train_pose(
+    train_items: list[CropItem],
+    val_items: list[CropItem],
+    models: dict[int, ObjectModel],
+    mcfg: PoseModelConfig,
+    tcfg: TrainConfig,
+    out_path: str | Path,
+    baseline: bool = False,
+    callback: EpochCallback | None = None,
+    data_hashes: dict[str, str] | None = None,
+    resume: bool = True,
+    init_checkpoint: str | Path | None = None,
+) -> Path:
+    """Train 6DPoseCNN (or, ``baseline=True``, the DenseFusion-style net) in two stages.
+
+    Writes ``out_path`` (final checkpoint) and ``out_path.last.pt`` after every epoch
+    (resumed from when ``resume`` and its configs and data hashes match).
+    ``init_checkpoint``: start from these weights (fine-tuning on pseudo-labels).
+    Returns ``out_path``."""
+    if not train_items:
+        raise InputError("training data", "no crops with enough target depth points")
+    out_path = Path(out_path)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    last_path = out_path.with_suffix(".last.pt")
+    torch.set_num_threads(tcfg.num_threads)
+    seed_everything(tcfg.seed)
+    obj_ids = sorted({it.obj_id for it in train_items})
+    kind = "densefusion" if baseline else "posecnn"
+    system = PoseSystem(kind, mcfg, obj_ids)
+    if init_checkpoint is not None:
+        ck0 = load_checkpoint(init_checkpoint, POSE_FORMAT)
+        if ck0["kind"] != kind or ck0["obj_ids"] != obj_ids:
+            raise InputError(init_checkpoint, f"checkpoint is {ck0['kind']} for {ck0['obj_ids']}, need {kind} for {obj_ids}")
+        system.net.load_state_dict(ck0["net"])
+        system.refiner.load_state_dict(ck0["refiner"])
+    hashes = dict(data_hashes or {})
+    meta = {"format": POSE_FORMAT, "kind": kind, "obj_ids": obj_ids, "model_config": mcfg.model_dump(mode="json"),
+            "train_config": tcfg.model_dump(mode="json"), "data_hashes": hashes,
+            "n_train": len(train_items), "n_val": len(val_items),
+            "diameters": {str(o): float(models[o].diameter_m) for o in obj_ids},
+            "symmetric": {str(o): bool(models[o].symmetric) for o in obj_ids},
+            "model_points": {str(o): models[o].sample_points(300, seed=o).round(6).tolist() for o in obj_ids}}
+    ds = PoseCropDataset(train_items, models, obj_ids, mcfg, tcfg, train=True, baseline=baseline, seed=tcfg.seed)
+    val_ds = PoseCropDataset(val_items, models, obj_ids, mcfg, tcfg, train=False, baseline=baseline,
+                             seed=tcfg.seed) if val_items else None
+    stages = [("predict", tcfg.epochs_predict), ("refine", tcfg.epochs_refine if mcfg.refine_iterations else 0)]
+    history: list[dict[str, Any]] = []
+    start_stage, start_epoch, opt_state = 0, 0, None
+    if resume and last_path.is_file():
+        ck = load_checkpoint(last_path, POSE_FORMAT)
+        same = all(ck[k] == meta[k] for k in ("kind", "obj_ids", "model_config", "train_config", "data_hashes"))
+        if same:
+            system.net.load_state_dict(ck["net"])
+            system.refiner.load_state_dict(ck["refiner"])
+            history = ck["history"]
+            start_stage, start_epoch, opt_state = ck["stage_index"], ck["epoch"] + 1, ck["optimizer"]
+            torch.set_rng_state(ck["torch_rng"])
+    for si, (stage, n_epochs) in enumerate(stages):
+        if si < start_stage:
+            continue
+        refine = stage == "refine"
+        for p in system.net.parameters():
+            p.requires_grad_(not refine)
+        params = list((system.refiner if refine else system.net).parameters())
+        opt = torch.optim.Adam(params, lr=tcfg.refine_lr if refine else tcfg.lr)
+        first = start_epoch if si == start_stage else 0
+        if si == start_stage and opt_state is not None:
+            opt.load_state_dict(opt_state)
+        for epoch in range(first, n_epochs):
+            t0 = time.perf_counter()
+            ds.set_epoch(epoch + 1000 * si)
+            gen = torch.Generator().manual_seed(tcfg.seed * 7919 + epoch + 1000 * si)
+            loader = DataLoader(ds, batch_size=tcfg.batch_size, shuffle=True, collate_fn=collate_pose, generator=gen)
+            system.train()
+            total, n_seen = 0.0, 0
+            for batch in loader:
+                loss = _refine_step(system, batch) if refine else _predict_step(system, batch, mcfg)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                total += float(loss.detach()) * len(batch["rgb"])
+                n_seen += len(batch["rgb"])
+            secs = time.perf_counter() - t0
+            metrics = evaluate_crops(system, val_ds) if val_ds is not None else {}
+            rep = EpochReport(kind, stage, epoch, total / max(n_seen, 1), metrics, secs, n_seen / max(secs, 1e-9))
+            history.append(rep.to_dict())
+            _save(last_path, {**meta, "net": system.net.state_dict(), "refiner": system.refiner.state_dict(),
+                              "optimizer": opt.state_dict(), "stage_index": si, "epoch": epoch,
+                              "history": history, "torch_rng": torch.get_rng_state()})
+            if callback is not None:
+                callback(rep)
+        start_epoch, opt_state = 0, None
+    for p in system.net.parameters():
+        p.requires_grad_(True)
+    _save(out_path, {**meta, "net": system.net.state_dict(), "refiner": system.refiner.state_dict(),
+                     "history": history})
+    return out_path
+
+
+def _predict_step(system: PoseSystem, batch: dict[str, torch.Tensor], mcfg: PoseModelConfig) -> torch.Tensor:
+    out = system.net(batch["rgb"], batch["points"], batch["pix"], batch["mask"], batch["obj_index"])
+    parts = pose_loss(out.R, out.t, out.conf, out.seg_logit, batch["labels"], batch["mask"], batch["model_points"],
+                      batch["T_gt"], batch["symmetric"], mcfg.confidence_w, mcfg.focal_gamma, mcfg.w_pose, mcfg.w_seg)
+    return parts.total
+
+
+def _refine_step(system: PoseSystem, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    mcfg = system.mcfg
+    with torch.no_grad():
+        out = system.net(batch["rgb"], batch["points"], batch["pix"], batch["mask"], batch["obj_index"])
+        T0, _, target = select_pose(out, batch["mask"], mcfg.seg_threshold)
+    Ts = system.refiner.iterate(batch["points"], out.colour, target, T0, batch["obj_index"], mcfg.refine_iterations)
+    losses = [pose_distance(T, batch["model_points"], batch["T_gt"], batch["symmetric"]).mean() for T in Ts]
+    return torch.stack(losses).mean()
+
+
+def detector_from_checkpoint(ck: dict[str, Any]) -> Detector:
+    """Rebuild a :class:`Detector` from a loaded detector checkpoint dict."""
+    det = Detector(DetectorConfig.model_validate(ck["config"]), ck["obj_ids"])
+    det.load_state_dict(ck["state_dict"])
+    return det.eval()
+
+
+@torch.no_grad()
+def evaluate_detector(det: Detector, items: list[DetectionItem], batch_size: int = 16) -> dict[str, float]:
+    """Box AP50 and mean best IoU per GT box on detector items (pixels of the detector's scale)."""
+    det.eval()
+    dets: list[list[Detection]] = []
+    for i in range(0, len(items), batch_size):
+        chunk = items[i : i + batch_size]
+        dets += decode_detections(det(prepare_images([c.image for c in chunk])), det.cfg, det.obj_ids, 1.0)
+    ap50, miou = average_precision(dets, [(c.boxes, c.classes) for c in items], det.n_classes)
+    return {"ap50": ap50, "mean_iou": miou}
+
+
+def _flip_item(it: DetectionItem) -> DetectionItem:
+    w = it.image.shape[1]
+    b = it.boxes.copy()
+    b[:, 0] = w - b[:, 0] - b[:, 2]
+    return DetectionItem(np.ascontiguousarray(it.image[:, ::-1]), b, it.classes)
+
+
+def train_detector(
+    train_items: list[DetectionItem],
+    val_items: list[DetectionItem],
+    obj_ids: list[int],
+    dcfg: DetectorConfig,
+    tcfg: TrainConfig,
+    out_path: str | Path,
+    callback: EpochCallback | None = None,
+    data_hashes: dict[str, str] | None = None,
+    resume: bool = True,
+) -> Path:
+    """Train the detector (Adam, seeded; horizontal-flip and brightness augmentation).
+
+    Checkpoint: {format, config, obj_ids, state_dict, data_hashes, history}; ``.last.pt``
+    after each epoch for resuming. Returns ``out_path``."""
+    if not train_items:
+        raise InputError("training data", "no detector training frames")
+    out_path = Path(out_path)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    last_path = out_path.with_suffix(".last.pt")
+    torch.set_num_threads(tcfg.num_threads)
+    seed_everything(tcfg.seed + 1)
+    det = Detector(dcfg, obj_ids)
+    opt = torch.optim.Adam(det.parameters(), lr=dcfg.lr)
+    meta = {"format": DETECTOR_FORMAT, "config": dcfg.model_dump(mode="json"), "obj_ids": list(obj_ids),
+            "data_hashes": dict(data_hashes or {}), "seed": tcfg.seed}
+    history: list[dict[str, Any]] = []
+    first = 0
+    if resume and last_path.is_file():
+        ck = load_checkpoint(last_path, DETECTOR_FORMAT)
+        if all(ck[k] == meta[k] for k in ("config", "obj_ids", "data_hashes", "seed")):
+            det.load_state_dict(ck["state_dict"])
+            opt.load_state_dict(ck["optimizer"])
+            history, first = ck["history"], ck["epoch"] + 1
+    shape = train_items[0].image.shape[:2]
+    shape16 = (-(-shape[0] // 16) * 16, -(-shape[1] // 16) * 16)
+    for epoch in range(first, dcfg.epochs):
+        t0 = time.perf_counter()
+        rng = np.random.default_rng((tcfg.seed, epoch))
+        order = rng.permutation(len(train_items))
+        det.train()
+        total, n_seen = 0.0, 0
+        for i in range(0, len(order), dcfg.batch_size):
+            chunk = [train_items[j] for j in order[i : i + dcfg.batch_size]]
+            chunk = [_flip_item(c) if rng.random() < 0.5 else c for c in chunk]
+            imgs = prepare_images([c.image for c in chunk])
+            imgs = (imgs * torch.from_numpy(rng.uniform(0.7, 1.3, (len(chunk), 1, 1, 1))).float()).clamp(0, 1)
+            loss = detector_loss(det(imgs), [torch.from_numpy(c.boxes) for c in chunk],
+                                 [torch.from_numpy(c.classes) for c in chunk], dcfg, shape16)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            total += float(loss.detach()) * len(chunk)
+            n_seen += len(chunk)
+        secs = time.perf_counter() - t0
+        metrics = evaluate_detector(det, val_items) if val_items else {}
+        rep = EpochReport("detector", "detect", epoch, total / max(n_seen, 1), metrics, secs, n_seen / max(secs, 1e-9))
+        history.append(rep.to_dict())
+        _save(last_path, {**meta, "state_dict": det.state_dict(), "optimizer": opt.state_dict(),
+                          "epoch": epoch, "history": history})
+        if callback is not None:
+            callback(rep)
+    _save(out_path, {**meta, "state_dict": det.state_dict(), "history": history})
+    return out_path
+
+
+@dataclass
+class TrainResult:
+    """Paths written by :func:`train_from_dataset` and the per-epoch history of each model."""
+
+    pose_checkpoint: Path
+    detector_checkpoint: Path | None
+    history: dict[str, list[dict[str, Any]]]
+    n_train_frames: int
+    n_val_frames: int
+    seconds: float
+
+
+def split_frames(frames: list, val_fraction: float, seed: int) -> tuple[list, list]:
+    """Seeded random split of frames into (train, val); val gets round(n * val_fraction), at least 1 if n > 1."""
+    n = len(frames)
+    n_val = min(max(1 if n > 1 and val_fraction > 0 else 0, round(n * val_fraction)), max(n - 1, 0))
+    order = np.random.default_rng(seed).permutation(n)
+    val = set(order[:n_val].tolist())
+    return [f for i, f in enumerate(frames) if i not in val], [f for i, f in enumerate(frames) if i in val]
+
+
+def train_from_dataset(
+    dataset_dir: str | Path,
+    scenes: list[str],
+    out_dir: str | Path,
+    cfg: Any,
+    baseline: bool = False,
+    detector: bool = True,
+    callback: EpochCallback | None = None,
+    init_checkpoint: str | Path | None = None,
+    val_scenes: list[str] | None = None,
+    resume: bool = True,
+) -> TrainResult:
+    """Train the detector and the pose model (``baseline``: DenseFusion-style) on BOP scenes.
+
+    cfg: a :class:`selfpose.config.SelfposeConfig` (its ``pose`` section is used).
+    Validation: ``val_scenes`` if given, else a seeded ``val_fraction`` of the frames.
+    Writes ``out_dir/pose.pt``, ``out_dir/detector.pt`` (if ``detector``), ``history.json``
+    and ``loss_curve.png``."""
+    from selfpose.io.files import atomic_write_json
+    from selfpose.io.models import load_models
+    from selfpose.pose.data import (
+        build_crop_items,
+        build_detection_items,
+        dataset_digest,
+        read_bop_frames,
+    )
+    from selfpose.pose.evaluate import plot_loss_curves
+
+    t0 = time.perf_counter()
+    pc = cfg.pose
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    models = load_models(Path(dataset_dir) / "models")
+    frames = list(read_bop_frames(dataset_dir, scenes, pc.train.max_train_frames))
+    if val_scenes:
+        train_frames, val_frames = frames, list(read_bop_frames(dataset_dir, val_scenes, pc.train.max_train_frames))
+    else:
+        train_frames, val_frames = split_frames(frames, pc.train.val_fraction, pc.train.seed)
+    hashes = dataset_digest(dataset_dir, list(scenes) + list(val_scenes or []))
+    obj_ids = sorted({i.obj_id for f in train_frames for i in f.instances if i.obj_id in models})
+    if not obj_ids:
+        raise InputError(Path(dataset_dir) / "scenes", f"no GT instances of known models in scenes {scenes}")
+    history: dict[str, list[dict[str, Any]]] = {}
+    det_path = None
+    if detector:
+        tr_d = build_detection_items(train_frames, obj_ids, pc.detector.input_scale)
+        va_d = build_detection_items(val_frames, obj_ids, pc.detector.input_scale)
+        det_path = train_detector(tr_d, va_d, obj_ids, pc.detector, pc.train, out_dir / "detector.pt",
+                                  callback, hashes, resume)
+        history["detector"] = load_checkpoint(det_path, DETECTOR_FORMAT)["history"]
+        del tr_d, va_d
+    tr = build_crop_items(train_frames, pc.model, pc.train, pc.train.seed, train=True, obj_ids=obj_ids)
+    va = build_crop_items(val_frames, pc.model, pc.train, pc.train.seed + 1, train=False, obj_ids=obj_ids)
+    n_tr, n_va = len(train_frames), len(val_frames)
+    del frames, train_frames, val_frames
+    pose_path = train_pose(tr, va, models, pc.model, pc.train, out_dir / "pose.pt", baseline, callback,
+                           hashes, resume, init_checkpoint)
+    kind = "densefusion" if baseline else "posecnn"
+    history[kind] = load_checkpoint(pose_path, POSE_FORMAT)["history"]
+    atomic_write_json(out_dir / "history.json", history)
+    plot_loss_curves(history, out_dir / "loss_curve.png")
+    return TrainResult(pose_path, det_path, history, n_tr, n_va, time.perf_counter() - t0)
