@@ -12,3 +12,5 @@ pose:
   detector: {widths: [8, 16, 16, 32], epochs: 3, batch_size: 8}
   model: {crop_size: 32, max_points: 96, baseline_points: 64, rgb_channels: 8, rgb_widths: [8, 8, 16], randla_dims: [8, 16], knn: 8, fusion_dims: [32, 16], refine_dims: [16, 32], loss_model_points: 50}
   train: {epochs_predict: 2, epochs_refine: 1, batch_size: 8, num_threads: 1}
+# Annotation on tiny scenes.
+annotate: {camera_poses: slam, icp_model_points: 8000, refine_camera_poses: 1}

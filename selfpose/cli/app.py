@@ -28,6 +28,7 @@ def _root() -> None:
 
 # Each verb module registers its commands on ``app`` when imported.
 from selfpose.cli import synth  # noqa: E402,F401
+from selfpose.cli import annotate  # noqa: E402,F401
 from selfpose.cli import overlay  # noqa: E402,F401
 from selfpose.cli import train  # noqa: E402,F401
 

@@ -1,0 +1,128 @@
+"""Prefect tasks of the annotation module: one per stage, each a thin wrapper over the
+library's ``run_*`` function (selfpose.annotate). Tasks take paths, table references
+(``{"name", "version", "path"}`` dicts) and the config section, and return a
+:class:`~selfpose.annotate.records.StageRecord` as a JSON dict, never arrays.
+
+Caching: the key of a stage is the sha256 of its name, the annotate code, the config
+section's digest and its inputs' content: the scene tree digest (collect), the versions of
+the input tables (content hashes), the digests of given files and of the models dir. Results
+are persisted, so a re-run with the same inputs skips finished stages and a changed input
+reruns only the stages downstream of it. The run directory is part of the key, too.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+from typing import Any
+
+from prefect import task
+from prefect.context import TaskRunContext
+
+from selfpose.annotate import boxes, collect, fusion, icp, initial_pose, labels, select, slam
+from selfpose.annotate.modelset import prepare_models
+from selfpose.config import AnnotateConfig
+from selfpose.io.bop import read_scene_gt
+from selfpose.io.files import file_digest, tree_digest
+
+ANNOTATE_DIR = Path(boxes.__file__).resolve().parent
+CONTENT_DIRS = {"scene_dir", "models_dir"}
+CONTENT_FILES = {"boxes_file", "init_poses_file", "selection_file"}
+
+
+def code_digest() -> str:
+    """sha256 over the annotate library's source: a code change invalidates the cache."""
+    return tree_digest(ANNOTATE_DIR, "*.py")
+
+
+def _param_token(name: str, value: Any) -> str:
+    if value is None:
+        return "none"
+    if isinstance(value, AnnotateConfig):
+        return value.digest()
+    if isinstance(value, dict) and "version" in value:
+        return f"table:{value['name']}:{value['version']}"
+    if name in CONTENT_DIRS:
+        return "tree:" + tree_digest(value)
+    if name in CONTENT_FILES:
+        return "file:" + file_digest(value)
+    return repr(value)
+
+
+def stage_cache_key(context: TaskRunContext, parameters: dict[str, Any]) -> str:
+    """Cache key of a stage task (see module doc)."""
+    h = hashlib.sha256()
+    h.update(context.task.name.encode())
+    h.update(code_digest().encode())
+    for k in sorted(parameters):
+        h.update(f"{k}={_param_token(k, parameters[k])};".encode())
+    return h.hexdigest()
+
+
+def _models(models_dir: str, cfg: AnnotateConfig):
+    return prepare_models(models_dir, cfg.icp_model_points, cfg.seed)
+
+
+def _init(init_poses_file: str | None):
+    return read_scene_gt(init_poses_file) if init_poses_file else None
+
+
+STAGE = dict(cache_key_fn=stage_cache_key, persist_result=True, retries=0)
+
+
+@task(name="annotate-1-collect", **STAGE)
+def collect_task(scene_dir: str, store_root: str, cfg: AnnotateConfig) -> dict:
+    """Stage 1: frames table of the scene."""
+    return collect.run_collect(scene_dir, store_root, cfg).to_json()
+
+
+@task(name="annotate-2-boxes", **STAGE)
+def boxes_task(frames: dict, store_root: str, cfg: AnnotateConfig, models_dir: str,
+               boxes_file: str | None = None, init_poses_file: str | None = None) -> dict:
+    """Stage 2: detections from a boxes file or the initial poses."""
+    return boxes.run_boxes(frames["path"], store_root, cfg, _models(models_dir, cfg), boxes_file=boxes_file,
+                           init_poses=_init(init_poses_file)).to_json()
+
+
+@task(name="annotate-3-initial-pose", **STAGE)
+def initial_pose_task(frames: dict, detections: dict, store_root: str, cfg: AnnotateConfig, models_dir: str,
+                      init_poses_file: str | None = None) -> dict:
+    """Stage 3: initial poses and masks."""
+    return initial_pose.run_initial_pose(frames["path"], detections["path"], store_root, cfg,
+                                         _models(models_dir, cfg), init_poses=_init(init_poses_file)).to_json()
+
+
+@task(name="annotate-4-select", **STAGE)
+def select_task(predictions: dict, store_root: str, cfg: AnnotateConfig, selection_file: str | None = None) -> dict:
+    """Stage 4: automatic selection with the manual override."""
+    return select.run_select(predictions["path"], store_root, cfg, selection_file).to_json()
+
+
+@task(name="annotate-5-local-icp", **STAGE)
+def local_icp_task(frames: dict, predictions: dict, selection: dict, store_root: str, cfg: AnnotateConfig,
+                   models_dir: str) -> dict:
+    """Stage 5: local ICP (Eq. 1)."""
+    return icp.run_local_icp(frames["path"], predictions["path"], selection["path"], store_root, cfg,
+                             _models(models_dir, cfg)).to_json()
+
+
+@task(name="annotate-6a-camera-poses", **STAGE)
+def camera_poses_task(frames: dict, store_root: str, cfg: AnnotateConfig, source: str) -> dict:
+    """Stage 6a: camera poses (device or SLAM), refined against the scene map."""
+    return slam.run_camera_poses(frames["path"], store_root, cfg, source).to_json()
+
+
+@task(name="annotate-6b-fusion", **STAGE)
+def fusion_task(frames: dict, predictions: dict, local_icp: dict, camera_poses: dict, store_root: str,
+                out_dir: str, cfg: AnnotateConfig, models_dir: str) -> dict:
+    """Stage 6b: fused cloud and global pose (Eq. 2)."""
+    return fusion.run_fusion(frames["path"], predictions["path"], local_icp["path"], camera_poses["path"],
+                             store_root, out_dir, cfg, _models(models_dir, cfg)).to_json()
+
+
+@task(name="annotate-7-labels", **STAGE)
+def labels_task(frames: dict, camera_poses: dict, global_pose: dict, local_icp: dict, store_root: str,
+                out_dir: str, cfg: AnnotateConfig, models_dir: str) -> dict:
+    """Stage 7: per-view labels (Eq. 3) and the BOP label files."""
+    return labels.run_labels(frames["path"], camera_poses["path"], global_pose["path"], local_icp["path"],
+                             store_root, out_dir, cfg, _models(models_dir, cfg)).to_json()
