@@ -30,3 +30,9 @@ pose:
   train: {epochs_predict: 20, epochs_refine: 6, batch_size: 8, lr: 0.001, num_threads: 2}
 # Annotation module (stages 1-7): camera poses from SLAM by default; lengths in metres.
 annotate: {camera_poses: slam, refine_camera_poses: 2}
+
+# Online phase (selfpose overlay): ICP tracking gates and the registration fall-back.
+online:
+  icp_distances_m: [0.04, 0.015]
+  min_agreement: 0.55
+  registration: {attempts: 3}

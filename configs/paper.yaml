@@ -24,3 +24,9 @@ pose:
   train: {epochs_predict: 200, epochs_refine: 60, batch_size: 16, lr: 0.0001, refine_lr: 0.00005, crops_per_instance: 2, num_threads: 16}
 # Annotation at full quality.
 annotate: {camera_poses: slam, icp_model_points: 30000, refine_camera_poses: 3, fusion_voxel_m: 0.002}
+
+# Online phase (selfpose overlay): ICP tracking gates and the registration fall-back.
+online:
+  icp_distances_m: [0.04, 0.015]
+  min_agreement: 0.55
+  registration: {attempts: 3}

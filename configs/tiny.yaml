@@ -14,3 +14,9 @@ pose:
   train: {epochs_predict: 2, epochs_refine: 1, batch_size: 8, num_threads: 1}
 # Annotation on tiny scenes.
 annotate: {camera_poses: slam, icp_model_points: 8000, refine_camera_poses: 1}
+
+# Online phase (selfpose overlay): ICP tracking gates and the registration fall-back.
+online:
+  icp_distances_m: [0.04, 0.015]
+  min_agreement: 0.55
+  registration: {attempts: 2}

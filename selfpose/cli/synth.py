@@ -43,7 +43,9 @@ def synth(
     scene_ids = sorted(set(frames.column("scene_id").to_pylist()))
     if scene_ids:
         dirs = [out / "scenes" / s for s in scene_ids]
-        contact_sheet(dirs[:2] + dirs[-2:] if len(dirs) > 4 else dirs, out / "contact_sheet.png", 2)
+        # A few frames: two training scenes and two stages, one frame each.
+        picked = [d for d in dirs if d.name.startswith("sim_")][:2] + [d for d in dirs if not d.name.startswith("sim_")][:2]
+        contact_sheet(picked, out / "contact_sheet.png", 1 if len(picked) > 2 else 2)
         if contact_sheet_path is not None:
             atomic_write_bytes(contact_sheet_path, (out / "contact_sheet.png").read_bytes())
     typer.echo(

@@ -41,12 +41,12 @@ def frame_tile(scene_dir: str | Path, frame_id: int) -> NDArray[np.uint8]:
 def contact_sheet(
     scene_dirs: list[str | Path], out_path: str | Path, frames_per_scene: int = 2
 ) -> Path:
-    """Write a PNG with ``frames_per_scene`` evenly spaced frames of each scene, one row per
-    frame (RGB | depth | mask overlay). Returns ``out_path``."""
+    """Write a PNG with ``frames_per_scene`` evenly spaced frames of each scene (centred in
+    the sequence), one row per frame (RGB | depth | mask overlay). Returns ``out_path``."""
     rows = []
     for sd in scene_dirs:
         ids = scene_frame_ids(sd)
-        pick = np.unique(np.linspace(0, len(ids) - 1, frames_per_scene).round().astype(int))
+        pick = np.unique(((np.arange(frames_per_scene) + 0.5) / frames_per_scene * len(ids)).astype(int))
         rows += [frame_tile(sd, ids[i]) for i in pick]
     width = max(r.shape[1] for r in rows)
     rows = [np.pad(r, ((0, 2), (0, width - r.shape[1]), (0, 0)), constant_values=255) for r in rows]

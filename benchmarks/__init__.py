@@ -1,0 +1,1 @@
+"""Speed and accuracy benchmarks (``make bench`` = ``python -m benchmarks.run_all``)."""
