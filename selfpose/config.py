@@ -278,6 +278,8 @@ class TrainConfig(Strict):
     batch_size: int = Field(8, gt=0, description="crops per step, padded to the largest and masked")
     lr: float = Field(1e-3, gt=0)
     refine_lr: float = Field(5e-4, gt=0)
+    lr_final_fraction: float = Field(0.1, gt=0, le=1, description="cosine decay of lr to this share")
+    confidence_warmup_epochs: int = Field(0, ge=0, description="first epochs: plain ADD, confidence held at 1")
     val_fraction: float = Field(0.15, ge=0, lt=1)
     box_jitter: float = Field(0.08, ge=0, description="training box jitter, share of box size")
     crops_per_instance: int = Field(1, gt=0, description="jittered crops made per instance")
@@ -294,21 +296,6 @@ class PoseConfig(Strict):
     detector: DetectorConfig = DetectorConfig()
     model: PoseModelConfig = PoseModelConfig()
     train: TrainConfig = TrainConfig()
-
-class SelfposeConfig(Strict):
-    """The whole configuration of one selfpose run."""
-
-    seed: int = 0
-    workdir: Path = Path("outputs")
-    sim: SimConfig = SimConfig()
-    online: OnlineConfig = OnlineConfig()
-    annotate: AnnotateConfig = AnnotateConfig()
-    pose: PoseConfig = PoseConfig()
-
-    def digest(self) -> str:
-        """Content hash (sha256 hex, 16 chars) of the canonical JSON of this config."""
-        payload = json.dumps(self.model_dump(mode="json"), sort_keys=True)
-        return hashlib.sha256(payload.encode()).hexdigest()[:16]
 
 
 def format_validation_error(err: ValidationError, source: str) -> str:

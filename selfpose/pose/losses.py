@@ -89,13 +89,19 @@ def pose_loss(
     gamma: float = 2.0,
     w1: float = 1.0,
     w2: float = 1.0,
+    warmup: bool = False,
 ) -> LossParts:
     """L = w1 L_ct + w2 L_s for a batch; L_s is 0 when ``seg_logit`` is None (baseline).
 
-    The pose term uses points labelled target (seg_label & mask); shapes as above."""
+    The pose term uses points labelled target (seg_label & mask); shapes as above.
+    ``warmup``: L_ct is the plain mean per-point ADD with the confidence held out (c = 1),
+    for the first epochs (TrainConfig.confidence_warmup_epochs)."""
     target = mask & seg_label.bool()
     dist = point_distances(R, t, model_points, T_gt, symmetric)
-    ct = confidence_add_loss(dist, conf, target, w)
+    if warmup:
+        ct = confidence_add_loss(dist, torch.ones_like(conf), target, 0.0) + 0.0 * conf.sum()
+    else:
+        ct = confidence_add_loss(dist, conf, target, w)
     seg = focal_loss(seg_logit, seg_label, mask, gamma) if seg_logit is not None else ct * 0.0
     add = masked_mean(dist.detach(), target, dim=(0, 1))
     return LossParts(w1 * ct + w2 * seg, ct.detach(), seg.detach(), add)

@@ -221,15 +221,21 @@ def train_pose(
         first = start_epoch if si == start_stage else 0
         if si == start_stage and opt_state is not None:
             opt.load_state_dict(opt_state)
+        base_lr = tcfg.refine_lr if refine else tcfg.lr
         for epoch in range(first, n_epochs):
             t0 = time.perf_counter()
+            frac = epoch / max(n_epochs - 1, 1)
+            for grp in opt.param_groups:
+                grp["lr"] = base_lr * (tcfg.lr_final_fraction + (1 - tcfg.lr_final_fraction)
+                                       * 0.5 * (1 + np.cos(np.pi * frac)))
+            warm = not refine and epoch < tcfg.confidence_warmup_epochs
             ds.set_epoch(epoch + 1000 * si)
             gen = torch.Generator().manual_seed(tcfg.seed * 7919 + epoch + 1000 * si)
             loader = DataLoader(ds, batch_size=tcfg.batch_size, shuffle=True, collate_fn=collate_pose, generator=gen)
             system.train()
             total, n_seen = 0.0, 0
             for batch in loader:
-                loss = _refine_step(system, batch) if refine else _predict_step(system, batch, mcfg)
+                loss = _refine_step(system, batch) if refine else _predict_step(system, batch, mcfg, warm)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
@@ -252,10 +258,13 @@ def train_pose(
     return out_path
 
 
-def _predict_step(system: PoseSystem, batch: dict[str, torch.Tensor], mcfg: PoseModelConfig) -> torch.Tensor:
+def _predict_step(
+    system: PoseSystem, batch: dict[str, torch.Tensor], mcfg: PoseModelConfig, warmup: bool = False
+) -> torch.Tensor:
     out = system.net(batch["rgb"], batch["points"], batch["pix"], batch["mask"], batch["obj_index"])
     parts = pose_loss(out.R, out.t, out.conf, out.seg_logit, batch["labels"], batch["mask"], batch["model_points"],
-                      batch["T_gt"], batch["symmetric"], mcfg.confidence_w, mcfg.focal_gamma, mcfg.w_pose, mcfg.w_seg)
+                      batch["T_gt"], batch["symmetric"], mcfg.confidence_w, mcfg.focal_gamma, mcfg.w_pose, mcfg.w_seg,
+                      warmup)
     return parts.total
 
 

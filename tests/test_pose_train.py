@@ -1,0 +1,102 @@
+"""Training: the loss falls on a tiny overfit set, checkpoints reload to the same
+predictions, an interrupted run resumes to the same weights, the CLI trains and evaluates."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from selfpose.config import named_config
+from selfpose.pose.data import build_crop_items
+from selfpose.pose.inference import PoseEstimator
+from selfpose.pose.toydata import render_toy_frames, write_toy_dataset
+from selfpose.pose.train import load_checkpoint, pose_system_from_checkpoint, train_pose
+
+torch.set_num_threads(1)
+TINY = named_config("tiny").pose
+
+
+@pytest.fixture(scope="module")
+def toy():
+    frames, model = render_toy_frames(8, seed=11, width=128, height=112)
+    return frames, model
+
+
+@pytest.mark.parametrize("baseline", [False, True])
+def test_loss_falls_on_tiny_overfit_set(toy, tmp_path, baseline):
+    frames, model = toy
+    tc = TINY.train.model_copy(update={"epochs_predict": 12, "epochs_refine": 4, "box_jitter": 0.0,
+                                       "color_jitter": 0.0, "depth_noise_m": 0.0, "lr": 3e-3})
+    items = build_crop_items(frames[:4], TINY.model, tc, seed=0, train=True)
+    ck = load_checkpoint(train_pose(items, items, {1: model}, TINY.model, tc, tmp_path / "p.pt", baseline=baseline),
+                         "selfpose-pose-v1")
+    pred = [r for r in ck["history"] if r["stage"] == "predict"]
+    ref = [r for r in ck["history"] if r["stage"] == "refine"]
+    assert pred[-1]["train_loss"] < 0.7 * pred[0]["train_loss"]
+    assert pred[-1]["metrics"]["add_init"] < pred[0]["metrics"]["add_init"]
+    assert ref[-1]["metrics"]["add_refined"] < ref[-1]["metrics"]["add_init"]  # the refiner helps
+    assert ck["kind"] == ("densefusion" if baseline else "posecnn")
+
+
+def test_save_reload_predicts_the_same_and_resume_matches(toy, tmp_path):
+    frames, model = toy
+    tc = TINY.train.model_copy(update={"epochs_predict": 2, "epochs_refine": 1})
+    items = build_crop_items(frames[:4], TINY.model, tc, seed=0, train=True)
+    reports = []
+    path = train_pose(items, items[:2], {1: model}, TINY.model, tc, tmp_path / "a" / "pose.pt",
+                      callback=reports.append, data_hashes={"s": "x"})
+    assert [(r.stage, r.epoch) for r in reports] == [("predict", 0), ("predict", 1), ("refine", 0)]
+    assert all(r.samples_per_s > 0 and "add_init" in r.metrics for r in reports)
+    ck = load_checkpoint(path, "selfpose-pose-v1")
+    assert ck["data_hashes"] == {"s": "x"} and ck["model_config"]["crop_size"] == TINY.model.crop_size
+    est1 = PoseEstimator(pose_system_from_checkpoint(ck), None, ck)
+    est2 = PoseEstimator.load(path)
+    f = frames[5]
+    box = [(1, f.instances[0].box)]
+    p1, p2 = est1.predict(f.rgb, f.depth_m, f.K, boxes=box), est2.predict(f.rgb, f.depth_m, f.K, boxes=box)
+    assert len(p1) == 1 and np.allclose(p1[0].T_cam_obj, p2[0].T_cam_obj) and np.array_equal(p1[0].mask, p2[0].mask)
+    assert p1[0].mask.shape == f.depth_m.shape and p1[0].mask.dtype == bool
+    R = p1[0].T_cam_obj[:3, :3]
+    assert np.allclose(R @ R.T, np.eye(3), atol=1e-5)
+    r = est2.refine(f.rgb, f.depth_m, f.K, 1, p1[0].T_cam_obj)
+    assert r is not None and r.T_cam_obj.shape == (4, 4)
+    # interrupted after the first epoch, then resumed: same final weights as the straight run
+    tc1 = tc.model_copy(update={"epochs_predict": 1, "epochs_refine": 0})
+    b = tmp_path / "b" / "pose.pt"
+    train_pose(items, items[:2], {1: model}, TINY.model, tc1, b, data_hashes={"s": "x"})
+    last = load_checkpoint(b.with_suffix(".last.pt"), "selfpose-pose-v1")
+    last["train_config"] = tc.model_dump(mode="json")  # as if the 3-epoch run had stopped after epoch 0
+    torch.save(last, b.with_suffix(".last.pt"))
+    resumed = []
+    train_pose(items, items[:2], {1: model}, TINY.model, tc, b, callback=resumed.append, data_hashes={"s": "x"})
+    assert [(x.stage, x.epoch) for x in resumed] == [("predict", 1), ("refine", 0)]
+    ca, cb = load_checkpoint(path, "selfpose-pose-v1"), load_checkpoint(b, "selfpose-pose-v1")
+    for k in ca["net"]:
+        assert torch.allclose(ca["net"][k], cb["net"][k], atol=1e-6), k
+
+
+def test_cli_train_and_evaluate(tmp_path):
+    from typer.testing import CliRunner
+
+    from selfpose.cli.app import app
+
+    ds = tmp_path / "ds"
+    write_toy_dataset(ds, {"sim_0000": 8, "stage1": 3}, width=96, height=80)
+    r = CliRunner().invoke(app, ["train", "--dataset", str(ds), "--out", str(tmp_path / "m"),
+                                 "--config", "configs/tiny.yaml"])
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "m" / "pose.pt").is_file() and (tmp_path / "m" / "detector.pt").is_file()
+    assert (tmp_path / "m" / "loss_curve.png").stat().st_size > 1000
+    r = CliRunner().invoke(app, ["evaluate", "--checkpoint", str(tmp_path / "m" / "pose.pt"), "--dataset", str(ds),
+                                 "--out", str(tmp_path / "ev"), "--gt-boxes"])
+    assert r.exit_code == 0, r.output
+    m = json.loads((tmp_path / "ev" / "metrics.json").read_text())
+    s = m["summary"]["posecnn"]
+    assert s["n"] == 3 and 0 <= s["acc_2cm"] <= 1 and 0 <= s["auc"] <= 100 and m["boxes"] == "gt"
+    assert (tmp_path / "ev" / "accuracy_curve.png").stat().st_size > 1000
+    r = CliRunner().invoke(app, ["evaluate", "--checkpoint", str(tmp_path / "nope.pt"), "--dataset", str(ds),
+                                 "--out", str(tmp_path / "ev2")])
+    assert r.exit_code != 0
