@@ -298,6 +298,22 @@ class PoseConfig(Strict):
     train: TrainConfig = TrainConfig()
 
 
+class SelfposeConfig(Strict):
+    """The whole configuration of one selfpose run."""
+
+    seed: int = 0
+    workdir: Path = Path("outputs")
+    sim: SimConfig = SimConfig()
+    online: OnlineConfig = OnlineConfig()
+    annotate: AnnotateConfig = AnnotateConfig()
+    pose: PoseConfig = PoseConfig()
+
+    def digest(self) -> str:
+        """Content hash (sha256 hex, 16 chars) of the canonical JSON of this config."""
+        payload = json.dumps(self.model_dump(mode="json"), sort_keys=True)
+        return hashlib.sha256(payload.encode()).hexdigest()[:16]
+
+
 def format_validation_error(err: ValidationError, source: str) -> str:
     """One line per problem: ``source: dotted.key.path: message``."""
     lines = []
