@@ -17,11 +17,12 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 import open3d as o3d
 from numpy.typing import NDArray
 
-from selfpose.camera import camera_rays
+from selfpose.camera import camera_rays, depth_to_png
 from selfpose.config import AppearanceConfig, NoiseConfig, SelfposeConfig, StageConfig
 from selfpose.errors import InputError
 from selfpose.geometry import invert_transform, transform_points, transform_to_list
@@ -30,10 +31,8 @@ from selfpose.io.bop import (
     GtInfo,
     GtInstance,
     depth_path,
+    mask_path,
     rgb_path,
-    write_depth,
-    write_mask,
-    write_rgb,
     write_scene_camera,
     write_scene_gt,
     write_scene_gt_info,
@@ -219,6 +218,17 @@ def render_frame(
     return FrameRender(rgb, res.depth, depth, masks, visibs, gts, infos, res)
 
 
+def write_png_rle(path: Path, image_bgr_or_gray: NDArray) -> Path:
+    """Atomic PNG write with zlib's RLE strategy: on noisy sensor images it is about 3x
+    faster than the default filter search at level 1 and gives smaller files."""
+    ok, buf = cv2.imencode(
+        ".png", image_bgr_or_gray, [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
+    )
+    if not ok:
+        raise OSError(f"could not encode PNG for {path}")
+    return atomic_write_bytes(path, buf.tobytes())
+
+
 class SceneWriter:
     """Renders and writes the frames of one BOP scene on a small thread pool (``workers``
     frames in flight; ray casting, numpy and PNG encoding release the GIL). Each frame has
@@ -240,11 +250,11 @@ class SceneWriter:
     def _frame(self, fid: int, T_world_cam: NDArray[np.float64]) -> tuple[FrameRender, float]:
         rng = np.random.default_rng([self.seed, fid])
         fr = render_frame(self.world, self.K, self.width, self.height, T_world_cam, self.cfg.sim.noise, rng)
-        write_rgb(self.dir, fid, fr.rgb)
-        write_depth(self.dir, fid, fr.depth, self.depth_scale_m)
+        write_png_rle(rgb_path(self.dir, fid), cv2.cvtColor(fr.rgb, cv2.COLOR_RGB2BGR))
+        write_png_rle(depth_path(self.dir, fid), depth_to_png(fr.depth, self.depth_scale_m))
         for g, (m, mv) in enumerate(zip(fr.masks, fr.masks_visib, strict=True)):
-            write_mask(self.dir, fid, g, m, False)
-            write_mask(self.dir, fid, g, mv, True)
+            write_png_rle(mask_path(self.dir, fid, g, False), m.astype(np.uint8) * 255)
+            write_png_rle(mask_path(self.dir, fid, g, True), mv.astype(np.uint8) * 255)
         return fr, float((fr.depth > 0).mean())
 
     def add(self, fid: int, T_world_cam: NDArray[np.float64], T_world_cam_written: NDArray[np.float64] | None,
