@@ -1,6 +1,7 @@
 """Generator throughput (frames/s) at 320x288: a captured sequence of 100 frames (robot +
 3 distractors) and physics training scenes (robot + 2-5 distractors), with and without
-the one-off physics drop. Writes ``results/synth.{json,md}``."""
+the one-off physics drop, and the CPU time per frame (the machine is shared: wall-clock
+rates depend on its load). Writes ``results/synth.{json,md}``."""
 
 from __future__ import annotations
 
@@ -25,13 +26,14 @@ from selfpose.sim.trajectory import head_mounted_trajectory, random_training_cam
 N_FRAMES = 100
 
 
-def _time_scene(cfg, world, cams, out: Path) -> float:
+def _time_scene(cfg, world, cams, out: Path) -> tuple[float, float]:
+    """(wall seconds, CPU seconds of this process, all threads) to render and write."""
     writer = SceneWriter(out, world, cfg, seed=0)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for fid, T in enumerate(cams):
         writer.add(fid, T, T, keep_gt_camera=True)
     writer.close()
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, time.process_time() - c0
 
 
 def main() -> None:
@@ -53,7 +55,7 @@ def main() -> None:
                     world = _drop_world(models, 4, rng, c.sim.physics_steps, c.sim.train.appearance, False, 3.3)
                     cams = random_training_cameras(c.sim.train, rng, world.targets[0][1][:3, 3], N_FRAMES)
                 setup = time.perf_counter() - t0
-                render = _time_scene(c, world, cams, Path(tmp) / f"{kind}_{workers}")
+                render, cpu = _time_scene(c, world, cams, Path(tmp) / f"{kind}_{workers}")
                 records.append(
                     {
                         "sequence": kind,
@@ -64,11 +66,14 @@ def main() -> None:
                         "render_write_s": render,
                         "fps_render_write": N_FRAMES / render,
                         "fps_incl_physics": N_FRAMES / (render + setup),
+                        # CPU time per frame: the load-independent cost; 2 idle cores give
+                        # at most 2000 / cpu_ms_per_frame frames/s.
+                        "cpu_ms_per_frame": 1000 * cpu / N_FRAMES,
                     }
                 )
                 print(records[-1], flush=True)
     cols = ["sequence", "resolution", "frames", "workers", "physics_setup_s", "render_write_s",
-            "fps_render_write", "fps_incl_physics"]
+            "fps_render_write", "fps_incl_physics", "cpu_ms_per_frame"]
     write_results("synth", records, markdown(records, cols))
 
 
