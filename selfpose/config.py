@@ -25,6 +25,11 @@ class Strict(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
+    def digest(self) -> str:
+        """Content hash (sha256 hex, 16 chars) of this section's canonical JSON: cache keys use it."""
+        payload = json.dumps(self.model_dump(mode="json"), sort_keys=True)
+        return hashlib.sha256(payload.encode()).hexdigest()[:16]
+
 
 class CameraConfig(Strict):
     """Pinhole camera of the simulated depth sensor (depth and RGB aligned), pixels."""
@@ -176,11 +181,6 @@ class AnnotateConfig(Strict):
             raise ValueError("depth_min_m must be below depth_max_m")
         return self
 
-    def digest(self) -> str:
-        """Content hash (sha256 hex, 16 chars) of this section: the stage cache keys use it."""
-        payload = json.dumps(self.model_dump(mode="json"), sort_keys=True)
-        return hashlib.sha256(payload.encode()).hexdigest()[:16]
-
 
 class SimConfig(Strict):
     """Everything the simulator (``selfpose synth``) needs."""
@@ -197,38 +197,6 @@ class SimConfig(Strict):
     )
     physics_steps: int = Field(1500, gt=0, description="MuJoCo steps (2 ms) to let objects settle")
     write_workers: int = Field(2, ge=1, description="threads writing PNGs")
-
-
-class RegistrationConfig(Strict):
-    """GT-free global registration (FPFH + RANSAC) of a model against a depth frame."""
-
-    voxel_m: float = Field(0.02, gt=0, description="downsampling voxel for FPFH")
-    remove_plane: bool = Field(True, description="drop the dominant plane (floor/table) first")
-    plane_distance_m: float = Field(0.012, gt=0)
-    max_range_m: float = Field(4.0, gt=0, description="ignore depth beyond this")
-    ransac_iterations: int = Field(60000, gt=0)
-    ransac_confidence: float = Field(0.999, gt=0, le=1)
-    attempts: int = Field(3, ge=1, description="RANSAC runs (seeds); best by depth agreement")
-    seed: int = 0
-
-
-class OnlineConfig(Strict):
-    """Per-frame tracking for the AR overlay (``selfpose overlay``): ICP from the previous
-    pose, quality gates that declare the track lost, and re-detection."""
-
-    model_spacing_m: float = Field(0.012, gt=0, description="spacing of the model's visible-surface ICP target points")
-    max_source_points: int = Field(2500, gt=50, description="frame points used by ICP")
-    roi_stride: int = Field(2, ge=1, description="pixel stride inside the object's image box")
-    crop_margin_m: float = Field(0.02, ge=0, description="bounding-box margin for frame points")
-    icp_distances_m: tuple[float, ...] = Field((0.04, 0.015), min_length=1)
-    icp_iterations: int = Field(15, gt=0, description="per distance level")
-    agree_tol_m: float = Field(0.02, gt=0, description="|measured - model| depth to agree")
-    min_visible_px: int = Field(300, ge=1, description="model pixels in view to track at all")
-    min_agreement: float = Field(0.55, ge=0, le=1, description="agreeing share of valid model px")
-    min_fitness: float = Field(0.3, ge=0, le=1)
-    max_rmse_m: float = Field(0.012, gt=0)
-    redetect_every: int = Field(1, ge=1, description="while lost, try detection every N frames")
-    registration: RegistrationConfig = RegistrationConfig()
 
 
 class DetectorConfig(Strict):
@@ -298,20 +266,47 @@ class PoseConfig(Strict):
     train: TrainConfig = TrainConfig()
 
 
+class RegistrationConfig(Strict):
+    """GT-free global registration (FPFH + RANSAC) of a model against a depth frame."""
+
+    voxel_m: float = Field(0.02, gt=0, description="downsampling voxel for FPFH")
+    remove_plane: bool = Field(True, description="drop the dominant plane (floor/table) first")
+    plane_distance_m: float = Field(0.012, gt=0)
+    max_range_m: float = Field(4.0, gt=0, description="ignore depth beyond this")
+    ransac_iterations: int = Field(60000, gt=0)
+    ransac_confidence: float = Field(0.999, gt=0, le=1)
+    attempts: int = Field(3, ge=1, description="RANSAC runs (seeds); best by depth agreement")
+    seed: int = 0
+
+
+class OnlineConfig(Strict):
+    """Per-frame tracking for the AR overlay (``selfpose overlay``): ICP from the previous
+    pose, quality gates that declare the track lost, and re-detection."""
+
+    model_spacing_m: float = Field(0.012, gt=0, description="spacing of the model's visible-surface ICP target points")
+    max_source_points: int = Field(2500, gt=50, description="frame points used by ICP")
+    roi_stride: int = Field(2, ge=1, description="pixel stride inside the object's image box")
+    crop_margin_m: float = Field(0.02, ge=0, description="bounding-box margin for frame points")
+    icp_distances_m: tuple[float, ...] = Field((0.04, 0.015), min_length=1)
+    icp_iterations: int = Field(15, gt=0, description="per distance level")
+    agree_tol_m: float = Field(0.02, gt=0, description="|measured - model| depth to agree")
+    min_visible_px: int = Field(300, ge=1, description="model pixels in view to track at all")
+    min_agreement: float = Field(0.55, ge=0, le=1, description="agreeing share of valid model px")
+    min_fitness: float = Field(0.3, ge=0, le=1)
+    max_rmse_m: float = Field(0.012, gt=0)
+    redetect_every: int = Field(1, ge=1, description="while lost, try detection every N frames")
+    registration: RegistrationConfig = RegistrationConfig()
+
+
 class SelfposeConfig(Strict):
     """The whole configuration of one selfpose run."""
 
     seed: int = 0
     workdir: Path = Path("outputs")
     sim: SimConfig = SimConfig()
-    online: OnlineConfig = OnlineConfig()
     annotate: AnnotateConfig = AnnotateConfig()
+    online: OnlineConfig = OnlineConfig()
     pose: PoseConfig = PoseConfig()
-
-    def digest(self) -> str:
-        """Content hash (sha256 hex, 16 chars) of the canonical JSON of this config."""
-        payload = json.dumps(self.model_dump(mode="json"), sort_keys=True)
-        return hashlib.sha256(payload.encode()).hexdigest()[:16]
 
 
 def format_validation_error(err: ValidationError, source: str) -> str:
