@@ -26,8 +26,8 @@ sim:
 # Learned models: sized to train in minutes on a 2-core CPU (pad-and-mask batches).
 pose:
   detector: {input_scale: 0.5, widths: [16, 32, 48, 64], epochs: 15, batch_size: 8}
-  model: {crop_size: 64, max_points: 384, baseline_points: 256, randla_dims: [16, 32, 64], knn: 12, refine_iterations: 2}
-  train: {epochs_predict: 20, epochs_refine: 6, batch_size: 8, lr: 0.001, num_threads: 2}
+  model: {crop_size: 64, max_points: 256, baseline_points: 256, randla_dims: [16, 32, 64], knn: 12, refine_iterations: 2}
+  train: {epochs_predict: 30, epochs_refine: 8, batch_size: 8, lr: 0.002, refine_lr: 0.001, num_threads: 2}
 # Annotation module (stages 1-7): camera poses from SLAM by default; lengths in metres.
 annotate: {camera_poses: slam, refine_camera_poses: 2}
 

@@ -1,0 +1,197 @@
+"""Learned models on the synthetic captured stages (DESIGN.md §7, paper §3.3 / Table 3).
+
+- 6DPoseCNN vs the DenseFusion-style baseline, both trained on the same 80 % of the
+  captured-stage frames (GT labels) and tested on the other 20 % (the paper: about 986 /
+  247 frames at full scale): ADD(-S) < 2 cm and AUC, with detector boxes and GT boxes.
+- Domain gap: a model trained on the physics simulation alone, tested on the same frames.
+- Inference latency, detector + pose + refiner, one object, 320x288 (median ms).
+- Training throughput (samples/s) and pad-and-mask batches vs batch-1 gradient accumulation.
+
+``python -m benchmarks.bench_pose [--dataset DIR] [--config FILE] [--max-frames N] [--epochs E R]``;
+without ``--dataset`` the dataset is simulated with the config first. Writes
+``results/pose.{json,md}`` and the accuracy/loss plots under ``results/pose/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from benchmarks.common import RESULTS_DIR, markdown, write_results
+from selfpose.config import load_config
+from selfpose.io.models import load_models
+from selfpose.pose.data import (
+    PoseCropDataset,
+    build_crop_items,
+    build_detection_items,
+    collate_pose,
+    list_scenes,
+    read_bop_frames,
+)
+from selfpose.pose.evaluate import (
+    evaluate_detection,
+    evaluate_pose,
+    plot_accuracy_curves,
+    plot_loss_curves,
+)
+from selfpose.pose.inference import PoseEstimator
+from selfpose.pose.train import (
+    POSE_FORMAT,
+    PoseSystem,
+    _predict_step,
+    load_checkpoint,
+    split_frames,
+    train_detector,
+    train_pose,
+)
+
+
+def _train_models(name, train_frames, val_frames, models, pc, out: Path, baseline: bool, detector: bool):
+    obj_ids = sorted({i.obj_id for f in train_frames for i in f.instances if i.obj_id in models})
+    det_path = None
+    t0 = time.perf_counter()
+    if detector:
+        det_path = train_detector(build_detection_items(train_frames, obj_ids, pc.detector.input_scale),
+                                  build_detection_items(val_frames, obj_ids, pc.detector.input_scale),
+                                  obj_ids, pc.detector, pc.train, out / "detector.pt", resume=False)
+    t_det = time.perf_counter() - t0
+    tr = build_crop_items(train_frames, pc.model, pc.train, pc.train.seed, train=True, obj_ids=obj_ids)
+    va = build_crop_items(val_frames, pc.model, pc.train, pc.train.seed + 1, train=False, obj_ids=obj_ids)
+    t0 = time.perf_counter()
+    pose_path = train_pose(tr, va, models, pc.model, pc.train, out / "pose.pt", baseline=baseline, resume=False,
+                           callback=lambda r: print(f"  {name} {r.stage} {r.epoch}: loss {r.train_loss:.4f} "
+                                                    f"{ {k: round(v, 4) for k, v in r.metrics.items()} } "
+                                                    f"{r.samples_per_s:.0f}/s", flush=True))
+    t_pose = time.perf_counter() - t0
+    return pose_path, det_path, t_det, t_pose, len(tr)
+
+
+def _latency(est: PoseEstimator, frames, n: int = 40) -> dict[str, float]:
+    f = frames[0]
+    for _ in range(3):
+        est.predict(f.rgb, f.depth_m, f.K)
+    tt, td = [], []
+    for i in range(n):
+        g = frames[i % len(frames)]
+        t0 = time.perf_counter()
+        est.detect(g.rgb)
+        t1 = time.perf_counter()
+        est.predict(g.rgb, g.depth_m, g.K)
+        t2 = time.perf_counter()
+        td.append(t1 - t0)
+        tt.append(t2 - t1)
+    return {"latency_ms_median": 1000 * float(np.median(tt)), "latency_ms_p90": 1000 * float(np.percentile(tt, 90)),
+            "detector_ms_median": 1000 * float(np.median(td)), "threads": torch.get_num_threads()}
+
+
+def _batching(train_frames, models, pc, n_steps: int = 12) -> dict[str, float]:
+    """Samples/s of one optimiser step on B padded crops vs B batch-1 steps accumulated."""
+    items = build_crop_items(train_frames[:64], pc.model, pc.train, 0, train=True)
+    obj_ids = sorted({it.obj_id for it in items})
+    ds = PoseCropDataset(items, models, obj_ids, pc.model, pc.train, train=True)
+    sys_ = PoseSystem("posecnn", pc.model, obj_ids)
+    B = pc.train.batch_size
+    out = {}
+    for mode in ("pad_and_mask", "accumulate_batch1"):
+        t0 = time.perf_counter()
+        n = 0
+        for s in range(n_steps):
+            samples = [ds[(s * B + k) % len(ds)] for k in range(B)]
+            groups = [samples] if mode == "pad_and_mask" else [[x] for x in samples]
+            for g in groups:
+                loss = _predict_step(sys_, collate_pose(g), pc.model) * (len(g) / B)
+                loss.backward()
+            sys_.zero_grad(set_to_none=True)
+            n += B
+        out[f"{mode}_samples_per_s"] = n / (time.perf_counter() - t0)
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--dataset", type=Path, default=None)
+    ap.add_argument("--config", type=Path, default=None, help="default configs/default.yaml")
+    ap.add_argument("--max-frames", type=int, default=None, help="frames per scene (smaller scale)")
+    ap.add_argument("--epochs", type=int, nargs=2, default=None, metavar=("PREDICT", "REFINE"))
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args(argv)
+    cfg = load_config(args.config)
+    if args.epochs:
+        cfg = cfg.model_copy(update={"pose": cfg.pose.model_copy(update={"train": cfg.pose.train.model_copy(
+            update={"epochs_predict": args.epochs[0], "epochs_refine": args.epochs[1]})})})
+    pc = cfg.pose
+    torch.set_num_threads(args.threads)
+    tmp = tempfile.TemporaryDirectory(prefix="bench_pose_")
+    work = Path(tmp.name)
+    ds = args.dataset
+    if ds is None:
+        from selfpose.sim.scene import generate_dataset
+
+        ds = work / "dataset"
+        generate_dataset(cfg, ds, ds / "models", train=True, stages=True, show_progress=False)
+    scenes = list_scenes(ds)
+    stages = [s for s in scenes if not s.startswith("sim_")]
+    sims = [s for s in scenes if s.startswith("sim_")]
+    models = load_models(ds / "models")
+    stage_frames = list(read_bop_frames(ds, stages, args.max_frames))
+    train_f, test_f = split_frames(stage_frames, 0.2, cfg.seed)
+    fit_f, val_f = split_frames(train_f, pc.train.val_fraction, cfg.seed + 1)
+    sim_frames = list(read_bop_frames(ds, sims, args.max_frames))
+    sim_fit, sim_val = split_frames(sim_frames, pc.train.val_fraction, cfg.seed + 1)
+    print(f"stages {stages}: {len(train_f)} train / {len(test_f)} test frames; sim {sims}: {len(sim_frames)}", flush=True)
+    out_dir = RESULTS_DIR / "pose"
+    runs = {
+        "6DPoseCNN": (fit_f, val_f, False, True),
+        "DenseFusion-style": (fit_f, val_f, True, False),
+        "6DPoseCNN sim-only": (sim_fit, sim_val, False, True),
+    }
+    records, curves, hists, estimators = [], {}, {}, {}
+    for name, (fr, va, baseline, det) in runs.items():
+        wd = work / name.replace(" ", "_")
+        pose_path, det_path, t_det, t_pose, n_crops = _train_models(name, fr, va, models, pc, wd, baseline, det)
+        if det_path is None:  # the baseline uses the 6DPoseCNN run's detector (same train frames)
+            det_path = work / "6DPoseCNN" / "detector.pt"
+        est = PoseEstimator.load(pose_path, det_path)
+        estimators[name] = est
+        hist = load_checkpoint(pose_path, POSE_FORMAT)["history"]
+        hists[name] = hist
+        thr = [r["samples_per_s"] for r in hist if r["stage"] == "predict"]
+        rec = {"model": name, "train_frames": len(fr), "train_crops": n_crops, "test_frames": len(test_f),
+               "train_pose_s": t_pose, "train_detector_s": t_det,
+               "train_samples_per_s": float(np.median(thr)) if thr else 0.0}
+        for boxes in ("detector", "gt"):
+            res = evaluate_pose(est, test_f, models, use_gt_boxes=boxes == "gt")
+            s = res.summary()
+            rec.update({f"acc2cm_{boxes}": 100 * s["acc_2cm"], f"auc_{boxes}": s["auc"],
+                        f"mean_cm_{boxes}": 100 * s["mean_m"], f"missed_{boxes}": s["missed"]})
+            curves[f"{name} ({boxes} boxes)"] = res.errors
+        if det:
+            d = evaluate_detection(est, test_f)
+            rec.update({"box_ap50": d["ap50"], "box_mean_iou": d["mean_iou"]})
+        records.append(rec)
+        print(rec, flush=True)
+    records[0].update(_latency(estimators["6DPoseCNN"], test_f))
+    records[0].update(_batching(fit_f, models, pc))
+    records[0]["auc_gain_vs_baseline"] = records[0]["auc_detector"] - records[1]["auc_detector"]
+    records[2]["domain_gap_auc"] = records[0]["auc_detector"] - records[2]["auc_detector"]
+    out_dir.mkdir(parents=True, exist_ok=True)
+    plot_accuracy_curves(curves, out_dir / "accuracy_curve.png", "captured stages, test split")
+    plot_loss_curves(hists, out_dir / "loss_curve.png")
+    cols = ["model", "train_frames", "test_frames", "acc2cm_detector", "auc_detector", "acc2cm_gt", "auc_gt",
+            "mean_cm_detector", "box_ap50", "box_mean_iou", "train_samples_per_s", "train_pose_s"]
+    extra = [{"model": records[0]["model"], **{k: v for k, v in records[0].items() if k not in cols}}]
+    table = markdown(records, cols) + "\n\n" + markdown(extra, list(extra[0].keys()))
+    table += f"\n\nconfig: {args.config or 'configs/default.yaml'}; max frames per scene: {args.max_frames}; " \
+             f"epochs {pc.train.epochs_predict}+{pc.train.epochs_refine}; threads {args.threads}\n"
+    write_results("pose", records, table)
+    print(table)
+    tmp.cleanup()
+
+
+if __name__ == "__main__":
+    main()
