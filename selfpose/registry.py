@@ -145,3 +145,19 @@ def download_source(source: str, dst: str | Path | None = None) -> Path:
 
     client()
     return Path(mlflow.artifacts.download_artifacts(artifact_uri=source, dst_path=None if dst is None else str(dst)))
+
+
+def find_version_by_tag(name: str, key: str, value: str) -> ModelVersionRef | None:
+    """The newest version of ``name`` with tag ``key`` = ``value``, or None."""
+    from mlflow.exceptions import MlflowException
+
+    c = client()
+    try:
+        versions = c.search_model_versions(f"name = '{name}'")
+    except MlflowException:
+        return None
+    hits = [v for v in versions if (v.tags or {}).get(key) == value]
+    if not hits:
+        return None
+    v = max(hits, key=lambda v: int(v.version))
+    return ModelVersionRef(name=name, version=int(v.version), source=v.source, run_id=v.run_id)

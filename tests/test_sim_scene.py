@@ -53,7 +53,8 @@ def _scenes(out: Path) -> list[Path]:
 def test_layout_and_frames_table(dataset: tuple[Path, Path]) -> None:
     out, table_path = dataset
     names = [p.name for p in _scenes(out)]
-    assert names == ["sim_0000", "sim_0001", "stage1", "stage2"]
+    sims = [f"sim_{i:04d}" for i in range(CFG.sim.train.n_scenes)]
+    assert names == sims + [s.name for s in CFG.sim.stages] == sims + ["stage1", "stage2"]
     assert (out / "models" / "obj_000001.ply").read_bytes() == (SHIPPED_MODELS_DIR / "obj_000001.ply").read_bytes()
     table = read_table(table_path, FRAMES)
     n_expected = CFG.sim.train.n_scenes * CFG.sim.train.frames_per_scene + sum(s.n_frames for s in CFG.sim.stages)

@@ -27,10 +27,15 @@ def _root() -> None:
     otherwise collapse a single command into the bare program)."""
 
 # Each verb module registers its commands on ``app`` when imported.
-from selfpose.cli import synth  # noqa: E402,F401
-from selfpose.cli import annotate  # noqa: E402,F401
-from selfpose.cli import overlay  # noqa: E402,F401
-from selfpose.cli import train  # noqa: E402,F401
+from selfpose.cli import (  # noqa: E402
+    annotate,
+    overlay,
+    selflearn,
+    synth,
+    train,
+)
+
+__all__ = ["annotate", "overlay", "selflearn", "synth", "train", "app", "main"]
 
 
 def main() -> None:

@@ -326,11 +326,11 @@ def _drop_world(
     rng: np.random.Generator,
     steps: int,
     appearance: AppearanceConfig,
-    upright_targets: bool,
+    upright_probability: float,
     room_half_m: float,
 ) -> World:
     distractors = [make_distractor(rng) for _ in range(n_distractors)]
-    upright = [upright_targets or bool(rng.random() < 0.6) for _ in models] + [False] * n_distractors
+    upright = [upright_probability >= 1 or bool(rng.random() < upright_probability) for _ in models] + [False] * n_distractors
     poses = drop_objects([m.vertices for m in models] + [d.vertices for d in distractors], rng, steps, upright)
     n = len(models)
     return build_world(models, poses[:n], distractors, poses[n:], rng, appearance, room_half_m)
@@ -354,7 +354,7 @@ def _training_scenes(
         app = tc.appearance.model_copy(update={"light_intensity": float(rng.uniform(*tc.light_intensity))})
         n_d = int(rng.integers(tc.n_distractors[0], tc.n_distractors[1] + 1))
         half = max(3.0, tc.camera_distance_m[1] + 0.8)
-        world = _drop_world(models, n_d, rng, cfg.sim.physics_steps, app, False, float(rng.uniform(half, half + 1.0)))
+        world = _drop_world(models, n_d, rng, cfg.sim.physics_steps, app, tc.upright_probability, float(rng.uniform(half, half + 1.0)))
         centre = world.targets[0][1][:3, 3]
         cams = random_training_cameras(tc, rng, centre, tc.frames_per_scene)
         scene_dir = dataset_dir / "scenes" / f"sim_{i:04d}"
@@ -372,7 +372,7 @@ def _stage_scene(
     models = _scene_models(models_dir)
     rng = np.random.default_rng([stage.seed, 77])
     half = max(3.0, stage.radius_m[1] + 1.0)
-    world = _drop_world(models, stage.n_distractors, rng, cfg.sim.physics_steps, stage.appearance, True, half)
+    world = _drop_world(models, stage.n_distractors, rng, cfg.sim.physics_steps, stage.appearance, 1.0, half)
     centre = np.mean([T[:3, 3] for _, T in world.targets], axis=0)
     gt_cams = head_mounted_trajectory(stage, centre)
     dev = device_poses(gt_cams, stage.device_drift_m_per_frame, stage.device_drift_deg_per_frame, stage.seed + 1)

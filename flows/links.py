@@ -1,0 +1,25 @@
+"""Links between a Prefect flow run and its MLflow parent run, both ways."""
+
+from __future__ import annotations
+
+from prefect.artifacts import create_link_artifact
+from prefect.client.orchestration import get_client
+from prefect.runtime import flow_run
+
+from selfpose.selflearn.tracking import run_url, set_tags
+
+
+def link_runs(mlflow_run_id: str, key: str) -> dict[str, str]:
+    """Tag the MLflow run with the current Prefect flow run (id, name, UI URL) and publish
+    a Prefect link artifact pointing at the MLflow run. Returns the ids and URLs."""
+    prefect_id = str(flow_run.id)
+    prefect_url = flow_run.ui_url or ""
+    url = run_url(mlflow_run_id)
+    set_tags(mlflow_run_id, {"prefect.flow_run_id": prefect_id, "prefect.flow_run_name": flow_run.name,
+                             "prefect.flow_run_url": prefect_url})
+    with get_client(sync_client=True) as client:
+        run = client.read_flow_run(flow_run.id)
+        client.update_flow_run(flow_run.id, tags=sorted({*run.tags, f"mlflow-run:{mlflow_run_id}"}))
+    create_link_artifact(link=url, link_text=f"MLflow run {mlflow_run_id}", key=f"mlflow-{key}",
+                         description="the MLflow parent run of this flow run")
+    return {"prefect_flow_run_id": prefect_id, "prefect_flow_run_url": prefect_url, "mlflow_run_url": url}

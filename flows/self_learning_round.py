@@ -1,0 +1,206 @@
+"""Prefect flow: one self-learning round (``selfpose round``), one flow run.
+
+annotate the new scenes with the champion models (stages 1-7) -> split the
+pseudo-labelled frames 2/3 : 1/3 (seeded, saved) -> evaluate the champion on the test
+third -> fine-tune on the two thirds -> evaluate again -> register the new versions ->
+move ``champion`` only if the test AUC improved, recording the decision and why.
+
+Every heavy step is a task cached on its inputs' content: re-running a finished round
+reuses everything, and a round that failed in a step resumes there (run it again with
+the same parameters) without redoing the finished stages. MLflow: one parent run,
+nested runs per step, run ids passed explicitly.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any, Literal
+
+from prefect import flow
+from prefect.artifacts import create_markdown_artifact
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from flows.annotate import annotate_flow
+from flows.bootstrap import _eval_metrics
+from flows.links import link_runs
+from selfpose.config import SelfposeConfig, format_validation_error, load_config
+from selfpose.errors import InputError
+from selfpose.io.files import atomic_write_json
+from selfpose.io.models import load_models_info
+from selfpose.selflearn.tracking import git_commit
+from tasks.selflearn import (
+    champion_task,
+    evaluate_task,
+    log_dataset_task,
+    log_task,
+    promote_task,
+    register_task,
+    split_task,
+    start_run_task,
+    train_task,
+)
+
+
+class RoundParams(BaseModel):
+    """Parameters of a round, validated before any work starts."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    scenes: list[Path] = Field(min_length=1, description="BOP scene folders of newly captured data")
+    models_dir: Path
+    alias: str = Field("champion", min_length=1, description="registry alias of the models to start from")
+    config_path: Path | None = None
+    out_dir: Path | None = None
+    camera_poses: Literal["device", "slam"] | None = None
+
+    @field_validator("scenes")
+    @classmethod
+    def _scenes_exist(cls, v: list[Path]) -> list[Path]:
+        for s in v:
+            if not (s / "scene_camera.json").is_file():
+                raise ValueError(f"{s} is not a BOP scene (no scene_camera.json)")
+        if len({s.resolve().name for s in v}) != len(v):
+            raise ValueError("scene folder names must be distinct (they are the scene ids)")
+        return v
+
+    @field_validator("models_dir")
+    @classmethod
+    def _models_exist(cls, v: Path) -> Path:
+        if not (v / "models_info.json").is_file():
+            raise ValueError(f"{v} is not a BOP models folder (no models_info.json)")
+        return v
+
+    def digest(self) -> str:
+        """Hash of the parameters (scene paths resolved): names the round's folder."""
+        payload = json.dumps(self.model_dump(mode="json"), sort_keys=True)
+        return hashlib.sha256(payload.encode()).hexdigest()[:12]
+
+
+def validate_round(params: dict[str, Any]) -> tuple[RoundParams, SelfposeConfig]:
+    """Validate round parameters and the config; InputError with the key path if bad."""
+    try:
+        p = RoundParams.model_validate(params)
+    except ValidationError as err:
+        raise InputError("round parameters", format_validation_error(err, "round").removeprefix("round: ")) from None
+    return p, load_config(p.config_path)
+
+
+def finetune_config(cfg: SelfposeConfig) -> SelfposeConfig:
+    """The config of the fine-tuning step: the round's epochs and learning rate."""
+    train = cfg.pose.train.model_copy(update={"epochs_predict": cfg.round.finetune_epochs_predict,
+                                              "epochs_refine": cfg.round.finetune_epochs_refine,
+                                              "lr": cfg.round.finetune_lr})
+    return cfg.model_copy(update={"pose": cfg.pose.model_copy(update={"train": train})})
+
+
+@flow(name="self-learning-round", validate_parameters=False)
+def self_learning_round(scenes: list[str], models_dir: str, alias: str = "champion", config_path: str | None = None,
+                        out_dir: str | None = None, camera_poses: str | None = None) -> dict[str, Any]:
+    """One round over ``scenes`` starting from the ``alias`` models. Returns the summary
+    (also ``ROUND_DIR/summary.json``): AUC before/after, the decision and its reason."""
+    p, cfg = validate_round({"scenes": scenes, "models_dir": models_dir, "alias": alias,
+                             "config_path": config_path, "out_dir": out_dir, "camera_poses": camera_poses})
+    rc = cfg.round
+    round_dir = (p.out_dir or cfg.workdir / "rounds" / f"round-{p.digest()}").resolve()
+    obj_ids = sorted(load_models_info(p.models_dir))
+    exp = rc.experiment
+
+    parent = start_run_task(exp, f"round {round_dir.name}", tags={"selfpose.kind": "round"})
+    links = link_runs(parent, "round")
+    log_task(parent, params={"config": cfg.model_dump(mode="json"), "seed": cfg.seed, "git_commit": git_commit(),
+                             "scenes": [str(s) for s in p.scenes], "alias": p.alias, "obj_ids": obj_ids},
+             end=False)
+    champ = champion_task(obj_ids, p.alias, str(round_dir / "champion"))
+    log_task(parent, tags={"champion.pose_version": champ["pose_version"],
+                           "champion.detector_version": champ.get("detector_version")}, end=False)
+
+    annotated, versions = [], []
+    for scene in p.scenes:
+        sid = scene.resolve().name
+        run = start_run_task(exp, f"annotate {sid}", parent)
+        out = round_dir / "annotations" / sid
+        summary = annotate_flow(str(scene), str(p.models_dir), str(out), camera_poses=p.camera_poses,
+                                cfg=cfg.annotate, pose_checkpoint=champ["pose_checkpoint"],
+                                detector_checkpoint=champ.get("detector_checkpoint"))
+        labels = summary["tables"]["labels"]
+        log_dataset_task(run, f"labels-{sid}", labels, "training")
+        arts = [str(out / "summary.json")] + [str(f) for f in (out / "fused_cloud.ply",) if f.is_file()]
+        log_task(run, metrics=_flat_numbers(summary), artifacts=arts + [labels["path"]])
+        annotated.append({"scene_id": sid, "scene_dir": str(scene.resolve()), "labels_dir": str(out)})
+        versions.append(labels["version"])
+
+    run = start_run_task(exp, "split", parent)
+    split = split_task(annotated, versions, str(p.models_dir), str(round_dir), rc.split_seed)
+    log_dataset_task(run, "split", split["split"], "split")
+    log_task(run, params={"train_fraction": rc.train_fraction, "split_seed": rc.split_seed,
+                          "test_labels": split["test_labels"]},
+             metrics={"n_train": split["n_train"], "n_test": split["n_test"]}, artifacts=[split["split"]["path"]])
+
+    ds, test = split["dataset_dir"], split["test_scenes"]
+    run = start_run_task(exp, "evaluate-before", parent)
+    before = evaluate_task(champ["pose_checkpoint"], champ.get("detector_checkpoint"), ds, test,
+                           str(round_dir / "eval_before"), rc.eval_max_frames)
+    log_task(run, metrics=_eval_metrics(before), artifacts=[before["metrics_path"], before["curve_path"]])
+
+    run = start_run_task(exp, "fine-tune", parent)
+    ft_cfg = finetune_config(cfg)
+    ft = train_task(ft_cfg, ds, split["train_scenes"], str(round_dir / "finetune"),
+                    init_checkpoint=champ["pose_checkpoint"], init_detector=champ.get("detector_checkpoint"),
+                    detector=rc.finetune_detector and champ.get("detector_checkpoint") is not None)
+    log_task(run, params={"train": ft_cfg.pose.train.model_dump(mode="json")},
+             metrics={"n_train_frames": ft["n_train_frames"], "seconds": ft["seconds"]},
+             history=ft["history"], artifacts=[ft["loss_curve"]])
+
+    run = start_run_task(exp, "evaluate-after", parent)
+    after = evaluate_task(ft["pose_checkpoint"], ft["detector_checkpoint"], ds, test,
+                          str(round_dir / "eval_after"), rc.eval_max_frames)
+    log_task(run, metrics=_eval_metrics(after), artifacts=[after["metrics_path"], after["curve_path"]])
+
+    run = start_run_task(exp, "register", parent)
+    tags = {"round": round_dir.name, "test_auc": f"{after['auc']:.3f}"}
+    new = [register_task("pose", obj_ids, run, ft["pose_checkpoint"], ft["pose_digest"], tags)]
+    if ft["detector_checkpoint"] and ft["detector_checkpoint"] != champ.get("detector_checkpoint"):
+        new.append(register_task("detector", obj_ids, run, ft["detector_checkpoint"], ft["detector_digest"], tags))
+    decision = promote_task(new, before["auc"], after["auc"], rc.min_gain, run)
+    log_task(run)
+
+    summary = {"round_dir": str(round_dir), "scenes": [a["scene_id"] for a in annotated],
+               "label_versions": versions, "split": split, "champion": champ,
+               "auc_before": before["auc"], "auc_after": after["auc"],
+               "acc_2cm_before": before["acc_2cm"], "acc_2cm_after": after["acc_2cm"],
+               "registered": new, "decision": decision, "mlflow_parent_run_id": parent, **links}
+    atomic_write_json(round_dir / "summary.json", summary)
+    log_task(parent, metrics={"auc_before": before["auc"], "auc_after": after["auc"],
+                              "acc_2cm_before": before["acc_2cm"], "acc_2cm_after": after["acc_2cm"]},
+             tags={"promotion": "promoted" if decision["promote"] else "refused",
+                   "promotion_reason": decision["reason"]},
+             artifacts=[str(round_dir / "summary.json")])
+    create_markdown_artifact(key="round-summary", markdown=round_markdown(summary),
+                             description=f"self-learning round {round_dir.name}")
+    return summary
+
+
+def _flat_numbers(d: dict, prefix: str = "") -> dict[str, float]:
+    out: dict[str, float] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat_numbers(v, f"{prefix}{k}."))
+        elif isinstance(v, int | float) and not isinstance(v, bool):
+            out[f"{prefix}{k}"] = float(v)
+    return out
+
+
+def round_markdown(s: dict) -> str:
+    """The round's summary as Markdown (Prefect artifact and README-style report)."""
+    d = s["decision"]
+    return (
+        f"# Self-learning round {Path(s['round_dir']).name}\n\n"
+        f"| | AUC | ADD < 2 cm |\n|---|---|---|\n"
+        f"| champion, no fine-tuning | {s['auc_before']:.2f} | {100 * s['acc_2cm_before']:.1f} % |\n"
+        f"| fine-tuned | {s['auc_after']:.2f} | {100 * s['acc_2cm_after']:.1f} % |\n\n"
+        f"Split: {s['split']['n_train']} train / {s['split']['n_test']} test frames "
+        f"(test labels: {s['split']['test_labels']}).\n\n"
+        f"Decision: **{'promoted' if d['promote'] else 'refused'}**: {d['reason']}\n"
+    )

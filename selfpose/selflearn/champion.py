@@ -1,0 +1,67 @@
+"""The registered models a round starts from: download the ``champion`` (or any alias)
+detector and 6DPoseCNN of a set of objects from the MLflow registry."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from selfpose import registry
+from selfpose.errors import InputError
+
+
+def fetch_models(obj_ids: list[int], alias: str, download_dir: Path) -> dict:
+    """Write the ``alias`` versions of ``selfpose-pose-obj..`` and ``selfpose-detector-obj..``
+    to ``download_dir/{pose,detector}.pt``; returns paths and versions.
+
+    Raises InputError naming the registry when the pose model has no such alias (run
+    ``selfpose bootstrap`` first)."""
+    out: dict = {"alias": alias}
+    download_dir.mkdir(parents=True, exist_ok=True)
+    for kind in ("pose", "detector"):
+        name = registry.model_name(kind, obj_ids)
+        ref = registry.get_alias(name, alias)
+        if ref is None:
+            if kind == "detector":
+                out.update(detector_checkpoint=None, detector_version=None)
+                continue
+            raise InputError(
+                registry.tracking_uri(),
+                f"no '{alias}' version of registered model {name}: run `selfpose bootstrap` for these objects first",
+            )
+        path = download_dir / f"{kind}.pt"
+        torch.save(registry.load_checkpoint(ref.source), path)
+        out[f"{kind}_checkpoint"] = str(path)
+        out[f"{kind}_version"] = ref.version
+        out[f"{kind}_name"] = name
+    return out
+
+
+class LearnedAnnotator:
+    """The trained detector + 6DPoseCNN as annotation stages 2 and 3
+    (:class:`selfpose.annotate.protocols.BoxDetector` and ``PosePredictor``).
+
+    Stage 2 takes the detector's boxes; stage 3 crops each of them and predicts the pose,
+    confidence and the segmentation mask with the pose network and its refiner."""
+
+    def __init__(self, pose_checkpoint: str | Path, detector_checkpoint: str | Path | None = None) -> None:
+        from selfpose.pose.inference import PoseEstimator
+
+        self.estimator = PoseEstimator.load(pose_checkpoint, detector_checkpoint)
+
+    def detect(self, rgb, depth_m, K):  # noqa: ANN001 - the protocol documents the arrays
+        """Detector boxes of one frame, as annotation detections."""
+        from selfpose.annotate.protocols import Detection
+
+        return [Detection(d.obj_id, [float(v) for v in d.box], float(d.score)) for d in self.estimator.detect(rgb)]
+
+    def predict(self, rgb, depth_m, K, detections=()):  # noqa: ANN001
+        """Pose, confidence, mask and box per detection (the detector runs if none are given)."""
+        from selfpose.annotate.protocols import Prediction
+
+        boxes = [(d.obj_id, list(d.bbox)) for d in detections] if detections else None
+        return [
+            Prediction(p.obj_id, p.T_cam_obj, float(p.confidence) * float(p.score), p.mask, list(p.box))
+            for p in self.estimator.predict(rgb, depth_m, K, boxes=boxes)
+        ]

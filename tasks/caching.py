@@ -1,0 +1,62 @@
+"""Cache keys on input content: a re-run with the same inputs skips a finished task.
+
+A key is the sha256 of the task's name, the digest of the library code it runs, and a
+token per parameter: configs by their digest, table references by their content
+version, folders and files by the digest of their bytes, anything else by ``repr``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from typing import Any
+
+from prefect.context import TaskRunContext
+
+from selfpose.config import Strict
+from selfpose.io.files import file_digest, tree_digest
+
+LIBRARY_DIR = Path(__file__).resolve().parent.parent / "selfpose"
+
+
+def code_digest(*packages: str) -> str:
+    """sha256 over the ``*.py`` sources of the named ``selfpose`` sub-packages (or modules)."""
+    h = hashlib.sha256()
+    for name in packages:
+        p = LIBRARY_DIR / name
+        h.update((tree_digest(p, "**/*.py") if p.is_dir() else file_digest(p.with_suffix(".py"))).encode())
+    return h.hexdigest()
+
+
+def param_token(name: str, value: Any, dirs: set[str], files: set[str]) -> str:
+    """The cache token of one parameter (see module doc)."""
+    if value is None:
+        return "none"
+    if isinstance(value, Strict):
+        return f"{type(value).__name__}:{value.digest()}"
+    if isinstance(value, dict) and "version" in value and "path" in value:
+        return f"table:{value.get('name')}:{value['version']}"
+    if name in dirs:
+        return "tree:" + tree_digest(value)
+    if name in files:
+        return "file:" + file_digest(value) if Path(value).is_file() else "missing:" + str(value)
+    return repr(value)
+
+
+def content_cache_key(
+    packages: Iterable[str], dirs: Iterable[str] = (), files: Iterable[str] = ()
+) -> Callable[[TaskRunContext, dict[str, Any]], str]:
+    """A Prefect ``cache_key_fn`` over the code of ``packages`` and the parameters'
+    content; ``dirs``/``files`` name the parameters that are folders/files to hash."""
+    pkgs, d, f = tuple(packages), set(dirs), set(files)
+
+    def key(context: TaskRunContext, parameters: dict[str, Any]) -> str:
+        h = hashlib.sha256()
+        h.update(context.task.name.encode())
+        h.update(code_digest(*pkgs).encode())
+        for k in sorted(parameters):
+            h.update(f"{k}={param_token(k, parameters[k], d, f)};".encode())
+        return h.hexdigest()
+
+    return key

@@ -1,0 +1,186 @@
+"""Prefect tasks of bootstrap and the self-learning round: simulate, train, evaluate,
+build the pseudo-labelled dataset, and the MLflow side (log, register, promote).
+
+Heavy tasks are cached on input content (tasks.caching) with persisted results, so a
+re-run of a finished round, or a resumed one, redoes nothing that finished. MLflow
+tasks are never cached: each flow run logs into its own runs, by explicit run id.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+from typing import Any
+
+from prefect import task
+from prefect.context import TaskRunContext
+
+from selfpose import registry
+from selfpose.config import SelfposeConfig
+from selfpose.io.files import file_digest, read_json
+from selfpose.selflearn import tracking
+from selfpose.selflearn.pseudo import AnnotatedScene, build_pseudo_dataset
+from tasks.caching import content_cache_key
+
+HEAVY = dict(persist_result=True, retries=0)
+
+
+def _scenes_key(base):
+    """Wrap a cache key fn to also hash the content of ``dataset_dir/scenes/<s>`` for ``scenes``."""
+
+    def key(context: TaskRunContext, parameters: dict[str, Any]) -> str:
+        from selfpose.pose.data import dataset_digest
+
+        h = hashlib.sha256(base(context, parameters).encode())
+        digest = dataset_digest(parameters["dataset_dir"], parameters["scenes"])
+        h.update(repr(sorted(digest.items())).encode())
+        return h.hexdigest()
+
+    return key
+
+
+@task(name="synthesize", cache_key_fn=content_cache_key(["sim", "io", "render.py", "config.py"], dirs={"models_dir"}),
+      **HEAVY)
+def synth_task(cfg: SelfposeConfig, dataset_dir: str, models_dir: str | None, train: bool, stages: bool) -> dict:
+    """Simulate the dataset (training scenes and/or captured stages); returns the frames table ref."""
+    from threadpoolctl import threadpool_limits
+
+    from selfpose.sim.scene import generate_dataset
+
+    with threadpool_limits(1, "blas"):
+        ref = generate_dataset(cfg, dataset_dir, models_dir, train=train, stages=stages, show_progress=False)
+    return ref.to_json()
+
+
+@task(name="train", cache_key_fn=_scenes_key(content_cache_key(["pose", "io"], files={"init_checkpoint"})), **HEAVY)
+def train_task(cfg: SelfposeConfig, dataset_dir: str, scenes: list[str], out_dir: str,
+               init_checkpoint: str | None = None, init_detector: str | None = None, baseline: bool = False,
+               detector: bool = True, val_scenes: list[str] | None = None) -> dict:
+    """Train (or fine-tune from ``init_checkpoint``) the detector and the pose model.
+
+    Resumable: an interrupted run continues from the checkpoints already in ``out_dir``.
+    Returns the checkpoint paths, their digests, the per-epoch history and sizes."""
+    from selfpose.pose.train import train_from_dataset
+
+    res = train_from_dataset(dataset_dir, scenes, out_dir, cfg, baseline=baseline, detector=detector,
+                             init_checkpoint=init_checkpoint, val_scenes=val_scenes, resume=True)
+    det = res.detector_checkpoint if res.detector_checkpoint is not None else init_detector
+    return {
+        "pose_checkpoint": str(res.pose_checkpoint),
+        "pose_digest": file_digest(res.pose_checkpoint),
+        "detector_checkpoint": None if det is None else str(det),
+        "detector_digest": None if det is None else file_digest(det),
+        "history": res.history,
+        "n_train_frames": res.n_train_frames,
+        "n_val_frames": res.n_val_frames,
+        "seconds": res.seconds,
+        "loss_curve": str(Path(out_dir) / "loss_curve.png"),
+    }
+
+
+@task(name="evaluate", cache_key_fn=_scenes_key(content_cache_key(["pose"], files={"pose_checkpoint",
+                                                                                   "detector_checkpoint"})), **HEAVY)
+def evaluate_task(pose_checkpoint: str, detector_checkpoint: str | None, dataset_dir: str, scenes: list[str],
+                  out_dir: str, max_frames: int | None = None) -> dict:
+    """Score a model on BOP scenes with labels: ADD(-S), < 2 cm, AUC; metrics.json and the
+    accuracy-threshold plot in ``out_dir``. Returns the summary and the file paths."""
+    from selfpose.selflearn.evaluation import evaluate_checkpoint
+
+    return evaluate_checkpoint(pose_checkpoint, detector_checkpoint, dataset_dir, scenes, out_dir, max_frames)
+
+
+@task(name="split-pseudo-labels", cache_key_fn=content_cache_key(["selflearn", "split.py"]), **HEAVY)
+def split_task(annotated: list[dict], label_versions: list[str], models_dir: str, round_dir: str, seed: int) -> dict:
+    """Split the pseudo-labelled frames 2/3 : 1/3 (seeded) into the round's BOP dataset.
+
+    ``label_versions`` (the labels tables' content hashes) key the cache."""
+    scenes = [AnnotatedScene(a["scene_id"], Path(a["scene_dir"]), Path(a["labels_dir"])) for a in annotated]
+    ds = build_pseudo_dataset(scenes, Path(models_dir), Path(round_dir), seed)
+    return {"dataset_dir": str(ds.dataset_dir), "train_scenes": ds.train_scenes, "test_scenes": ds.test_scenes,
+            "split": ds.split.to_json(), "test_labels": ds.test_labels, "n_train": ds.n_train, "n_test": ds.n_test}
+
+
+# ---------------------------------------------------------------- MLflow (never cached)
+
+
+@task(name="mlflow-start-run")
+def start_run_task(experiment: str, name: str, parent_run_id: str | None = None,
+                   tags: dict[str, str] | None = None) -> str:
+    """Create an MLflow run (nested if ``parent_run_id``) and return its id."""
+    return tracking.start_run(experiment, name, parent_run_id, tags)
+
+
+@task(name="mlflow-log")
+def log_task(run_id: str, params: dict | None = None, metrics: dict | None = None,
+             artifacts: list[str] | None = None, tags: dict | None = None,
+             history: dict[str, list[dict]] | None = None, end: bool = True) -> str:
+    """Log params, metrics, per-epoch history (metrics with ``step`` = epoch), tags and
+    artifact files into ``run_id``; finish the run if ``end``."""
+    if params:
+        tracking.log_params(run_id, params)
+    if metrics:
+        tracking.log_metrics(run_id, metrics)
+    for model, epochs in (history or {}).items():
+        for e in epochs:
+            step = int(e.get("epoch", 0)) + (1000 if e.get("stage") == "refine" else 0)
+            tracking.log_metrics(run_id, {f"{model}.{k}": v for k, v in e.items() if k not in ("epoch",)}, step)
+    if tags:
+        tracking.set_tags(run_id, tags)
+    for a in artifacts or []:
+        tracking.log_artifact(run_id, a)
+    if end:
+        tracking.end_run(run_id)
+    return run_id
+
+
+@task(name="mlflow-log-dataset")
+def log_dataset_task(run_id: str, name: str, table: dict, context: str) -> None:
+    """Record a Parquet table (path + content version) as an MLflow dataset input."""
+    tracking.log_dataset(run_id, name, table["path"], table["version"], context)
+
+
+@task(name="register-model")
+def register_task(kind: str, obj_ids: list[int], run_id: str, checkpoint: str, digest: str,
+                  tags: dict[str, str] | None = None) -> dict:
+    """Log ``checkpoint`` (a torch file) as a state_dict artifact of ``run_id`` and register it
+    as a new version of ``selfpose-KIND-objNNNNNN``. A version with the same checkpoint
+    digest is reused (a re-run registers nothing new)."""
+    import torch
+
+    name = registry.model_name(kind, obj_ids)
+    existing = registry.find_version_by_tag(name, "checkpoint_digest", digest)
+    if existing is not None:
+        return {"name": name, "version": existing.version, "source": existing.source, "reused": True}
+    ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    uri = registry.log_checkpoint(run_id, ck, f"{kind}_checkpoint")
+    ref = registry.register_version(name, uri, run_id, {"checkpoint_digest": digest, **(tags or {})})
+    return {"name": name, "version": ref.version, "source": ref.source, "reused": False}
+
+
+@task(name="promote-if-better")
+def promote_task(versions: list[dict], champion_auc: float | None, candidate_auc: float,
+                 min_gain: float, run_id: str) -> dict:
+    """Move the ``champion`` alias of every model in ``versions`` to them only if the test
+    AUC improved; the decision and its reason go onto the versions and the run."""
+    d = registry.decide_promotion(champion_auc, candidate_auc, min_gain)
+    for v in versions:
+        ref = registry.ModelVersionRef(v["name"], int(v["version"]), v["source"], run_id)
+        registry.tag_version(ref, {"promotion": "promoted" if d.promote else "refused", "promotion_reason": d.reason})
+        if d.promote:
+            registry.set_alias(v["name"], int(v["version"]))
+    tracking.set_tags(run_id, {"promotion": "promoted" if d.promote else "refused", "promotion_reason": d.reason})
+    return {"promote": d.promote, "reason": d.reason}
+
+
+@task(name="resolve-champion")
+def champion_task(obj_ids: list[int], alias: str, download_dir: str) -> dict:
+    """Download the ``alias`` versions of the pose model and detector for ``obj_ids``;
+    returns local checkpoint paths and the versions."""
+    from selfpose.selflearn.champion import fetch_models
+
+    return fetch_models(obj_ids, alias, Path(download_dir))
+
+
+def read_summary(path: str) -> dict:
+    """A JSON summary written by an earlier step."""
+    return read_json(path)
