@@ -1,0 +1,120 @@
+"""End to end: bootstrap and one self-learning round on the tiny config, through the real
+Prefect engine (session test server) and a real MLflow SQLite store."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import yaml
+
+from selfpose import registry
+from selfpose.errors import InputError
+
+pytestmark = pytest.mark.slow
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def tiny_yaml(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """configs/tiny.yaml with its workdir in a temp folder and its own MLflow experiment."""
+    work = tmp_path_factory.mktemp("selflearn")
+    cfg = yaml.safe_load((REPO / "configs" / "tiny.yaml").read_text())
+    cfg["workdir"] = str(work / "work")
+    cfg.setdefault("round", {})["experiment"] = "test-selflearn"
+    p = work / "tiny.yaml"
+    p.write_text(yaml.safe_dump(cfg))
+    return p
+
+
+@pytest.fixture(scope="module")
+def bootstrapped(prefect_server, mlflow_uri, tiny_yaml: Path) -> dict:
+    from flows.bootstrap import bootstrap_flow
+
+    return bootstrap_flow(None, str(tiny_yaml))
+
+
+def test_bootstrap_registers_champions(bootstrapped: dict) -> None:
+    names = {v["name"] for v in bootstrapped["versions"]}
+    assert names == {"selfpose-pose-obj000001", "selfpose-detector-obj000001"}
+    for v in bootstrapped["versions"]:
+        champ = registry.get_alias(v["name"])
+        assert champ is not None and champ.version == v["version"]
+    run = registry.client().get_run(bootstrapped["mlflow_parent_run_id"])
+    assert run.data.tags.get("prefect.flow_run_id")
+    assert "sim_auc" in run.data.metrics
+    children = registry.client().search_runs(
+        [run.info.experiment_id], f"tags.`mlflow.parentRunId` = '{run.info.run_id}'")
+    assert {c.data.tags["mlflow.runName"] for c in children} >= {"train", "evaluate-sim", "register"}
+
+
+def test_bootstrap_rerun_reuses_cache_and_versions(bootstrapped: dict, tiny_yaml: Path) -> None:
+    from flows.bootstrap import bootstrap_flow
+
+    again = bootstrap_flow(None, str(tiny_yaml))
+    assert [v["version"] for v in again["versions"]] == [v["version"] for v in bootstrapped["versions"]]
+    assert all(v["reused"] for v in again["versions"])
+
+
+def test_round_rejects_bad_parameters_before_any_work(prefect_server, tmp_path: Path) -> None:
+    from flows.self_learning_round import self_learning_round
+
+    out = tmp_path / "round"
+    with pytest.raises(InputError, match="scenes"):
+        self_learning_round([str(tmp_path / "no-such-scene")], str(REPO / "data" / "models"), out_dir=str(out))
+    with pytest.raises(InputError, match="scenes"):
+        self_learning_round([], str(REPO / "data" / "models"), out_dir=str(out))
+    with pytest.raises(InputError, match="camera_poses"):
+        self_learning_round([str(REPO / "data")], str(REPO / "data" / "models"), out_dir=str(out),
+                            camera_poses="gps")
+    assert not out.exists()
+
+
+def test_round_end_to_end(bootstrapped: dict, tiny_yaml: Path) -> None:
+    from flows.self_learning_round import self_learning_round
+    from tasks.selflearn import synth_task
+
+    cfg_path = str(tiny_yaml)
+    from selfpose.config import load_config
+
+    cfg = load_config(cfg_path)
+    dataset = Path(bootstrapped["dataset"])
+    synth_task(cfg, str(dataset), None, train=False, stages=True)
+    scene = dataset / "scenes" / "stage1"
+    out = Path(cfg.workdir) / "rounds" / "r1"
+    pose_name = registry.model_name("pose", [1])
+    det_name = registry.model_name("detector", [1])
+    start = {n: registry.get_alias(n).version for n in (pose_name, det_name)}
+    s = self_learning_round([str(scene)], str(dataset / "models"), "champion", cfg_path, str(out))
+    assert s["split"]["n_train"] >= 2 and s["split"]["n_test"] >= 1
+    assert s["split"]["test_labels"] == "ground_truth"
+    assert 0.0 <= s["auc_before"] <= 100.0 and 0.0 <= s["auc_after"] <= 100.0
+    saved = json.loads((out / "summary.json").read_text())
+    assert saved["decision"] == s["decision"]
+    champ = registry.get_alias(pose_name)
+    new_version = s["registered"][0]["version"]
+    if s["auc_after"] > s["auc_before"]:
+        assert s["decision"]["promote"] and champ.version == new_version
+    else:
+        assert not s["decision"]["promote"] and champ.version != new_version
+    c = registry.client()
+    tags = c.get_model_version(pose_name, str(new_version)).tags
+    assert tags["promotion"] in ("promoted", "refused") and tags["promotion_reason"] == s["decision"]["reason"]
+    parent = c.get_run(s["mlflow_parent_run_id"])
+    children = c.search_runs([parent.info.experiment_id], f"tags.`mlflow.parentRunId` = '{parent.info.run_id}'")
+    assert {ch.data.tags["mlflow.runName"] for ch in children} >= {
+        "annotate stage1", "split", "evaluate-before", "fine-tune", "evaluate-after", "register"}
+    annotate_run = next(ch for ch in children if ch.data.tags["mlflow.runName"] == "annotate stage1")
+    inputs = c.get_run(annotate_run.info.run_id).inputs.dataset_inputs
+    assert inputs and inputs[0].dataset.digest == s["label_versions"][0][:36]
+
+    # A finished round re-run with nothing changed (the same starting champions): every heavy
+    # step comes from the cache, the same label table is written, nothing new is registered.
+    for n, v in start.items():
+        registry.set_alias(n, v)
+    again = self_learning_round([str(scene)], str(dataset / "models"), "champion", cfg_path, str(out))
+    assert again["label_versions"] == s["label_versions"]
+    assert again["auc_after"] == s["auc_after"]
+    assert again["registered"][0]["version"] == new_version and again["registered"][0]["reused"]
