@@ -8,6 +8,7 @@ sim:
     frames_per_scene: 40
     n_distractors: [2, 5]
     light_intensity: [0.8, 1.2]
+    upright_probability: 0.8
   stages:
     # Captured stages differ from the simulation and from each other in light,
     # object appearance (hue, saturation, specular) and colour temperature.
@@ -29,7 +30,7 @@ pose:
   model: {crop_size: 64, max_points: 256, baseline_points: 256, randla_dims: [16, 32, 64], knn: 12, refine_iterations: 2}
   train: {epochs_predict: 30, epochs_refine: 8, batch_size: 8, lr: 0.002, refine_lr: 0.001, num_threads: 2}
 # Annotation module (stages 1-7): camera poses from SLAM by default; lengths in metres.
-annotate: {camera_poses: slam, refine_camera_poses: 2}
+annotate: {camera_poses: slam, refine_camera_poses: 0}
 
 # Online phase (selfpose overlay): ICP tracking gates and the registration fall-back.
 online:

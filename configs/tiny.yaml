@@ -3,17 +3,17 @@ seed: 0
 workdir: outputs/tiny
 sim:
   camera: {width: 160, height: 144, fx: 126.0, fy: 126.0, depth_scale_m: 0.0001}
-  train: {n_scenes: 2, frames_per_scene: 6, n_distractors: [1, 2]}
+  train: {n_scenes: 3, frames_per_scene: 8, n_distractors: [1, 2], upright_probability: 1.0}
   physics_steps: 400
   stages:
-    - {name: stage1, n_frames: 12, seed: 1, appearance: {light_intensity: 0.6, hue_shift_deg: 8.0}}
-    - {name: stage2, n_frames: 12, seed: 2, appearance: {light_intensity: 1.4, hue_shift_deg: -6.0}}
+    - {name: stage1, n_frames: 12, seed: 1, arc_deg: 15.0, appearance: {light_intensity: 0.6, hue_shift_deg: 8.0}}
+    - {name: stage2, n_frames: 12, seed: 2, arc_deg: 15.0, appearance: {light_intensity: 1.4, hue_shift_deg: -6.0}}
 pose:
-  detector: {widths: [8, 16, 16, 32], epochs: 3, batch_size: 8}
+  detector: {widths: [8, 16, 16, 32], epochs: 30, batch_size: 4}
   model: {crop_size: 32, max_points: 96, baseline_points: 64, rgb_channels: 8, rgb_widths: [8, 8, 16], randla_dims: [8, 16], knn: 8, fusion_dims: [32, 16], refine_dims: [16, 32], loss_model_points: 50}
-  train: {epochs_predict: 2, epochs_refine: 1, batch_size: 8, num_threads: 1}
+  train: {epochs_predict: 12, epochs_refine: 2, batch_size: 4, num_threads: 1}
 # Annotation on tiny scenes.
-annotate: {camera_poses: slam, icp_model_points: 8000, refine_camera_poses: 1}
+annotate: {camera_poses: slam, icp_model_points: 8000, refine_camera_poses: 0}
 
 # Online phase (selfpose overlay): ICP tracking gates and the registration fall-back.
 online:

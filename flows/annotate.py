@@ -56,13 +56,16 @@ def annotate_flow(
     config_path: str | None = None,
     cfg: AnnotateConfig | None = None,
     refresh_cache: bool = False,
+    pose_checkpoint: str | None = None,
+    detector_checkpoint: str | None = None,
 ) -> dict[str, Any]:
     """Annotate ``scene_dir``; labels, tables, fused cloud and summary.json go to ``out_dir``.
     Returns the summary (with ``cached_stages``: stages whose cached result was reused)."""
     cfg = cfg if cfg is not None else annotate_config(config_path)
     inputs = AnnotateInputs(Path(scene_dir), Path(models_dir), Path(out_dir),
                             Path(init_poses) if init_poses else None, Path(boxes) if boxes else None,
-                            Path(selection) if selection else None, camera_poses)
+                            Path(selection) if selection else None, camera_poses,
+                            pose_checkpoint=Path(pose_checkpoint) if pose_checkpoint else None)
     inputs.check()
     source = camera_poses or cfg.camera_poses
     st, out = str(store_root(out_dir)), str(out_dir)
@@ -85,10 +88,11 @@ def annotate_flow(
     r1 = run(collect_task, scene_dir=scene_dir, store_root=st, cfg=cfg)
     frames = r1.tables["frames"].to_json()
     ip = str(inputs.init_poses) if inputs.init_poses else None
+    learned = {"pose_checkpoint": pose_checkpoint, "detector_checkpoint": detector_checkpoint}
     r2 = run(boxes_task, frames=frames, store_root=st, cfg=cfg, models_dir=models_dir,
-             boxes_file=str(inputs.boxes) if inputs.boxes else None, init_poses_file=ip)
+             boxes_file=str(inputs.boxes) if inputs.boxes else None, init_poses_file=ip, **learned)
     r3 = run(initial_pose_task, frames=frames, detections=r2.tables["detections"].to_json(), store_root=st,
-             cfg=cfg, models_dir=models_dir, init_poses_file=ip)
+             cfg=cfg, models_dir=models_dir, init_poses_file=ip, **learned)
     preds = r3.tables["predictions"].to_json()
     r4 = run(select_task, predictions=preds, store_root=st, cfg=cfg,
              selection_file=str(inputs.selection) if inputs.selection else None)
@@ -99,7 +103,7 @@ def annotate_flow(
     cams = r6a.tables["camera_poses"].to_json()
     r6b = run(fusion_task, frames=frames, predictions=preds, local_icp=loc, camera_poses=cams, store_root=st,
               out_dir=out, cfg=cfg, models_dir=models_dir)
-    r7 = run(labels_task, frames=frames, camera_poses=cams, global_pose=r6b.tables["global_pose"].to_json(),
+    r7 = run(labels_task, frames=frames, camera_poses=r6b.tables["camera_poses_refined"].to_json(), global_pose=r6b.tables["global_pose"].to_json(),
              local_icp=loc, store_root=st, out_dir=out, cfg=cfg, models_dir=models_dir)
     timings = write_timings(st, records)
     models = prepare_models(models_dir, 2000, cfg.seed)

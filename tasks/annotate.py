@@ -27,7 +27,7 @@ from selfpose.io.files import file_digest, tree_digest
 
 ANNOTATE_DIR = Path(boxes.__file__).resolve().parent
 CONTENT_DIRS = {"scene_dir", "models_dir"}
-CONTENT_FILES = {"boxes_file", "init_poses_file", "selection_file"}
+CONTENT_FILES = {"boxes_file", "init_poses_file", "selection_file", "pose_checkpoint", "detector_checkpoint"}
 
 
 def code_digest() -> str:
@@ -67,6 +67,15 @@ def _init(init_poses_file: str | None):
     return read_scene_gt(init_poses_file) if init_poses_file else None
 
 
+def _learned(pose_checkpoint: str | None, detector_checkpoint: str | None):
+    """The trained detector + 6DPoseCNN as stages 2-3 (None without a checkpoint)."""
+    if pose_checkpoint is None:
+        return None
+    from selfpose.selflearn.champion import LearnedAnnotator
+
+    return LearnedAnnotator(pose_checkpoint, detector_checkpoint)
+
+
 STAGE = dict(cache_key_fn=stage_cache_key, persist_result=True, retries=0)
 
 
@@ -78,18 +87,23 @@ def collect_task(scene_dir: str, store_root: str, cfg: AnnotateConfig) -> dict:
 
 @task(name="annotate-2-boxes", **STAGE)
 def boxes_task(frames: dict, store_root: str, cfg: AnnotateConfig, models_dir: str,
-               boxes_file: str | None = None, init_poses_file: str | None = None) -> dict:
-    """Stage 2: detections from a boxes file or the initial poses."""
+               boxes_file: str | None = None, init_poses_file: str | None = None,
+               pose_checkpoint: str | None = None, detector_checkpoint: str | None = None) -> dict:
+    """Stage 2: detections from a boxes file, the trained detector or the initial poses."""
+    learned = None if init_poses_file or boxes_file else _learned(pose_checkpoint, detector_checkpoint)
     return boxes.run_boxes(frames["path"], store_root, cfg, _models(models_dir, cfg), boxes_file=boxes_file,
-                           init_poses=_init(init_poses_file)).to_json()
+                           init_poses=_init(init_poses_file), detector=learned).to_json()
 
 
 @task(name="annotate-3-initial-pose", **STAGE)
 def initial_pose_task(frames: dict, detections: dict, store_root: str, cfg: AnnotateConfig, models_dir: str,
-                      init_poses_file: str | None = None) -> dict:
-    """Stage 3: initial poses and masks."""
+                      init_poses_file: str | None = None, pose_checkpoint: str | None = None,
+                      detector_checkpoint: str | None = None) -> dict:
+    """Stage 3: initial poses and masks (given, or from the trained 6DPoseCNN)."""
+    learned = None if init_poses_file else _learned(pose_checkpoint, detector_checkpoint)
     return initial_pose.run_initial_pose(frames["path"], detections["path"], store_root, cfg,
-                                         _models(models_dir, cfg), init_poses=_init(init_poses_file)).to_json()
+                                         _models(models_dir, cfg), init_poses=_init(init_poses_file),
+                                         predictor=learned).to_json()
 
 
 @task(name="annotate-4-select", **STAGE)

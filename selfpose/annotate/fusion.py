@@ -26,6 +26,7 @@ from selfpose.annotate.collect import frame_rows, load_frame
 from selfpose.annotate.icp import multiscale_icp
 from selfpose.annotate.masks import decode_mask
 from selfpose.annotate.modelset import PreparedModel
+from selfpose.annotate.objectgraph import refine_with_objects
 from selfpose.annotate.records import StageRecord
 from selfpose.camera import backproject_depth
 from selfpose.config import AnnotateConfig
@@ -124,6 +125,7 @@ def run_fusion(
              for p in read_table(predictions_path, PREDICTIONS).select(["frame_id", "inst_id", "mask_png"]).to_pylist()}
     scene_id = next(iter(rows_f.values()))["scene_id"] if rows_f else ""
     pose_rows, cloud_p, cloud_c, cloud_n = [], [], [], []
+    frame_cache: dict = {}
     instance = 0
     for oid in sorted({int(r["obj_id"]) for r in loc}):
         model = models[oid]
@@ -139,7 +141,7 @@ def run_fusion(
                     continue
                 r = views[i]
                 fid = int(r["frame_id"])
-                f = load_frame(rows_f[fid], cfg)
+                f = frame_cache.get(fid) or frame_cache.setdefault(fid, load_frame(rows_f[fid], cfg))
                 P, pix = backproject_depth(f.depth, f.K, decode_mask(masks[(fid, int(r["inst_id"]))]))
                 d, _ = model.kdtree.query(transform_points(invert_transform(transform_from_list(r["T_cam_obj"])), P),
                                           distance_upper_bound=cfg.fusion_distance_m)
@@ -177,6 +179,24 @@ def run_fusion(
                 "inlier_rmse": rmse, "n_fused_points": n_pts, "accepted": reason == "", "reject_reason": reason,
             })
             instance += 1
+    cams_refined, n_obs = dict(cams), 0
+    accepted = [(g["instance"], models[g["obj_id"]], transform_from_list(g["T_world_obj"]))
+                for g in pose_rows if g["accepted"]]
+    if cfg.object_pose_graph and accepted and len(cams) > 1:
+        frames = [frame_cache.get(fid) or load_frame(rows_f[fid], cfg, with_rgb=False) for fid in sorted(cams)]
+        cams_refined, objs, obs = refine_with_objects(frames, cams, accepted, cfg)
+        n_obs = len(obs)
+        for g in pose_rows:
+            if g["instance"] in objs:
+                g["T_world_obj"] = transform_to_list(objs[g["instance"]])
+    cam_rows = read_table(camera_poses_path, CAMERA_POSES).to_pylist()
+    for c in cam_rows:
+        fid = int(c["frame_id"])
+        if fid in cams_refined:
+            c["T_world_cam"] = transform_to_list(cams_refined[fid])
+            if cfg.object_pose_graph and n_obs:
+                c["source"] = f"{c['source']}+objects"
+    ref_cr = write_table(store_root, "camera_poses_refined", to_table(cam_rows, CAMERA_POSES))
     P = np.concatenate(cloud_p) if cloud_p else np.zeros((0, 3))
     C = (np.concatenate(cloud_c) * 255).round().astype(np.uint8) if cloud_c else np.zeros((0, 3), np.uint8)
     N = np.concatenate(cloud_n) if cloud_n else np.zeros((0, 3))
@@ -186,6 +206,8 @@ def run_fusion(
     ref_c = write_table(store_root, "fused_cloud", to_table(cloud, FUSED_CLOUD))
     ref_g = write_table(store_root, "global_pose", to_table(pose_rows, GLOBAL_POSE))
     ply = write_ply(Path(out_dir) / "fused_cloud.ply", P, C, N)
-    return StageRecord("fusion", {"fused_cloud": ref_c, "global_pose": ref_g}, time.perf_counter() - t0,
+    return StageRecord("fusion", {"fused_cloud": ref_c, "global_pose": ref_g, "camera_poses_refined": ref_cr},
+                       time.perf_counter() - t0,
                        len({int(r["frame_id"]) for r in loc}),
-                       {"n_instances": len(pose_rows), "n_fused_points": len(P), "ply": str(ply)})
+                       {"n_instances": len(pose_rows), "n_fused_points": len(P), "ply": str(ply),
+                        "n_object_observations": n_obs})

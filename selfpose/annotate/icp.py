@@ -4,7 +4,7 @@ registered to the object model, starting from the initial pose.
 Source: the view's segmented points (camera frame, voxel-downsampled); target: points
 sampled on the model with its exact normals (object frame), so the point-to-plane error
 uses good normals everywhere. Multi-scale (shrinking correspondence distance) with a Tukey
-robust kernel. The estimate is ``T_cam_obj = inv(T_obj_cam)``.
+robust kernel (Open3D). The estimate is ``T_cam_obj = inv(T_obj_cam)``.
 """
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
 """Stage 7, pose solution for each viewpoint (Eq. 3) with masks and boxes rendered from the
 model: ``T_cami_obj = inv(T_world_cami) @ T_world_obj``.
 
-Per frame and instance the model is ray-cast at the label pose (selfpose.render, pixel
-centres the OpenCV way): ``mask`` is every model pixel, ``mask_visib`` the ones that pass
+Per frame and instance the model is ray-cast at the label pose (rays from K through pixel
+centres the OpenCV way, as selfpose.render; cast only inside the model's projected box): ``mask`` is every model pixel, ``mask_visib`` the ones that pass
 the BOP depth test against the observed depth (object depth <= observed + ``visib_delta_m``,
 or no observed depth). Each label is checked against the observed depth and rejected, with
 the reason, when the object is out of view, when too few visible pixels agree with the
@@ -19,20 +19,57 @@ from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
+import open3d as o3d
 from numpy.typing import NDArray
 
+from selfpose.annotate.boxes import projected_box
 from selfpose.annotate.collect import frame_rows, load_frame
 from selfpose.annotate.modelset import PreparedModel
 from selfpose.annotate.records import StageRecord
+from selfpose.camera import camera_rays
 from selfpose.config import AnnotateConfig
-from selfpose.geometry import invert_transform, transform_from_list, transform_to_list
+from selfpose.geometry import (
+    invert_transform,
+    transform_from_list,
+    transform_points,
+    transform_to_list,
+)
 from selfpose.io import bop
 from selfpose.io.schemas import CAMERA_POSES, GLOBAL_POSE, LABELS, LOCAL_ICP
 from selfpose.io.store import read_table, to_table, write_table
 from selfpose.metrics import add
-from selfpose.render import SceneRenderer, mask_bbox
+from selfpose.render import mask_bbox
 
 NAN = float("nan")
+
+
+class BoxRenderer:
+    """Ray-casts one posed model (world frame) only inside a pixel box: rays through pixel
+    centres from K (selfpose.camera.camera_rays, cached per K and size), OpenCV convention."""
+
+    def __init__(self, vertices_world: NDArray, faces: NDArray) -> None:
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene.add_triangles(o3d.core.Tensor(np.asarray(vertices_world, np.float32)),
+                                 o3d.core.Tensor(np.asarray(faces, np.uint32)))
+        self._rays: dict[tuple, NDArray] = {}
+
+    def depth(self, K: NDArray, width: int, height: int, T_world_cam: NDArray, box: list[float] | None
+              ) -> NDArray[np.float32]:
+        """(H, W) float32 depth (m, 0 = background) of the model, computed inside ``box`` only."""
+        out = np.zeros((height, width), np.float32)
+        if box is None:
+            return out
+        key = (tuple(np.round(np.asarray(K).reshape(-1), 9)), width, height)
+        if key not in self._rays:
+            self._rays = {key: camera_rays(K, width, height)}
+        x0, y0, w, h = (int(v) for v in box)
+        d_cam = self._rays[key][y0:y0 + h, x0:x0 + w].reshape(-1, 3)
+        rays = np.empty((len(d_cam), 6), np.float32)
+        rays[:, :3] = T_world_cam[:3, 3]
+        rays[:, 3:] = d_cam @ T_world_cam[:3, :3].T
+        t = self.scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+        out[y0:y0 + h, x0:x0 + w] = np.where(np.isfinite(t), t, 0.0).reshape(h, w)
+        return out
 
 
 def depth_check(
@@ -94,10 +131,9 @@ def run_labels(
     renderers = {}
     for g in insts:
         if g["accepted"]:
-            rr = SceneRenderer()
             m = models[int(g["obj_id"])].model
-            rr.add_posed_mesh(m.vertices, m.faces, transform_from_list(g["T_world_obj"]))
-            renderers[int(g["instance"])] = rr
+            renderers[int(g["instance"])] = BoxRenderer(
+                transform_points(transform_from_list(g["T_world_obj"]), m.vertices), m.faces)
     for sub in ("mask", "mask_visib"):
         shutil.rmtree(out_dir / sub, ignore_errors=True)
     rows, scene_gt, scene_info, cams_out = [], {}, {}, {}
@@ -129,7 +165,8 @@ def run_labels(
                 continue
             T_co = invert_transform(T_wc) @ T_wo
             row["T_cam_obj"] = transform_to_list(T_co)
-            d_model = renderers[int(g["instance"])].render(K, r["width"], r["height"], T_wc).depth
+            box = projected_box(models[int(g["obj_id"])], T_co, K, r["width"], r["height"], 2)
+            d_model = renderers[int(g["instance"])].depth(K, r["width"], r["height"], T_wc, box)
             chk = depth_check(d_model, f.depth, cfg)
             model = models[int(g["obj_id"])]
             same = [lr for lr in loc.get(fid, []) if int(lr["obj_id"]) == int(g["obj_id"]) and lr["converged"]]

@@ -35,6 +35,13 @@ class PreparedModel:
         pcd.normals = o3d.utility.Vector3dVector(self.normals)
         return pcd
 
+    @cached_property
+    def indexed(self):
+        """The samples as an :class:`~selfpose.annotate.registration.IndexedTarget`."""
+        from selfpose.annotate.registration import IndexedTarget
+
+        return IndexedTarget(self.points, self.normals, self.kdtree)
+
     @property
     def eval_points(self) -> NDArray[np.float64]:
         """Up to 2000 model points for ADD evaluation (a fixed subset of the samples)."""

@@ -40,6 +40,7 @@ class AnnotateInputs:
     camera_poses: str | None = None  # device | slam (None: the config's)
     detector: BoxDetector | None = None
     predictor: PosePredictor | None = None
+    pose_checkpoint: Path | None = None  # trained 6DPoseCNN (detector.pt beside it) for stages 2-3
 
     def check(self) -> None:
         """InputError for inputs that cannot work (before anything is written)."""
@@ -52,12 +53,15 @@ class AnnotateInputs:
                 raise InputError(p, "file not found")
         if self.camera_poses not in (None, "device", "slam"):
             raise InputError("--camera-poses", f"must be device or slam, got {self.camera_poses!r}")
-        if self.init_poses is None and self.predictor is None:
+        if self.pose_checkpoint is not None and not Path(self.pose_checkpoint).is_file():
+            raise InputError(self.pose_checkpoint, "pose checkpoint not found")
+        learned = self.pose_checkpoint is not None
+        if self.init_poses is None and self.predictor is None and not learned:
             raise InputError(
                 "--init-poses",
-                "without initial poses stages 2-3 need a trained pose model (the champion 6DPoseCNN); "
-                "none is wired in yet: pass --init-poses FILE (scene_gt.json format)")
-        if self.init_poses is None and self.boxes is None and self.detector is None:
+                "without initial poses stages 2-3 need a trained pose model (the champion 6DPoseCNN): "
+                "pass --init-poses FILE (scene_gt.json format) or run `selfpose bootstrap` first")
+        if self.init_poses is None and self.boxes is None and self.detector is None and not learned:
             raise InputError("--boxes", "without initial poses stage 2 needs a detector or a boxes file")
 
 
@@ -96,7 +100,7 @@ def run_annotation(
     r6a = step("camera_poses", 6 / 8, run_camera_poses(frames, st, cfg, inputs.camera_poses))
     r6b = step("fusion", 7 / 8, run_fusion(frames, preds, r5.ref("local_icp").path,
                                             r6a.ref("camera_poses").path, st, out, cfg, models))
-    r7 = step("labels", 1.0, run_labels(frames, r6a.ref("camera_poses").path, r6b.ref("global_pose").path,
+    r7 = step("labels", 1.0, run_labels(frames, r6b.ref("camera_poses_refined").path, r6b.ref("global_pose").path,
                                          r5.ref("local_icp").path, st, out, cfg, models))
     timings = write_timings(st, recs)
     summary = build_summary(recs, r7.ref("labels").path, inputs.scene_dir, models,

@@ -37,7 +37,7 @@ def point_to_plane_icp(
     T_init: NDArray[np.float64],
     thresholds: Sequence[float],
     iterations: int = 10,
-    min_step: float = 1e-6,
+    min_step: float = 2e-5,
 ) -> tuple[NDArray[np.float64], float, float]:
     """Register (N, 3) ``source`` to ``target``; returns (T_target_source (4, 4), fitness,
     inlier RMSE m). Per scale, correspondences are nearest neighbours within the threshold,
@@ -76,3 +76,16 @@ def point_to_plane_icp(
     inl = r < thresholds[-1]
     rmse = float(np.sqrt(np.mean(r[inl] ** 2))) if inl.any() else float("nan")
     return T, float(inl.mean()), rmse
+
+
+def information_matrix(points: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(6, 6) information of a registration from its (N, 3) inlier points in the frame of the
+    pose-graph edge's target node, Open3D's convention: sum of G^T G with G = [-[p]x, I]."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    G = np.zeros((len(p), 3, 6))
+    x, y, z = p[:, 0], p[:, 1], p[:, 2]
+    G[:, 0, 1], G[:, 0, 2] = z, -y
+    G[:, 1, 0], G[:, 1, 2] = -z, x
+    G[:, 2, 0], G[:, 2, 1] = y, -x
+    G[:, :, 3:] = np.eye(3)
+    return np.einsum("nki,nkj->ij", G, G)

@@ -258,3 +258,27 @@ def run_camera_poses(
     ref = write_table(store_root, "camera_poses", to_table(rows, CAMERA_POSES))
     return StageRecord("camera_poses", {"camera_poses": ref}, time.perf_counter() - t0, len(frames),
                        {"n_tracked": len(track.T_world_cam), "n_lost": len(track.lost), "source": source})
+
+
+def frame_to_frame_track(frames: Sequence[Frame], cfg: AnnotateConfig) -> CameraTrack:
+    """Plain frame-to-frame Open3D RGB-D odometry (identity start, no fallback, no loop
+    closure, no refinement): the baseline ``track-camera`` is compared against."""
+    if not frames:
+        return CameraTrack({}, {}, {}, "odometry")
+    scale = max(1, int(np.ceil(frames[0].depth.shape[1] / cfg.odometry_max_width)))
+    prev = prepare_odometry_frame(frames[0], scale)
+    poses = {frames[0].frame_id: np.eye(4)}
+    lost: dict[int, str] = {}
+    fitness = {frames[0].frame_id: 1.0}
+    T_w = np.eye(4)
+    for f in frames[1:]:
+        cur = prepare_odometry_frame(f, scale)
+        T, fit, _, reason = odometry(cur, prev, np.eye(4), cfg)
+        if T is None:
+            lost[f.frame_id] = f"lost track: {reason}"
+        else:
+            T_w = T_w @ T
+            poses[f.frame_id] = T_w.copy()
+            fitness[f.frame_id] = fit
+            prev = cur
+    return CameraTrack(poses, fitness, lost, "odometry")

@@ -1,0 +1,119 @@
+"""Joint refinement of camera poses and object poses: a pose graph with the objects as
+landmarks (part of stage 6).
+
+Nodes: the tracked cameras (``T_world_cam``) and each object instance (``T_world_obj``).
+Edges: consecutive cameras (the relative motion of the track, certain, weighted by the
+RGB-D odometry information of the two depth images) and camera-object observations: each
+view's model-to-depth ICP started from the current Eq. 3 prediction (a few millimetres
+off, so it converges where the 15-degree initial pose did not), marked uncertain so that
+wrong observations are pruned by Open3D's line process. Optimised with Levenberg-Marquardt;
+device or SLAM drift is removed where the object is seen.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+from numpy.typing import NDArray
+
+from selfpose.annotate.boxes import projected_box
+from selfpose.annotate.collect import Frame
+from selfpose.annotate.initial_pose import segment_by_model
+from selfpose.annotate.modelset import PreparedModel
+from selfpose.annotate.registration import IndexedTarget, information_matrix, point_to_plane_icp
+from selfpose.annotate.slam import prepare_odometry_frame
+from selfpose.camera import backproject_depth
+from selfpose.config import AnnotateConfig
+from selfpose.geometry import invert_transform
+
+odo = o3d.t.pipelines.odometry
+reg = o3d.pipelines.registration
+
+
+@dataclass
+class Observation:
+    """One camera-object ICP: frame, instance, T_cam_obj (4, 4), fitness, inlier RMSE (m)."""
+
+    frame_id: int
+    instance: int
+    T_cam_obj: NDArray[np.float64]
+    fitness: float
+    rmse: float
+    information: NDArray[np.float64]
+
+
+def observe(f: Frame, model: PreparedModel, target: IndexedTarget, T_pred: NDArray[np.float64],
+            cfg: AnnotateConfig) -> tuple[NDArray[np.float64], float, float, NDArray[np.float64]] | None:
+    """ICP of the model to the frame's depth from ``T_pred`` (T_cam_obj); None if it fails."""
+    h, w = f.depth.shape
+    box = projected_box(model, T_pred, f.K, w, h, 4)
+    mask = segment_by_model(f.depth, f.K, model, T_pred, box, cfg.graph_seg_distance_m)
+    pts, _ = backproject_depth(f.depth, f.K, mask)
+    if len(pts) < cfg.icp_min_points:
+        return None
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(cfg.graph_voxel_m)
+    src = np.asarray(pcd.points)
+    T_oc, fit, rmse = point_to_plane_icp(src, target, invert_transform(T_pred), cfg.graph_icp_thresholds_m,
+                                         cfg.graph_icp_iterations)
+    if fit < cfg.icp_min_fitness or not np.all(np.isfinite(T_oc)):
+        return None
+    T_co = invert_transform(T_oc)
+    return T_co, fit, rmse, information_matrix(src) * cfg.graph_object_weight
+
+
+def refine_with_objects(
+    frames: Sequence[Frame],
+    cams: Mapping[int, NDArray[np.float64]],
+    objects: Sequence[tuple[int, PreparedModel, NDArray[np.float64]]],
+    cfg: AnnotateConfig,
+) -> tuple[dict[int, NDArray[np.float64]], dict[int, NDArray[np.float64]], list[Observation]]:
+    """Optimise cameras and objects jointly. ``objects``: (instance, model, T_world_obj).
+    Returns (cameras {frame_id: T_world_cam}, objects {instance: T_world_obj}, the
+    observations used)."""
+    fr = [f for f in frames if f.frame_id in cams]
+    if len(fr) < 2 or not objects:
+        return dict(cams), {i: T for i, _, T in objects}, []
+    targets = {i: m.indexed for i, m, _ in objects}
+    obs: list[Observation] = []
+    for f in fr:
+        for i, m, T_wo in objects:
+            r = observe(f, m, targets[i], invert_transform(cams[f.frame_id]) @ T_wo, cfg)
+            if r is not None:
+                obs.append(Observation(f.frame_id, i, *r))
+    if not obs:
+        return dict(cams), {i: T for i, _, T in objects}, []
+    scale = max(1, int(np.ceil(fr[0].depth.shape[1] / cfg.odometry_max_width)))
+    od = {f.frame_id: prepare_odometry_frame(f, scale) for f in fr}
+    pg = reg.PoseGraph()
+    index = {}
+    for f in fr:
+        index[f.frame_id] = len(pg.nodes)
+        pg.nodes.append(reg.PoseGraphNode(cams[f.frame_id]))
+    obj_index = {}
+    for i, _, T_wo in objects:
+        obj_index[i] = len(pg.nodes)
+        pg.nodes.append(reg.PoseGraphNode(T_wo))
+    for a, b in zip(fr[:-1], fr[1:], strict=True):
+        T_ab = invert_transform(cams[a.frame_id]) @ cams[b.frame_id]
+        try:
+            info = odo.compute_odometry_information_matrix(od[b.frame_id].depth, od[a.frame_id].depth,
+                                                           od[b.frame_id].K, o3d.core.Tensor(T_ab), 0.02, 1.0,
+                                                           cfg.odometry_max_depth_m).numpy().astype(np.float64)
+        except RuntimeError:
+            info = np.eye(6) * 100.0
+        pg.edges.append(reg.PoseGraphEdge(index[b.frame_id], index[a.frame_id], T_ab,
+                                          info * cfg.graph_motion_weight, uncertain=False))
+    for o in obs:
+        pg.edges.append(reg.PoseGraphEdge(obj_index[o.instance], index[o.frame_id], o.T_cam_obj, o.information,
+                                          uncertain=True))
+    opt = reg.GlobalOptimizationOption(max_correspondence_distance=cfg.graph_icp_thresholds_m[-1],
+                                       edge_prune_threshold=0.25, preference_loop_closure=1.0, reference_node=0)
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        reg.global_optimization(pg, reg.GlobalOptimizationLevenbergMarquardt(),
+                                reg.GlobalOptimizationConvergenceCriteria(), opt)
+    new_cams = {fid: np.asarray(pg.nodes[k].pose).copy() for fid, k in index.items()}
+    new_objs = {i: np.asarray(pg.nodes[k].pose).copy() for i, k in obj_index.items()}
+    return new_cams, new_objs, obs
