@@ -1,0 +1,221 @@
+"""Each annotation stage on a small synthetic scene (tests/annotate_scene.py)."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+from annotate_scene import make_scene
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from selfpose.annotate import boxes, collect, icp, initial_pose, labels, select, slam
+from selfpose.annotate.fusion import group_instances, robust_pose
+from selfpose.annotate.modelset import prepare_models
+from selfpose.annotate.registration import IndexedTarget, point_to_plane_icp
+from selfpose.config import AnnotateConfig
+from selfpose.errors import InputError
+from selfpose.geometry import axis_angle_to_matrix, invert_transform, make_transform, perturb_pose
+from selfpose.io import bop
+from selfpose.io.files import atomic_write_json
+from selfpose.io.schemas import LOCAL_ICP, PREDICTIONS
+from selfpose.io.store import read_table
+from selfpose.metrics import add, ate_rmse
+
+CFG = AnnotateConfig(icp_model_points=8000)
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    return make_scene(tmp_path_factory.mktemp("stages"), n_frames=16, arc_deg=40.0, seed=3)
+
+
+@pytest.fixture(scope="module")
+def models(scene):
+    return prepare_models(scene.models_dir, CFG.icp_model_points)
+
+
+@pytest.fixture(scope="module")
+def staged(scene, models, tmp_path_factory):
+    """Stages 1-5 run once; returns (store root, records)."""
+    st_ = tmp_path_factory.mktemp("store")
+    init = bop.read_scene_gt(scene.init_poses)
+    r1 = collect.run_collect(scene.scene_dir, st_, CFG)
+    fr = r1.ref("frames").path
+    r2 = boxes.run_boxes(fr, st_, CFG, models, init_poses=init)
+    r3 = initial_pose.run_initial_pose(fr, r2.ref("detections").path, st_, CFG, models, init_poses=init)
+    r4 = select.run_select(r3.ref("predictions").path, st_, CFG)
+    r5 = icp.run_local_icp(fr, r3.ref("predictions").path, r4.ref("selection").path, st_, CFG, models)
+    return st_, {"frames": r1, "boxes": r2, "pred": r3, "sel": r4, "icp": r5}
+
+
+def test_collect_accepts_good_frames_and_rejects_bad_ones(scene, tmp_path):
+    sd = tmp_path / "scene"
+    shutil.copytree(scene.scene_dir, sd)
+    (sd / "depth" / "000003.png").write_bytes(b"not a png")
+    (sd / "depth" / "000005.png").unlink()
+    bop.write_depth(sd, 7, np.zeros((144, 160)), 0.0001)
+    bop.write_depth(sd, 9, np.ones((100, 100)), 0.0001)
+    rows = {r["frame_id"]: r for r in collect.collect_frames(sd, CFG).to_pylist()}
+    assert len(rows) == 16
+    assert not rows[3]["accepted"] and "unreadable" in rows[3]["reject_reason"]
+    assert not rows[5]["accepted"] and "missing" in rows[5]["reject_reason"]
+    assert not rows[7]["accepted"] and "too little valid depth" in rows[7]["reject_reason"]
+    assert not rows[9]["accepted"] and ("differs" in rows[9]["reject_reason"] or "intrinsics" in rows[9]["reject_reason"])
+    assert sum(r["accepted"] for r in rows.values()) == 12
+
+
+def test_corrupt_scene_camera_is_an_input_error(scene, tmp_path):
+    sd = tmp_path / "scene"
+    shutil.copytree(scene.scene_dir, sd)
+    (sd / "scene_camera.json").write_text("{ broken")
+    with pytest.raises(InputError, match="scene_camera.json"):
+        collect.collect_frames(sd, CFG)
+
+
+def test_boxes_from_init_poses_cover_the_object(scene, staged):
+    info = bop.read_scene_gt_info(scene.scene_dir / "scene_gt_info.json")
+    dets = read_table(staged[1]["boxes"].ref("detections").path).to_pylist()
+    assert len(dets) == 16
+    for d in dets:
+        x, y, w, h = d["bbox"]
+        gx, gy, gw, gh = info[d["frame_id"]][0].bbox_visib
+        inter = max(0, min(x + w, gx + gw) - max(x, gx)) * max(0, min(y + h, gy + gh) - max(y, gy))
+        assert inter / (gw * gh) > 0.8  # init poses are 15 deg / 2 cm off, the box still covers the object
+
+
+def test_boxes_file_is_read_and_validated(tmp_path):
+    good = tmp_path / "b.json"
+    atomic_write_json(good, {"0": [{"obj_id": 1, "bbox": [1, 2, 30, 40]}]})
+    assert boxes.read_boxes_file(good)[0][0]["bbox"] == [1.0, 2.0, 30.0, 40.0]
+    bad = tmp_path / "bad.json"
+    atomic_write_json(bad, {"0": [{"obj_id": 1, "bbox": [1, 2, -3, 4]}]})
+    with pytest.raises(InputError, match="bbox"):
+        boxes.read_boxes_file(bad)
+
+
+def test_initial_masks_overlap_the_visible_object(scene, staged):
+    from selfpose.annotate.masks import decode_mask
+    from selfpose.metrics import mask_iou
+
+    preds = read_table(staged[1]["pred"].ref("predictions").path, PREDICTIONS).to_pylist()
+    ious = [mask_iou(decode_mask(p["mask_png"]), bop.read_mask(scene.scene_dir, p["frame_id"], 0, True))
+            for p in preds]
+    assert np.median(ious) > 0.6
+
+
+def test_selection_auto_rules_and_manual_override(tmp_path):
+    base = {"scene_id": "s", "inst_id": 0, "obj_id": 1, "confidence": 0.9, "mask_px": 500, "mask_valid_depth_px": 500}
+    preds = [base | {"frame_id": 0}, base | {"frame_id": 1, "confidence": 0.1}, base | {"frame_id": 2, "mask_px": 0,
+                                                                                        "mask_valid_depth_px": 0}]
+    rows = select.select_predictions(preds, CFG)
+    assert [r["selected"] for r in rows] == [True, False, False]
+    assert "confidence" in rows[1]["reason"] and "empty mask" in rows[2]["reason"]
+    f = tmp_path / "sel.json"
+    atomic_write_json(f, {"0": False, "1": {"1": True}, "2": True})
+    rows = select.select_predictions(preds, CFG, select.read_selection_file(f))
+    assert [r["selected"] for r in rows] == [False, True, False]
+    assert all(r["reason"].startswith("manual") for r in rows)
+    atomic_write_json(f, {"0": "yes"})
+    with pytest.raises(InputError):
+        select.read_selection_file(f)
+
+
+def test_local_icp_recovers_the_pose_from_15_degrees_off(scene, models, staged):
+    gt = bop.read_scene_gt(scene.scene_dir / "scene_gt.json")
+    rows = read_table(staged[1]["icp"].ref("local_icp").path, LOCAL_ICP).to_pylist()
+    pts = models[1].eval_points
+    before = [add(np.reshape(r["T_cam_obj_init"], (4, 4)), gt[r["frame_id"]][0].T_cam_obj, pts) for r in rows]
+    after = [add(np.reshape(r["T_cam_obj"], (4, 4)), gt[r["frame_id"]][0].T_cam_obj, pts) for r in rows]
+    assert np.median(before) > 0.03
+    assert np.median(after) < 0.005
+    assert all(r["converged"] for r in rows if r["fitness"] >= CFG.icp_min_fitness and r["reject_reason"] == "")
+
+
+def test_local_icp_rejects_a_view_without_points(models):
+    depth = np.zeros((50, 60), np.float32)
+    K = np.array([[60.0, 0, 30], [0, 60, 25], [0, 0, 1]])
+    T, res, reason = icp.local_icp(depth, K, np.ones_like(depth, bool), models[1], np.eye(4), CFG)
+    assert res is None and "too few" in reason
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.lists(st.floats(-1, 1), min_size=6, max_size=6))
+def test_point_to_plane_icp_recovers_small_motions(v):
+    rng = np.random.default_rng(0)
+    # three orthogonal planes: every motion is observable
+    p = rng.uniform(-0.3, 0.3, (3000, 3))
+    p[:1000, 0] = 0
+    p[1000:2000, 1] = 0
+    p[2000:, 2] = 0
+    n = np.zeros_like(p)
+    n[:1000, 0] = n[1000:2000, 1] = n[2000:, 2] = 1
+    target = IndexedTarget.build(p, n)
+    T_true = make_transform(axis_angle_to_matrix(np.array(v[:3]) * np.deg2rad(3)), np.array(v[3:]) * 0.01)
+    src = (p[::3] - T_true[:3, 3]) @ T_true[:3, :3]  # source = inv(T_true) applied to target points
+    T, fit, rmse = point_to_plane_icp(src, target, np.eye(4), (0.05, 0.01), 20)
+    assert np.allclose(T, T_true, atol=1e-4)
+    assert fit > 0.99
+
+
+def test_robust_pose_rejects_outlier_views():
+    rng = np.random.default_rng(1)
+    T0 = make_transform(axis_angle_to_matrix([0.1, 0.2, 0.3]), [1.0, 2.0, 0.5])
+    good = [perturb_pose(T0, rng, 0.5, 0.002) for _ in range(20)]
+    bad = [perturb_pose(T0, rng, 40.0, 0.1) for _ in range(6)]
+    T, inl = robust_pose(good + bad, 10.0, 0.03)
+    assert inl[:20].all() and not inl[20:].any()
+    assert np.linalg.norm(T[:3, 3] - T0[:3, 3]) < 0.002
+    assert group_instances(good + [make_transform(np.eye(3), [5, 5, 5])], 0.5) == [0] * 20 + [1]
+
+
+def test_depth_check_rejects_a_label_that_disagrees_with_depth():
+    d_model = np.zeros((40, 40), np.float32)
+    d_model[10:30, 10:30] = 1.0
+    ok = labels.depth_check(d_model, d_model + 0.002, CFG)
+    assert labels.reject_reason(ok, CFG) == "" and ok["visib_fract"] == 1.0
+    behind = labels.depth_check(d_model, np.full_like(d_model, 1.5), CFG)  # sensor sees through the object
+    assert "disagrees with observed depth" in labels.reject_reason(behind, CFG)
+    assert labels.reject_reason(labels.depth_check(np.zeros_like(d_model), d_model, CFG), CFG) == "object out of view"
+    occluded = labels.depth_check(d_model, np.full_like(d_model, 0.5), CFG)  # something in front: not visible
+    assert occluded["px_count_visib"] == 0 and "barely visible" in labels.reject_reason(occluded, CFG)
+
+
+def _frames(scene_dir, tmp):
+    r1 = collect.run_collect(scene_dir, tmp, CFG)
+    return [collect.load_frame(r, CFG) for r in collect.frame_rows(r1.ref("frames").path)]
+
+
+def test_slam_tracks_the_synthetic_orbit(tmp_path):
+    dense = make_scene(tmp_path / "dense", n_frames=30, arc_deg=25.0, seed=3)  # ~0.9 deg per frame
+    frames = _frames(dense.scene_dir, tmp_path)
+    track = slam.estimate_camera_poses(frames, CFG, "slam")
+    ids = sorted(track.T_world_cam)
+    assert len(ids) == 30 and not track.lost
+    E = np.array([track.T_world_cam[i] for i in ids])
+    G = np.array([dense.cams[i] for i in ids])
+    assert ate_rmse(E, G) < 0.03
+    plain = slam.frame_to_frame_track(frames, CFG)
+    assert len(plain.T_world_cam) == 30
+    one = slam.estimate_camera_poses(frames[:1], CFG, "slam")  # one frame: the camera is the world
+    assert np.array_equal(one.T_world_cam[0], np.eye(4)) and one.source == "identity"
+
+
+def test_a_frame_from_elsewhere_is_a_lost_track(scene, tmp_path):
+    sd = tmp_path / "scene"
+    shutil.copytree(scene.scene_dir, sd)
+    bop.write_depth(sd, 8, np.full((144, 160), 0.6) + np.linspace(0, 0.3, 160)[None], 0.0001)  # a slanted wall
+    frames = _frames(sd, tmp_path / "t")
+    track = slam.estimate_camera_poses(frames, CFG, "slam")
+    assert 8 in track.lost and "lost track" in track.lost[8]
+    assert len(track.T_world_cam) == 15
+    dev = slam.device_track(frames)
+    assert len(dev.T_world_cam) == 16
+
+
+def test_device_track_without_poses_is_recorded(scene):
+    f = collect.Frame(0, None, np.ones((4, 4), np.float32), np.eye(3), None)
+    tr = slam.device_track([f])
+    assert tr.lost == {0: "no device camera pose in scene_camera.json"}
+    assert invert_transform(np.eye(4)).shape == (4, 4)
