@@ -10,7 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from prefect import flow, task
+from prefect import flow, task, unmapped
 from prefect.artifacts import create_table_artifact
 from prefect.task_runners import ThreadPoolTaskRunner
 
@@ -52,8 +52,8 @@ def annotate_scene_task(scene_dir: str, models_dir: str, out_dir: str, init_pose
 @flow(name="batch-annotate", validate_parameters=False, task_runner=ThreadPoolTaskRunner(max_workers=2))
 def _batch(scene_dirs: list[str], models_dir: str, out_dir: str, init_poses: str | None,
            camera_poses: str | None, cfg: AnnotateConfig) -> list[dict[str, Any]]:
-    futures = annotate_scene_task.map(scene_dirs, models_dir, out_dir, init_poses, camera_poses, cfg,
-                                      len(scene_dirs))
+    futures = annotate_scene_task.map(scene_dirs, unmapped(models_dir), unmapped(out_dir), unmapped(init_poses),
+                                      unmapped(camera_poses), unmapped(cfg), unmapped(len(scene_dirs)))
     out = []
     for sd, fut in zip(scene_dirs, futures, strict=True):
         fut.wait()
