@@ -112,6 +112,7 @@ class SimTrainConfig(Strict):
     camera_elevation_deg: tuple[float, float] = (15.0, 70.0)
     light_intensity: tuple[float, float] = (0.7, 1.3)
     appearance: AppearanceConfig = AppearanceConfig()
+    upright_probability: float = Field(0.6, ge=0, le=1, description="share of drops that start the target upright")
     seed: int = 1000
 
 
