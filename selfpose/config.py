@@ -140,8 +140,8 @@ class AnnotateConfig(Strict):
     icp_max_rmse_m: float = Field(0.006, gt=0)
     # 6 camera poses, fusion, global ICP (Eq. 2)
     camera_poses: Literal["slam", "device"] = "slam"
-    odometry_method: Literal["point_to_plane", "hybrid", "intensity"] = "point_to_plane"
-    odometry_max_width: int = Field(200, ge=32, description="odometry images are subsampled to at most this width")
+    odometry_method: Literal["point_to_plane", "hybrid", "intensity"] = "hybrid"
+    odometry_max_width: int = Field(320, ge=32, description="odometry images are subsampled to at most this width")
     odometry_iterations: tuple[int, ...] = Field((10, 6, 4), description="per pyramid level, coarse last")
     odometry_max_depth_m: float = Field(4.0, gt=0)
     odometry_max_motion_m: float = Field(0.3, gt=0, description="larger frame-to-frame motion: lost track")
@@ -163,9 +163,11 @@ class AnnotateConfig(Strict):
     global_icp_thresholds_m: tuple[float, ...] = Field((0.02, 0.008, 0.004))
     global_icp_iterations: tuple[int, ...] = Field((20, 20, 20))
     global_min_fitness: float = Field(0.5, ge=0, le=1)
+    graph_min_fitness: float = Field(0.2, ge=0, le=1, description="instances below this skip the pose graph")
+    graph_rounds: int = Field(2, ge=1, description="pose-graph rounds (observations re-predicted each round)")
     object_pose_graph: bool = Field(True, description="refine cameras and objects jointly (objects as landmarks)")
-    graph_seg_distance_m: float = Field(0.02, gt=0, description="points this close to the predicted model are observed")
-    graph_icp_thresholds_m: tuple[float, ...] = Field((0.015, 0.006))
+    graph_seg_distance_m: float = Field(0.05, gt=0, description="points this close to the predicted model are observed")
+    graph_icp_thresholds_m: tuple[float, ...] = Field((0.04, 0.015, 0.006))
     graph_icp_iterations: int = Field(5, ge=1)
     graph_motion_weight: float = Field(1.0, gt=0, description="scales the information of camera-motion edges")
     graph_object_weight: float = Field(4.0, gt=0, description="scales the information of object observations")

@@ -190,13 +190,14 @@ def _frames(scene_dir, tmp):
 def test_slam_tracks_the_synthetic_orbit(tmp_path):
     dense = make_scene(tmp_path / "dense", n_frames=30, arc_deg=25.0, seed=3)  # ~0.9 deg per frame
     frames = _frames(dense.scene_dir, tmp_path)
-    track = slam.estimate_camera_poses(frames, CFG, "slam")
+    p2p = CFG.model_copy(update={"odometry_method": "point_to_plane"})  # flat-shaded fixture: no texture
+    track = slam.estimate_camera_poses(frames, p2p, "slam")
     ids = sorted(track.T_world_cam)
     assert len(ids) == 30 and not track.lost
     E = np.array([track.T_world_cam[i] for i in ids])
     G = np.array([dense.cams[i] for i in ids])
     assert ate_rmse(E, G) < 0.03
-    plain = slam.frame_to_frame_track(frames, CFG)
+    plain = slam.frame_to_frame_track(frames, p2p)
     assert len(plain.T_world_cam) == 30
     one = slam.estimate_camera_poses(frames[:1], CFG, "slam")  # one frame: the camera is the world
     assert np.array_equal(one.T_world_cam[0], np.eye(4)) and one.source == "identity"
@@ -207,7 +208,7 @@ def test_a_frame_from_elsewhere_is_a_lost_track(scene, tmp_path):
     shutil.copytree(scene.scene_dir, sd)
     bop.write_depth(sd, 8, np.full((144, 160), 0.6) + np.linspace(0, 0.3, 160)[None], 0.0001)  # a slanted wall
     frames = _frames(sd, tmp_path / "t")
-    track = slam.estimate_camera_poses(frames, CFG, "slam")
+    track = slam.estimate_camera_poses(frames, CFG.model_copy(update={"odometry_method": "point_to_plane"}), "slam")
     assert 8 in track.lost and "lost track" in track.lost[8]
     assert len(track.T_world_cam) == 15
     dev = slam.device_track(frames)

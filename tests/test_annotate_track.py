@@ -17,7 +17,7 @@ def test_track_camera_on_the_kitchen(prefect_server, kitchen_scene, tmp_path):
     from flows.track_camera import track_camera_flow
 
     out = tmp_path / "track"
-    r = track_camera_flow(str(kitchen_scene), str(out), cfg=AnnotateConfig())
+    r = track_camera_flow(str(kitchen_scene), str(out), cfg=AnnotateConfig(odometry_method="point_to_plane"))
     assert r["n_tracked"] == r["n_frames"] == 50
     acc = r["accuracy"]
     assert acc["n_frames"] == 50

@@ -92,6 +92,30 @@ def robust_pose(
     return make_transform(Rc, tc), inl
 
 
+def fuse_views(views_pts: list[tuple[int, NDArray, NDArray]], cams: Mapping[int, NDArray],
+               cfg: AnnotateConfig) -> o3d.geometry.PointCloud:
+    """World-frame voxel cloud (colours, normals) of per-view (frame_id, camera-frame points
+    (N, 3), colours (N, 3) in [0, 1]) at the camera poses ``cams``."""
+    pcd = o3d.geometry.PointCloud()
+    pts = [transform_points(cams[fid], P) for fid, P, _ in views_pts if fid in cams]
+    if pts:
+        pcd.points = o3d.utility.Vector3dVector(np.concatenate(pts))
+        pcd.colors = o3d.utility.Vector3dVector(np.concatenate([c for fid, _, c in views_pts if fid in cams]))
+        pcd = pcd.voxel_down_sample(cfg.fusion_voxel_m)
+        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=4 * cfg.fusion_voxel_m, max_nn=30))
+    return pcd
+
+
+def register_model(pcd: o3d.geometry.PointCloud, model: PreparedModel, T_world_obj: NDArray,
+                   cfg: AnnotateConfig) -> tuple[NDArray[np.float64], float, float]:
+    """Eq. 2: ICP of the fused cloud to the model from ``T_world_obj``; (T_world_obj, fitness, RMSE m)."""
+    if len(pcd.points) < cfg.icp_min_points:
+        return T_world_obj, 0.0, float("nan")
+    res = multiscale_icp(np.asarray(pcd.points), model.o3d_cloud, invert_transform(T_world_obj),
+                         cfg.global_icp_thresholds_m, cfg.global_icp_iterations, model.kdtree)
+    return invert_transform(res.T), res.fitness, res.inlier_rmse
+
+
 def write_ply(path: str | Path, points: NDArray, colors: NDArray, normals: NDArray) -> Path:
     """Write a coloured point cloud with normals (metres) as a binary PLY, atomically."""
     n = len(points)
@@ -126,6 +150,7 @@ def run_fusion(
     scene_id = next(iter(rows_f.values()))["scene_id"] if rows_f else ""
     pose_rows, cloud_p, cloud_c, cloud_n = [], [], [], []
     frame_cache: dict = {}
+    per_instance: dict[int, tuple] = {}
     instance = 0
     for oid in sorted({int(r["obj_id"]) for r in loc}):
         model = models[oid]
@@ -135,7 +160,7 @@ def run_fusion(
         for g in sorted(set(groups)):
             idx = [i for i, gi in enumerate(groups) if gi == g]
             T_first, inl = robust_pose([Tw[i] for i in idx], cfg.outlier_rotation_deg, cfg.outlier_translation_m)
-            pts_w, col_w = [], []
+            views_pts = []
             for i, ok in zip(idx, inl, strict=True):
                 if not ok:
                     continue
@@ -146,49 +171,52 @@ def run_fusion(
                 d, _ = model.kdtree.query(transform_points(invert_transform(transform_from_list(r["T_cam_obj"])), P),
                                           distance_upper_bound=cfg.fusion_distance_m)
                 near = np.isfinite(d)
-                pts_w.append(transform_points(cams[fid], P[near]))
-                col_w.append(f.rgb[pix[near, 0], pix[near, 1]] / 255.0 if f.rgb is not None
-                             else np.full((near.sum(), 3), 0.5))
-            pcd = o3d.geometry.PointCloud()
-            if pts_w:
-                pcd.points = o3d.utility.Vector3dVector(np.concatenate(pts_w))
-                pcd.colors = o3d.utility.Vector3dVector(np.concatenate(col_w))
-                pcd = pcd.voxel_down_sample(cfg.fusion_voxel_m)
-                pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=4 * cfg.fusion_voxel_m, max_nn=30))
+                views_pts.append((fid, P[near], f.rgb[pix[near, 0], pix[near, 1]] / 255.0 if f.rgb is not None
+                                  else np.full((near.sum(), 3), 0.5)))
+            pcd = fuse_views(views_pts, cams, cfg)
             n_pts = len(pcd.points)
             reason, T_final, fit, rmse = "", T_first, 0.0, float("nan")
             if n_pts < cfg.icp_min_points:
                 reason = f"too few fused points ({n_pts})"
             else:
-                res = multiscale_icp(np.asarray(pcd.points), model.o3d_cloud, invert_transform(T_first),
-                                     cfg.global_icp_thresholds_m, cfg.global_icp_iterations, model.kdtree)
-                T_final, fit, rmse = invert_transform(res.T), res.fitness, res.inlier_rmse
-                if fit < cfg.global_min_fitness:
-                    reason = f"global ICP failed: fitness {fit:.2f} < {cfg.global_min_fitness}"
-                pn = np.asarray(pcd.normals)
-                cams_c = np.mean([cams[int(views[i]["frame_id"])][:3, 3] for i in idx], axis=0)
-                flip = np.einsum("nd,nd->n", pn, cams_c - np.asarray(pcd.points)) < 0
-                pn[flip] *= -1
-                cloud_p.append(np.asarray(pcd.points))
-                cloud_c.append(np.asarray(pcd.colors))
-                cloud_n.append(pn)
+                T_final, fit, rmse = register_model(pcd, model, T_first, cfg)
             pose_rows.append({
                 "scene_id": scene_id, "instance": instance, "obj_id": oid,
                 "T_world_obj_first": transform_to_list(T_first), "T_world_obj": transform_to_list(T_final),
                 "n_views": int(inl.sum()), "n_outlier_views": int((~inl).sum()), "fitness": fit,
                 "inlier_rmse": rmse, "n_fused_points": n_pts, "accepted": reason == "", "reject_reason": reason,
             })
+            per_instance[instance] = (model, views_pts, pcd)
             instance += 1
+    # joint refinement of cameras and objects, then the final fusion and Eq. 2 with the refined cameras
     cams_refined, n_obs = dict(cams), 0
-    accepted = [(g["instance"], models[g["obj_id"]], transform_from_list(g["T_world_obj"]))
-                for g in pose_rows if g["accepted"]]
-    if cfg.object_pose_graph and accepted and len(cams) > 1:
+    graph_in = [(g["instance"], models[g["obj_id"]], transform_from_list(g["T_world_obj"]))
+                for g in pose_rows if g["accepted"] and g["fitness"] >= cfg.graph_min_fitness]
+    if cfg.object_pose_graph and graph_in and len(cams) > 1:
         frames = [frame_cache.get(fid) or load_frame(rows_f[fid], cfg, with_rgb=False) for fid in sorted(cams)]
-        cams_refined, objs, obs = refine_with_objects(frames, cams, accepted, cfg)
+        for _ in range(cfg.graph_rounds):
+            cams_refined, objs, obs = refine_with_objects(frames, cams_refined, graph_in, cfg)
+            graph_in = [(i, m, objs[i]) for i, m, _ in graph_in]
         n_obs = len(obs)
         for g in pose_rows:
             if g["instance"] in objs:
-                g["T_world_obj"] = transform_to_list(objs[g["instance"]])
+                model, views_pts, _ = per_instance[g["instance"]]
+                pcd = fuse_views(views_pts, cams_refined, cfg)
+                T, fit, rmse = register_model(pcd, model, objs[g["instance"]], cfg)
+                per_instance[g["instance"]] = (model, views_pts, pcd)
+                g.update(T_world_obj=transform_to_list(T), fitness=fit, inlier_rmse=rmse, n_fused_points=len(pcd.points))
+    for g in pose_rows:
+        if g["accepted"] and g["fitness"] < cfg.global_min_fitness:
+            g["accepted"] = False
+            g["reject_reason"] = f"global ICP failed: fitness {g['fitness']:.2f} < {cfg.global_min_fitness}"
+        model, views_pts, pcd = per_instance[g["instance"]]
+        if len(pcd.points):
+            pn = np.asarray(pcd.normals)
+            cams_c = np.mean([cams_refined[fid][:3, 3] for fid, _, _ in views_pts], axis=0)
+            pn[np.einsum("nd,nd->n", pn, cams_c - np.asarray(pcd.points)) < 0] *= -1
+            cloud_p.append(np.asarray(pcd.points))
+            cloud_c.append(np.asarray(pcd.colors))
+            cloud_n.append(pn)
     cam_rows = read_table(camera_poses_path, CAMERA_POSES).to_pylist()
     for c in cam_rows:
         fid = int(c["frame_id"])
