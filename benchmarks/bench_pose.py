@@ -119,6 +119,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--max-frames", type=int, default=None, help="frames per scene (smaller scale)")
     ap.add_argument("--epochs", type=int, nargs=2, default=None, metavar=("PREDICT", "REFINE"))
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--keep", type=Path, default=None, help="keep the trained checkpoints in this folder")
     args = ap.parse_args(argv)
     cfg = load_config(args.config)
     if args.epochs:
@@ -170,6 +171,12 @@ def main(argv: list[str] | None = None) -> None:
             rec.update({f"acc2cm_{boxes}": 100 * s["acc_2cm"], f"auc_{boxes}": s["auc"],
                         f"mean_cm_{boxes}": 100 * s["mean_m"], f"missed_{boxes}": s["missed"]})
             curves[f"{name} ({boxes} boxes)"] = res.errors
+        if baseline:  # the baseline told the GT visible mask (an oracle segmentation)
+            res = evaluate_pose(est, test_f, models, use_gt_masks=True)
+            s = res.summary()
+            rec.update({"acc2cm_gt_mask": 100 * s["acc_2cm"], "auc_gt_mask": s["auc"],
+                        "mean_cm_gt_mask": 100 * s["mean_m"]})
+            curves[f"{name} (GT masks)"] = res.errors
         if det:
             d = evaluate_detection(est, test_f)
             rec.update({"box_ap50": d["ap50"], "box_mean_iou": d["mean_iou"]})
@@ -190,6 +197,10 @@ def main(argv: list[str] | None = None) -> None:
              f"epochs {pc.train.epochs_predict}+{pc.train.epochs_refine}; threads {args.threads}\n"
     write_results("pose", records, table)
     print(table)
+    if args.keep is not None:
+        import shutil
+
+        shutil.copytree(work, args.keep, dirs_exist_ok=True, ignore=shutil.ignore_patterns("dataset"))
     tmp.cleanup()
 
 

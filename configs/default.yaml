@@ -28,7 +28,7 @@ sim:
 pose:
   detector: {input_scale: 0.5, widths: [16, 32, 48, 64], epochs: 15, batch_size: 8}
   model: {crop_size: 64, max_points: 256, baseline_points: 256, randla_dims: [16, 32, 64], knn: 12, refine_iterations: 2}
-  train: {epochs_predict: 30, epochs_refine: 8, batch_size: 8, lr: 0.002, refine_lr: 0.001, num_threads: 2}
+  train: {epochs_predict: 30, epochs_refine: 8, batch_size: 8, lr: 0.002, refine_lr: 0.001, confidence_warmup_epochs: 5, num_threads: 2}
 # Annotation module (stages 1-7): camera poses from SLAM by default; lengths in metres.
 annotate: {camera_poses: slam, refine_camera_poses: 0}
 

@@ -78,3 +78,17 @@ def test_pose_loss_combines_terms():
     assert abs(float(parts.total.detach()) - (float(parts.ct) + 2.0 * float(parts.seg))) < 1e-6
     parts.total.backward()
     assert t.grad is not None and float(t.grad[:, :, 0].sum()) < 0  # moving +x lowers the loss
+
+
+def test_warmup_is_plain_mean_add_without_confidence():
+    B, N, M = 1, 4, 6
+    R = torch.eye(3).expand(B, N, 3, 3)
+    t = torch.zeros(B, N, 3)
+    t[0, :, 1] = torch.tensor([0.0, 0.1, 0.2, 0.3])
+    conf = torch.full((B, N), 0.3, requires_grad=True)
+    mask = torch.ones(B, N, dtype=torch.bool)
+    parts = pose_loss(R, t, conf, None, torch.ones(B, N), mask, torch.randn(B, M, 3), torch.eye(4)[None],
+                      torch.tensor([False]), warmup=True)
+    assert abs(float(parts.ct) - 0.15) < 1e-5
+    parts.total.backward()
+    assert float(conf.grad.abs().sum()) == 0.0

@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from selfpose.config import named_config
+from selfpose.errors import InputError
 from selfpose.pose.data import build_crop_items
 from selfpose.pose.inference import PoseEstimator
 from selfpose.pose.toydata import render_toy_frames, write_toy_dataset
@@ -63,6 +64,10 @@ def test_save_reload_predicts_the_same_and_resume_matches(toy, tmp_path):
     assert np.allclose(R @ R.T, np.eye(3), atol=1e-5)
     r = est2.refine(f.rgb, f.depth_m, f.K, 1, p1[0].T_cam_obj)
     assert r is not None and r.T_cam_obj.shape == (4, 4)
+    with pytest.raises(InputError, match="one mask per given box"):
+        est2.predict(f.rgb, f.depth_m, f.K, masks=[f.instances[0].mask_visib])
+    with pytest.raises(InputError, match="rgb"):
+        est2.predict(f.rgb[..., 0], f.depth_m, f.K, boxes=box)
     # interrupted after the first epoch, then resumed: same final weights as the straight run
     tc1 = tc.model_copy(update={"epochs_predict": 1, "epochs_refine": 0})
     b = tmp_path / "b" / "pose.pt"

@@ -64,10 +64,12 @@ def evaluate_pose(
     use_gt_boxes: bool = False,
     refine: bool = True,
     n_model_points: int = 1000,
+    use_gt_masks: bool = False,
 ) -> PoseEvalResult:
     """Run the estimator on every frame (detector boxes, or GT visible boxes with
-    ``use_gt_boxes``) and score each GT instance of the estimator's objects: ADD, or
-    ADD-S for symmetric models, on ``n_model_points`` surface points."""
+    ``use_gt_boxes``; ``use_gt_masks`` also hands the GT visible masks to the baseline)
+    and score each GT instance of the estimator's objects: ADD, or ADD-S for symmetric
+    models, on ``n_model_points`` surface points."""
     pts = {o: m.sample_points(n_model_points, seed=123) for o, m in models.items()}
     res = PoseEvalResult()
     n_frames, t_total = 0, 0.0
@@ -75,9 +77,10 @@ def evaluate_pose(
         insts = [i for i in f.instances if i.obj_id in estimator.obj_ids and i.box[2] > 0]
         if not insts:
             continue
-        boxes = [(i.obj_id, i.box) for i in insts] if use_gt_boxes else None
+        boxes = [(i.obj_id, i.box) for i in insts] if use_gt_boxes or use_gt_masks else None
+        masks = [i.mask_visib for i in insts] if use_gt_masks else None
         t0 = time.perf_counter()
-        preds = estimator.predict(f.rgb, f.depth_m, f.K, boxes=boxes, refine=refine)
+        preds = estimator.predict(f.rgb, f.depth_m, f.K, boxes=boxes, refine=refine, masks=masks)
         t_total += time.perf_counter() - t0
         n_frames += 1
         used: set[int] = set()

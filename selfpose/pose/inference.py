@@ -105,11 +105,12 @@ class PoseEstimator:
         dets = decode_detections({k: v.cpu() for k, v in out.items()}, self.detector.cfg, self.detector.obj_ids, s)[0]
         return [d for d in dets if d.obj_id in self.system.obj_ids]
 
-    def _crop(self, rgb: NDArray, depth: NDArray, K: NDArray, obj_id: int, box: list[float]) -> Crop:
+    def _crop(self, rgb: NDArray, depth: NDArray, K: NDArray, obj_id: int, box: list[float],
+              mask: NDArray[np.bool_] | None = None) -> Crop:
         rng = np.random.default_rng(0)
         m = self.mcfg
         if self.system.kind == "densefusion":
-            gate = self._depth_gate(depth, box, obj_id)
+            gate = np.asarray(mask, dtype=bool) if mask is not None else self._depth_gate(depth, box, obj_id)
             c = make_crop(rgb, depth, K, box, m.crop_size, m.box_margin, 4 * m.baseline_points, rng, point_mask=gate)
             if len(c.points):
                 sel = rng.choice(len(c.points), m.baseline_points, replace=len(c.points) < m.baseline_points)
@@ -174,21 +175,28 @@ class PoseEstimator:
     def predict(
         self, rgb: ArrayLike, depth_m: ArrayLike, K: ArrayLike,
         boxes: list[tuple[int, list[float]]] | None = None, refine: bool = True,
+        masks: list[NDArray[np.bool_]] | None = None,
     ) -> list[Prediction]:
         """Poses of the objects in one frame.
 
         rgb (H, W, 3) uint8; depth_m (H, W) float32 metres (0 = missing); K (3, 3).
-        ``boxes``: [(obj_id, [x, y, w, h])] to use instead of the detector. Crops with no
-        depth point are dropped. Returns one :class:`Prediction` per kept box."""
+        ``boxes``: [(obj_id, [x, y, w, h])] to use instead of the detector. ``masks``: one
+        (H, W) bool object mask per box, used by the DenseFusion-style baseline (which has
+        no segmentation head; without masks it gates the box by depth), ignored by
+        6DPoseCNN. Crops with no depth point are dropped. One :class:`Prediction` per kept box."""
         rgb, depth, K = np.asarray(rgb), np.asarray(depth_m, dtype=np.float32), np.asarray(K, dtype=np.float64)
         _check_frame(rgb, depth, K)
+        if masks is not None and (boxes is None or len(masks) != len(boxes)):
+            raise InputError("masks", "give one mask per given box")
         if boxes is None:
-            cand = [(d.obj_id, d.box, d.score) for d in self.detect(rgb)]
+            cand = [(d.obj_id, d.box, d.score, None) for d in self.detect(rgb)]
         else:
-            cand = [(int(o), list(map(float, b)), 1.0) for o, b in boxes if int(o) in self.system.obj_ids]
+            ms = masks if masks is not None else [None] * len(boxes)
+            cand = [(int(o), list(map(float, b)), 1.0, m) for (o, b), m in zip(boxes, ms, strict=True)
+                    if int(o) in self.system.obj_ids]
         crops, keep = [], []
-        for o, b, s in cand:
-            c = self._crop(rgb, depth, K, o, b)
+        for o, b, s, m in cand:
+            c = self._crop(rgb, depth, K, o, b, m)
             if len(c.points) >= 4:
                 crops.append(c)
                 keep.append((o, b, s))
