@@ -1,0 +1,138 @@
+"""Self-learning rounds benchmark (issue 5): the paper's Tables 1-2 and the round's
+reproducibility and resumability, all through the real flows (Prefect + MLflow).
+
+Protocol (DESIGN.md §7), on ``$SELFPOSE_BENCH_CONFIG`` (default ``configs/default.yaml``):
+bootstrap on the simulation (round 0); round 1 annotates the second captured stage with the
+champion, fine-tunes on 2/3 of its pseudo-labels and tests on the other 1/3 against ground
+truth; round 2 does the same on the third stage, starting from round 1's champion.
+Table 1: test AUC without and with fine-tuning per round. Table 2: seconds per annotation
+stage and frames/min of the rounds' annotation (detector boxes). Then: the first round
+re-run unchanged (time and label hash vs the first run), and a round killed in its
+fine-tune step and resumed (which stages were redone).
+
+MLflow and Prefect state go to ``$SELFPOSE_BENCH_DIR`` (default ``outputs/bench_round``).
+Results: ``benchmarks/results/round.{json,md}``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from benchmarks.common import markdown, write_results
+
+REPO = Path(__file__).resolve().parent.parent
+PAPER_TABLE1 = {"round 1": (87.30, 95.76), "round 2": (87.98, 95.75)}
+
+
+def _env(work: Path) -> dict[str, str]:
+    env = dict(os.environ)
+    env.setdefault("MLFLOW_TRACKING_URI", f"sqlite:///{work / 'mlflow.db'}")
+    env.setdefault("PREFECT_HOME", str(work / "prefect"))
+    return env
+
+
+def _cli(args: list[str], env: dict[str, str], cwd: Path) -> float:
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "selfpose.cli.app", *args], env=env, cwd=cwd, check=True)
+    return time.perf_counter() - t0
+
+
+def _kill_in_finetune(args: list[str], env: dict[str, str], cwd: Path, finetune_dir: Path) -> bool:
+    """Start a round, kill it (SIGKILL) once its fine-tune step has written a checkpoint."""
+    p = subprocess.Popen([sys.executable, "-m", "selfpose.cli.app", *args], env=env, cwd=cwd,
+                         start_new_session=True)
+    while p.poll() is None:
+        if any(finetune_dir.glob("*.pt")):
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+            return True
+        time.sleep(0.5)
+    return False
+
+
+def main() -> None:
+    from selfpose.config import load_config
+
+    cfg_path = Path(os.environ.get("SELFPOSE_BENCH_CONFIG", REPO / "configs" / "default.yaml")).resolve()
+    cfg = load_config(cfg_path)
+    work = Path(os.environ.get("SELFPOSE_BENCH_DIR", REPO / "outputs" / "bench_round")).resolve()
+    work.mkdir(parents=True, exist_ok=True)
+    env = _env(work)
+    data = work / "outputs"
+    wd = Path(cfg.workdir) if Path(cfg.workdir).is_absolute() else work / cfg.workdir
+    t_boot = _cli(["bootstrap", "--config", str(cfg_path), "--workdir", str(wd)], env, work)
+    dataset = wd / "dataset"
+    _cli(["synth", "--config", str(cfg_path), "--out", str(dataset), "--no-train", "--no-progress"], env, work)
+    stages = [s.name for s in cfg.sim.stages][1:3] or [cfg.sim.stages[0].name]
+    rounds, times = [], {}
+    for k, st in enumerate(stages, start=1):
+        out = wd / "rounds" / f"round{k}-{st}"
+        times[k] = _cli(["round", str(dataset / "scenes" / st), "--models", str(dataset / "models"),
+                         "--config", str(cfg_path), "--out", str(out)], env, work)
+        rounds.append(json.loads((out / "summary.json").read_text()))
+
+    # Re-run round 1 unchanged: the same champion as its first run, everything from the cache.
+    from selfpose import registry
+
+    os.environ.update({k: env[k] for k in ("MLFLOW_TRACKING_URI",)})
+    r1 = rounds[0]
+    champ = r1["champion"]
+    registry.set_alias(champ["pose_name"], champ["pose_version"])
+    if champ.get("detector_version"):
+        registry.set_alias(champ["detector_name"], champ["detector_version"])
+    out1 = Path(r1["round_dir"])
+    t_rerun = _cli(["round", str(dataset / "scenes" / stages[0]), "--models", str(dataset / "models"),
+                    "--config", str(cfg_path), "--out", str(out1)], env, work)
+    rerun = json.loads((out1 / "summary.json").read_text())
+
+    # Kill a round in its fine-tune step (a fresh round folder, same annotation inputs), resume it.
+    out_k = wd / "rounds" / "killed"
+    args = ["round", str(dataset / "scenes" / stages[0]), "--models", str(dataset / "models"),
+            "--config", str(cfg_path), "--out", str(out_k)]
+    killed = _kill_in_finetune(args, env, work, out_k / "finetune")
+    t_resume = _cli(args, env, work)
+    resumed = json.loads((out_k / "summary.json").read_text())
+    ann = json.loads((out_k / "annotations" / stages[0] / "summary.json").read_text())
+
+    records = []
+    for k, (st, r) in enumerate(zip(stages, rounds, strict=True), start=1):
+        paper = PAPER_TABLE1.get(f"round {k}", (None, None))
+        records.append({"table": 1, "round": k, "stage": st, "auc_no_finetune": r["auc_before"],
+                        "auc_finetune": r["auc_after"], "acc2cm_no_finetune": r["acc_2cm_before"],
+                        "acc2cm_finetune": r["acc_2cm_after"], "n_train": r["split"]["n_train"],
+                        "n_test": r["split"]["n_test"], "promoted": r["decision"]["promote"],
+                        "paper_no_finetune": paper[0], "paper_finetune": paper[1], "round_s": times[k]})
+    t2 = []
+    for k, (st, r) in enumerate(zip(stages, rounds, strict=True), start=1):
+        s = json.loads((Path(r["round_dir"]) / "annotations" / st / "summary.json").read_text())
+        row = {"table": 2, "round": k, "stage": st, "frames": s["frames_labelled"],
+               "frames_per_min_2_7": s["frames_per_min_stages_2_7"], "label_auc": s["accuracy"].get("label_auc"),
+               "median_add_mm": 1000 * (s["accuracy"].get("median_add_m") or float("nan"))}
+        row.update({f"s_{x['stage']}": x["seconds"] for x in s["stages"]})
+        t2.append(row)
+    extra = {"table": "rerun/resume", "bootstrap_s": t_boot, "round1_first_s": times[1], "round1_rerun_s": t_rerun,
+             "rerun_share": t_rerun / times[1], "same_label_hash": rerun["label_versions"] == r1["label_versions"],
+             "killed_in_finetune": killed, "resume_s": t_resume,
+             "resumed_cached_annotation_stages": len(ann.get("cached_stages", [])),
+             "resumed_auc_after": resumed["auc_after"]}
+    md = ("## Table 1: test AUC without / with fine-tuning (paper: 87.30 -> 95.76, 87.98 -> 95.75)\n\n"
+          + markdown(records, ["round", "stage", "n_train", "n_test", "auc_no_finetune", "auc_finetune",
+                               "paper_no_finetune", "paper_finetune", "acc2cm_no_finetune", "acc2cm_finetune",
+                               "promoted", "round_s"])
+          + "\n\n## Table 2: annotation seconds per stage (detector boxes from the champion)\n\n"
+          + markdown(t2, list(t2[0].keys())[1:])
+          + "\n\n## Re-run and resume\n\n" + markdown([extra], list(extra.keys())[1:])
+          + f"\n\nconfig: {cfg_path.name}; simulation vs stages: light, object appearance (hue, saturation, "
+            "specular, colour temperature), camera path and sensor noise differ (see configs).\n")
+    write_results("round", records + t2 + [extra], md)
+    print(md)
+
+
+if __name__ == "__main__":
+    main()
