@@ -64,7 +64,6 @@ def main() -> None:
     work = Path(os.environ.get("SELFPOSE_BENCH_DIR", REPO / "outputs" / "bench_round")).resolve()
     work.mkdir(parents=True, exist_ok=True)
     env = _env(work)
-    data = work / "outputs"
     wd = Path(cfg.workdir) if Path(cfg.workdir).is_absolute() else work / cfg.workdir
     t_boot = _cli(["bootstrap", "--config", str(cfg_path), "--workdir", str(wd)], env, work)
     dataset = wd / "dataset"
