@@ -23,7 +23,7 @@ import open3d as o3d
 from numpy.typing import NDArray
 
 from selfpose.annotate.collect import frame_rows, load_frame
-from selfpose.annotate.icp import multiscale_icp
+from selfpose.annotate.icp import multiscale_icp, point_to_plane_quality
 from selfpose.annotate.masks import decode_mask
 from selfpose.annotate.modelset import PreparedModel
 from selfpose.annotate.objectgraph import refine_with_objects
@@ -194,15 +194,20 @@ def run_fusion(
                 for g in pose_rows if g["accepted"] and g["fitness"] >= cfg.graph_min_fitness]
     if cfg.object_pose_graph and graph_in and len(cams) > 1:
         frames = [frame_cache.get(fid) or load_frame(rows_f[fid], cfg, with_rgb=False) for fid in sorted(cams)]
-        for _ in range(cfg.graph_rounds):
-            cams_refined, objs, obs = refine_with_objects(frames, cams_refined, graph_in, cfg)
+        for k in range(cfg.graph_rounds):
+            cams_refined, objs, obs = refine_with_objects(frames, cams_refined, graph_in, cfg, wide=k == 0)
             graph_in = [(i, m, objs[i]) for i, m, _ in graph_in]
         n_obs = len(obs)
         for g in pose_rows:
             if g["instance"] in objs:
                 model, views_pts, _ = per_instance[g["instance"]]
                 pcd = fuse_views(views_pts, cams_refined, cfg)
-                T, fit, rmse = register_model(pcd, model, objs[g["instance"]], cfg)
+                if cfg.graph_reregister:
+                    T, fit, rmse = register_model(pcd, model, objs[g["instance"]], cfg)
+                else:  # the graph's object node is consistent with the refined cameras: keep it
+                    T = objs[g["instance"]]
+                    fit, rmse = point_to_plane_quality(np.asarray(pcd.points), model.o3d_cloud, invert_transform(T),
+                                                       cfg.global_icp_thresholds_m[-1], model.kdtree)
                 per_instance[g["instance"]] = (model, views_pts, pcd)
                 g.update(T_world_obj=transform_to_list(T), fitness=fit, inlier_rmse=rmse, n_fused_points=len(pcd.points))
     for g in pose_rows:

@@ -46,18 +46,22 @@ class Observation:
 
 
 def observe(f: Frame, model: PreparedModel, target: IndexedTarget, T_pred: NDArray[np.float64],
-            cfg: AnnotateConfig) -> tuple[NDArray[np.float64], float, float, NDArray[np.float64]] | None:
-    """ICP of the model to the frame's depth from ``T_pred`` (T_cam_obj); None if it fails."""
+            cfg: AnnotateConfig, wide: bool = False
+            ) -> tuple[NDArray[np.float64], float, float, NDArray[np.float64]] | None:
+    """ICP of the model to the frame's depth from ``T_pred`` (T_cam_obj); None if it fails.
+    ``wide``: the first round's larger segmentation distance and ICP scales (predictions from
+    unrefined cameras may be centimetres off)."""
     h, w = f.depth.shape
     box = projected_box(model, T_pred, f.K, w, h, 4)
-    mask = segment_by_model(f.depth, f.K, model, T_pred, box, cfg.graph_seg_distance_m)
+    seg = cfg.graph_first_seg_distance_m if wide else cfg.graph_seg_distance_m
+    thresholds = cfg.graph_first_icp_thresholds_m if wide else cfg.graph_icp_thresholds_m
+    mask = segment_by_model(f.depth, f.K, model, T_pred, box, seg)
     pts, _ = backproject_depth(f.depth, f.K, mask)
     if len(pts) < cfg.icp_min_points:
         return None
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(cfg.graph_voxel_m)
     src = np.asarray(pcd.points)
-    T_oc, fit, rmse = point_to_plane_icp(src, target, invert_transform(T_pred), cfg.graph_icp_thresholds_m,
-                                         cfg.graph_icp_iterations)
+    T_oc, fit, rmse = point_to_plane_icp(src, target, invert_transform(T_pred), thresholds, cfg.graph_icp_iterations)
     if fit < cfg.icp_min_fitness or not np.all(np.isfinite(T_oc)):
         return None
     T_co = invert_transform(T_oc)
@@ -69,6 +73,7 @@ def refine_with_objects(
     cams: Mapping[int, NDArray[np.float64]],
     objects: Sequence[tuple[int, PreparedModel, NDArray[np.float64]]],
     cfg: AnnotateConfig,
+    wide: bool = False,
 ) -> tuple[dict[int, NDArray[np.float64]], dict[int, NDArray[np.float64]], list[Observation]]:
     """Optimise cameras and objects jointly. ``objects``: (instance, model, T_world_obj).
     Returns (cameras {frame_id: T_world_cam}, objects {instance: T_world_obj}, the
@@ -80,7 +85,7 @@ def refine_with_objects(
     obs: list[Observation] = []
     for f in fr:
         for i, m, T_wo in objects:
-            r = observe(f, m, targets[i], invert_transform(cams[f.frame_id]) @ T_wo, cfg)
+            r = observe(f, m, targets[i], invert_transform(cams[f.frame_id]) @ T_wo, cfg, wide)
             if r is not None:
                 obs.append(Observation(f.frame_id, i, *r))
     if not obs:
