@@ -311,6 +311,20 @@ class OnlineConfig(Strict):
     registration: RegistrationConfig = RegistrationConfig()
 
 
+class RoundConfig(Strict):
+    """A self-learning round (``selfpose round``): split, fine-tuning, promotion, tracking."""
+
+    train_fraction: float = Field(2 / 3, gt=0, lt=1, description="share of pseudo-labelled frames to fine-tune on")
+    split_seed: int = 0
+    finetune_epochs_predict: int = Field(8, ge=0, description="prediction-stage epochs when fine-tuning")
+    finetune_epochs_refine: int = Field(3, ge=0, description="refinement-stage epochs when fine-tuning")
+    finetune_lr: float = Field(5e-4, gt=0)
+    finetune_detector: bool = Field(True, description="also fine-tune the detector on the pseudo-labels")
+    min_gain: float = Field(0.0, ge=0, description="promote only if the test AUC rises by more than this")
+    eval_max_frames: int | None = Field(None, gt=0, description="cap on test frames per scene (None: all)")
+    experiment: str = Field("selfpose", min_length=1, description="MLflow experiment name")
+
+
 class SelfposeConfig(Strict):
     """The whole configuration of one selfpose run."""
 
@@ -320,6 +334,7 @@ class SelfposeConfig(Strict):
     annotate: AnnotateConfig = AnnotateConfig()
     online: OnlineConfig = OnlineConfig()
     pose: PoseConfig = PoseConfig()
+    round: RoundConfig = RoundConfig()
 
 
 def format_validation_error(err: ValidationError, source: str) -> str:

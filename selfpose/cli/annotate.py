@@ -39,19 +39,37 @@ def annotate(
     camera_poses: str | None = typer.Option(None, "--camera-poses", help="device | slam (default: config, slam)"),
     config: Path | None = typer.Option(None, "--config", help="YAML config (default configs/default.yaml)"),
     refresh: bool = typer.Option(False, "--refresh", help="ignore cached stage results"),
+    checkpoint: Path | None = typer.Option(None, "--checkpoint",
+                                           help="trained pose.pt (detector.pt beside it) instead of the registry's"),
+    alias: str = typer.Option("champion", "--alias", help="registry alias of the models used without --init-poses"),
 ) -> None:
-    """Stages 1-7 on one scene: BOP labels, Parquet tables, fused cloud and summary.json in OUT."""
+    """Stages 1-7 on one scene: BOP labels, Parquet tables, fused cloud and summary.json in OUT.
+
+    Without --init-poses, stages 2-3 use the trained detector and 6DPoseCNN: --checkpoint,
+    or the ALIAS (champion) versions registered in MLflow for these objects."""
     from selfpose.annotate.pipeline import AnnotateInputs
 
     cfg = _config(config)
-    AnnotateInputs(scene_dir, models, out, init_poses, boxes, selection, camera_poses).check()
     _precheck(scene_dir)
+    detector_checkpoint = None
+    if init_poses is None and checkpoint is None:
+        from selfpose.io.models import load_models_info
+        from selfpose.selflearn.champion import fetch_models
+
+        got = fetch_models(sorted(load_models_info(models)), alias, out / "models_used")
+        checkpoint, detector_checkpoint = Path(got["pose_checkpoint"]), got["detector_checkpoint"]
+    elif checkpoint is not None and (checkpoint.parent / "detector.pt").is_file():
+        detector_checkpoint = str(checkpoint.parent / "detector.pt")
+    AnnotateInputs(scene_dir, models, out, init_poses, boxes, selection, camera_poses,
+                   pose_checkpoint=checkpoint if init_poses is None else None).check()
     from flows.annotate import annotate_flow
     from selfpose.annotate.summary import summary_markdown
 
     s = annotate_flow(str(scene_dir), str(models), str(out), str(init_poses) if init_poses else None,
                       str(boxes) if boxes else None, str(selection) if selection else None, camera_poses,
-                      cfg=cfg, refresh_cache=refresh)
+                      cfg=cfg, refresh_cache=refresh,
+                      pose_checkpoint=str(checkpoint) if checkpoint and init_poses is None else None,
+                      detector_checkpoint=detector_checkpoint)
     typer.echo(summary_markdown(s))
     typer.echo(f"wrote {out / 'summary.json'}")
 
