@@ -163,6 +163,14 @@ class AnnotateConfig(Strict):
     global_icp_thresholds_m: tuple[float, ...] = Field((0.02, 0.008, 0.004))
     global_icp_iterations: tuple[int, ...] = Field((20, 20, 20))
     global_min_fitness: float = Field(0.3, ge=0, le=1)
+    global_registration_fallback: bool = Field(
+        True, description="register the model to all views' segmented points when the view consensus is weak")
+    global_fallback_view_share: float = Field(
+        0.2, ge=0, le=1, description="weak: fewer consensus views than this share of views with a prediction")
+    global_registration_voxel_m: float = Field(0.015, gt=0, description="FPFH feature voxel of the fallback")
+    global_registration_iterations: int = Field(20000, gt=0, description="RANSAC hypotheses of the fallback")
+    global_registration_plane_m: float = Field(0.01, gt=0, description="floor-plane distance of the fallback")
+    global_registration_cluster_m: float = Field(0.03, gt=0, description="DBSCAN radius of the fallback")
     graph_min_fitness: float = Field(0.2, ge=0, le=1, description="instances below this skip the pose graph")
     graph_rounds: int = Field(2, ge=1, description="pose-graph rounds (observations re-predicted each round)")
     graph_reregister: bool = Field(False, description="Eq. 2 again on the re-fused cloud after the graph")

@@ -23,6 +23,11 @@ import open3d as o3d
 from numpy.typing import NDArray
 
 from selfpose.annotate.collect import frame_rows, load_frame
+from selfpose.annotate.global_registration import (
+    clean_object_cloud,
+    fuse_segmented_views,
+    register_globally,
+)
 from selfpose.annotate.icp import multiscale_icp, point_to_plane_quality
 from selfpose.annotate.masks import decode_mask
 from selfpose.annotate.modelset import PreparedModel
@@ -116,6 +121,56 @@ def register_model(pcd: o3d.geometry.PointCloud, model: PreparedModel, T_world_o
     return invert_transform(res.T), res.fitness, res.inlier_rmse
 
 
+def register_from_scratch(preds: list[dict], masks: Mapping, cams: Mapping[int, NDArray], rows_f: Mapping,
+                          frame_cache: dict, model: PreparedModel, cfg: AnnotateConfig):
+    """Stage 6 without usable per-view poses: fuse the segmented points of every tracked view
+    with a prediction, clean the cloud (floor, strays), register the model globally
+    (selfpose.annotate.global_registration), then Eq. 2 on the points near the model.
+
+    Returns (T_first, T_world_obj, fitness, RMSE, views_pts, fused cloud), or None when too
+    few points or no hypothesis."""
+    views, per_view = [], []
+    for p in preds:
+        fid = int(p["frame_id"])
+        f = frame_cache.get(fid) or frame_cache.setdefault(fid, load_frame(rows_f[fid], cfg))
+        m = decode_mask(masks[(fid, int(p["inst_id"]))])
+        views.append((f.depth, f.K, m, cams[fid]))
+        per_view.append((fid, f, m))
+    scene = clean_object_cloud(fuse_segmented_views(views, cfg.fusion_voxel_m), model.model.diameter_m,
+                               cfg.global_registration_plane_m, cfg.global_registration_cluster_m)
+    if len(scene) < cfg.icp_min_points:
+        return None
+    coarse = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene)).voxel_down_sample(
+        0.8 * cfg.global_registration_voxel_m)
+    pts = np.asarray(coarse.points)
+
+    def refine(T: NDArray) -> tuple[NDArray, float, float]:
+        res = multiscale_icp(pts, model.o3d_cloud, invert_transform(T), cfg.global_icp_thresholds_m[:2],
+                             cfg.global_icp_iterations[:2], model.kdtree)
+        return invert_transform(res.T), res.fitness, res.inlier_rmse
+
+    hyps = register_globally(model.points, pts, refine, cfg.global_registration_voxel_m,
+                             cfg.global_registration_iterations, seed=cfg.seed)
+    if not hyps:
+        return None
+    T_first = T_final = hyps[0].T_world_obj
+    # Eq. 2 twice: the views' points near the model, first within a wide band around the
+    # registration's pose, then within the fusion distance around the refined one.
+    for band in (3 * cfg.fusion_distance_m, cfg.fusion_distance_m):
+        views_pts = []
+        for fid, f, m in per_view:
+            P, pix = backproject_depth(f.depth, f.K, m)
+            d, _ = model.kdtree.query(transform_points(invert_transform(T_final) @ cams[fid], P),
+                                      distance_upper_bound=band)
+            near = np.isfinite(d)
+            if near.sum() >= cfg.icp_min_points // 4:
+                views_pts.append((fid, P[near], f.rgb[pix[near, 0], pix[near, 1]] / 255.0 if f.rgb is not None
+                                  else np.full((near.sum(), 3), 0.5)))
+        pcd = fuse_views(views_pts, cams, cfg)
+        T_final, fit, rmse = register_model(pcd, model, T_final, cfg)
+    return T_first, T_final, fit, rmse, views_pts, pcd
+
+
 def write_ply(path: str | Path, points: NDArray, colors: NDArray, normals: NDArray) -> Path:
     """Write a coloured point cloud with normals (metres) as a binary PLY, atomically."""
     n = len(points)
@@ -187,6 +242,34 @@ def run_fusion(
                 "inlier_rmse": rmse, "n_fused_points": n_pts, "accepted": reason == "", "reject_reason": reason,
             })
             per_instance[instance] = (model, views_pts, pcd)
+            instance += 1
+    if cfg.global_registration_fallback:
+        preds = read_table(predictions_path, PREDICTIONS).select(
+            ["frame_id", "inst_id", "obj_id", "confidence"]).to_pylist()
+        for oid in sorted({int(p["obj_id"]) for p in preds} & set(models)):
+            best: dict[int, dict] = {}  # the most confident prediction of the object per tracked view
+            for p in preds:
+                fid = int(p["frame_id"])
+                if int(p["obj_id"]) == oid and fid in cams and p["confidence"] > best.get(fid, {}).get("confidence", -1):
+                    best[fid] = p
+            mine = [best[f] for f in sorted(best)]
+            if not mine or any(g["obj_id"] == oid and g["accepted"] and g["fitness"] >= cfg.global_min_fitness
+                               and g["n_views"] >= cfg.global_fallback_view_share * len(mine) for g in pose_rows):
+                continue
+            got = register_from_scratch(mine, masks, cams, rows_f, frame_cache, models[oid], cfg)
+            if got is None:
+                continue
+            T_first, T_final, fit, rmse, views_pts, pcd = got
+            for g in pose_rows:  # the weak per-view consensus gives way to the global registration
+                if g["obj_id"] == oid and g["accepted"]:
+                    g.update(accepted=False, reject_reason="replaced by global registration (weak view consensus)")
+            pose_rows.append({
+                "scene_id": scene_id, "instance": instance, "obj_id": oid,
+                "T_world_obj_first": transform_to_list(T_first), "T_world_obj": transform_to_list(T_final),
+                "n_views": len(views_pts), "n_outlier_views": len(mine) - len(views_pts), "fitness": fit,
+                "inlier_rmse": rmse, "n_fused_points": len(pcd.points), "accepted": True, "reject_reason": "",
+            })
+            per_instance[instance] = (models[oid], views_pts, pcd)
             instance += 1
     # joint refinement of cameras and objects, then the final fusion and Eq. 2 with the refined cameras
     cams_refined, n_obs = dict(cams), 0
