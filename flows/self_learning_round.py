@@ -20,7 +20,7 @@ from typing import Any, Literal
 
 from prefect import flow
 from prefect.artifacts import create_markdown_artifact
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from flows.annotate import annotate_flow
 from flows.bootstrap import _eval_metrics
@@ -54,6 +54,9 @@ class RoundParams(BaseModel):
     config_path: Path | None = None
     out_dir: Path | None = None
     camera_poses: Literal["device", "slam"] | None = None
+    init_poses: list[Path | None] | None = Field(
+        None, description="per scene, a scene_gt.json-format file of initial poses that replaces the champion in "
+                          "stages 2-3 (semi-manual labelling), or null")
 
     @field_validator("scenes")
     @classmethod
@@ -71,6 +74,16 @@ class RoundParams(BaseModel):
         if not (v / "models_info.json").is_file():
             raise ValueError(f"{v} is not a BOP models folder (no models_info.json)")
         return v
+
+    @model_validator(mode="after")
+    def _init_poses_per_scene(self) -> RoundParams:
+        if self.init_poses is not None:
+            if len(self.init_poses) != len(self.scenes):
+                raise ValueError(f"init_poses needs one entry per scene ({len(self.scenes)}), got {len(self.init_poses)}")
+            for p in self.init_poses:
+                if p is not None and not p.is_file():
+                    raise ValueError(f"init_poses file {p} not found")
+        return self
 
     def digest(self) -> str:
         """Hash of the parameters (scene paths resolved): names the round's folder."""
@@ -97,11 +110,13 @@ def finetune_config(cfg: SelfposeConfig) -> SelfposeConfig:
 
 @flow(name="self-learning-round", validate_parameters=False)
 def self_learning_round(scenes: list[str], models_dir: str, alias: str = "champion", config_path: str | None = None,
-                        out_dir: str | None = None, camera_poses: str | None = None) -> dict[str, Any]:
+                        out_dir: str | None = None, camera_poses: str | None = None,
+                        init_poses: list[str | None] | None = None) -> dict[str, Any]:
     """One round over ``scenes`` starting from the ``alias`` models. Returns the summary
     (also ``ROUND_DIR/summary.json``): AUC before/after, the decision and its reason."""
     p, cfg = validate_round({"scenes": scenes, "models_dir": models_dir, "alias": alias,
-                             "config_path": config_path, "out_dir": out_dir, "camera_poses": camera_poses})
+                             "config_path": config_path, "out_dir": out_dir, "camera_poses": camera_poses,
+                             "init_poses": init_poses})
     rc = cfg.round
     round_dir = (p.out_dir or cfg.workdir / "rounds" / f"round-{p.digest()}").resolve()
     obj_ids = sorted(load_models_info(p.models_dir))
@@ -116,20 +131,28 @@ def self_learning_round(scenes: list[str], models_dir: str, alias: str = "champi
     log_task(parent, tags={"champion.pose_version": champ["pose_version"],
                            "champion.detector_version": champ.get("detector_version")}, end=False)
 
-    annotated, versions = [], []
-    for scene in p.scenes:
+    annotated, versions, n_labelled, rejects = [], [], 0, {}
+    for k, scene in enumerate(p.scenes):
         sid = scene.resolve().name
         run = start_run_task(exp, f"annotate {sid}", parent)
         out = round_dir / "annotations" / sid
+        ip = p.init_poses[k] if p.init_poses else None
         summary = annotate_flow(str(scene), str(p.models_dir), str(out), camera_poses=p.camera_poses,
-                                cfg=cfg.annotate, pose_checkpoint=champ["pose_checkpoint"],
-                                detector_checkpoint=champ.get("detector_checkpoint"))
+                                cfg=cfg.annotate, init_poses=str(ip) if ip else None,
+                                pose_checkpoint=None if ip else champ["pose_checkpoint"],
+                                detector_checkpoint=None if ip else champ.get("detector_checkpoint"))
+        n_labelled += int(summary["frames_labelled"])
+        for reason, n in summary["label_quality"].get("reject_reasons", {}).items():
+            rejects[reason] = rejects.get(reason, 0) + n
         labels = summary["tables"]["labels"]
         log_dataset_task(run, f"labels-{sid}", labels, "training")
         arts = [str(out / "summary.json")] + [str(f) for f in (out / "fused_cloud.ply",) if f.is_file()]
         log_task(run, metrics=_flat_numbers(summary), artifacts=arts + [labels["path"]])
         annotated.append({"scene_id": sid, "scene_dir": str(scene.resolve()), "labels_dir": str(out)})
         versions.append(labels["version"])
+
+    if n_labelled < 3:  # nothing to fine-tune on or test with: the champion stays, and why is recorded
+        return _no_labels(round_dir, annotated, versions, champ, parent, links, n_labelled, rejects)
 
     run = start_run_task(exp, "split", parent)
     split = split_task(annotated, versions, str(p.models_dir), str(round_dir), rc.split_seed)
@@ -167,7 +190,7 @@ def self_learning_round(scenes: list[str], models_dir: str, alias: str = "champi
     log_task(run)
 
     summary = {"round_dir": str(round_dir), "scenes": [a["scene_id"] for a in annotated],
-               "label_versions": versions, "split": split, "champion": champ,
+               "label_versions": versions, "n_labelled": n_labelled, "split": split, "champion": champ,
                "auc_before": before["auc"], "auc_after": after["auc"],
                "acc_2cm_before": before["acc_2cm"], "acc_2cm_after": after["acc_2cm"],
                "registered": new, "decision": decision, "mlflow_parent_run_id": parent, **links}
@@ -178,6 +201,26 @@ def self_learning_round(scenes: list[str], models_dir: str, alias: str = "champi
                    "promotion_reason": decision["reason"]},
              artifacts=[str(round_dir / "summary.json")])
     create_markdown_artifact(key="round-summary", markdown=round_markdown(summary),
+                             description=f"self-learning round {round_dir.name}")
+    return summary
+
+
+def _no_labels(round_dir: Path, annotated: list[dict], versions: list[str], champ: dict, parent: str,
+               links: dict, n_labelled: int, rejects: dict) -> dict[str, Any]:
+    """End a round whose annotation labelled fewer than 3 frames: no split, no fine-tuning;
+    the decision (refused) and the annotation's reject reasons go to the summary and MLflow."""
+    top = ", ".join(f"{r} ({n})" for r, n in sorted(rejects.items(), key=lambda kv: -kv[1])[:3]) or "none"
+    decision = {"promote": False, "reason": f"the annotation labelled only {n_labelled} frame(s) with the "
+                                           f"'{champ['alias']}' models, too few to fine-tune; rejections: {top}"}
+    summary = {"round_dir": str(round_dir), "scenes": [a["scene_id"] for a in annotated], "label_versions": versions,
+               "n_labelled": n_labelled, "split": None, "champion": champ, "auc_before": None, "auc_after": None,
+               "acc_2cm_before": None, "acc_2cm_after": None, "registered": [], "decision": decision,
+               "mlflow_parent_run_id": parent, **links}
+    atomic_write_json(round_dir / "summary.json", summary)
+    log_task(parent, metrics={"n_labelled": n_labelled},
+             tags={"promotion": "refused", "promotion_reason": decision["reason"]},
+             artifacts=[str(round_dir / "summary.json")])
+    create_markdown_artifact(key="round-summary", markdown=f"# Round {round_dir.name}\n\n{decision['reason']}\n",
                              description=f"self-learning round {round_dir.name}")
     return summary
 

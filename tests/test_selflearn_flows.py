@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
@@ -72,22 +73,42 @@ def test_round_rejects_bad_parameters_before_any_work(prefect_server, tmp_path: 
     assert not out.exists()
 
 
-def test_round_end_to_end(bootstrapped: dict, tiny_yaml: Path) -> None:
-    from flows.self_learning_round import self_learning_round
+def _stage(bootstrapped: dict, tiny_yaml: Path, name: str) -> Path:
+    from selfpose.config import load_config
     from tasks.selflearn import synth_task
 
-    cfg_path = str(tiny_yaml)
-    from selfpose.config import load_config
-
-    cfg = load_config(cfg_path)
     dataset = Path(bootstrapped["dataset"])
-    synth_task(cfg, str(dataset), None, train=False, stages=True)
-    scene = dataset / "scenes" / "stage1"
-    out = Path(cfg.workdir) / "rounds" / "r1"
+    synth_task(load_config(tiny_yaml), str(dataset), None, train=False, stages=True)
+    return dataset / "scenes" / name
+
+
+def _perturbed_init_poses(scene: Path, out: Path) -> Path:
+    """The scene's ground truth moved by 15 deg / 2 cm: initial poses of a labelling round."""
+    from selfpose.geometry import perturb_pose
+    from selfpose.io import bop
+
+    rng = np.random.default_rng(0)
+    gt = bop.read_scene_gt(scene / "scene_gt.json")
+    moved = {f: [bop.GtInstance(i.obj_id, perturb_pose(i.T_cam_obj, rng, 15.0, 0.02)) for i in insts]
+             for f, insts in gt.items()}
+    return bop.write_scene_gt(out, moved)
+
+
+def test_round_end_to_end(bootstrapped: dict, tiny_yaml: Path, tmp_path: Path) -> None:
+    """Annotate (initial poses given), split, evaluate, fine-tune, evaluate, register, decide;
+    then the same round again: all from the cache, the same label table."""
+    from flows.self_learning_round import self_learning_round
+
+    cfg_path = str(tiny_yaml)
+    scene = _stage(bootstrapped, tiny_yaml, "stage1")
+    models = str(Path(bootstrapped["dataset"]) / "models")
+    init = str(_perturbed_init_poses(scene, tmp_path / "init.json"))
+    out = tmp_path / "r1"
     pose_name = registry.model_name("pose", [1])
     det_name = registry.model_name("detector", [1])
     start = {n: registry.get_alias(n).version for n in (pose_name, det_name)}
-    s = self_learning_round([str(scene)], str(dataset / "models"), "champion", cfg_path, str(out))
+    s = self_learning_round([str(scene)], models, "champion", cfg_path, str(out), init_poses=[init])
+    assert s["n_labelled"] >= 3
     assert s["split"]["n_train"] >= 2 and s["split"]["n_test"] >= 1
     assert s["split"]["test_labels"] == "ground_truth"
     assert 0.0 <= s["auc_before"] <= 100.0 and 0.0 <= s["auc_after"] <= 100.0
@@ -98,23 +119,46 @@ def test_round_end_to_end(bootstrapped: dict, tiny_yaml: Path) -> None:
     if s["auc_after"] > s["auc_before"]:
         assert s["decision"]["promote"] and champ.version == new_version
     else:
-        assert not s["decision"]["promote"] and champ.version != new_version
+        assert not s["decision"]["promote"] and champ.version == start[pose_name] != new_version
     c = registry.client()
     tags = c.get_model_version(pose_name, str(new_version)).tags
     assert tags["promotion"] in ("promoted", "refused") and tags["promotion_reason"] == s["decision"]["reason"]
     parent = c.get_run(s["mlflow_parent_run_id"])
+    assert parent.data.tags["prefect.flow_run_id"] == s["prefect_flow_run_id"]
     children = c.search_runs([parent.info.experiment_id], f"tags.`mlflow.parentRunId` = '{parent.info.run_id}'")
     assert {ch.data.tags["mlflow.runName"] for ch in children} >= {
         "annotate stage1", "split", "evaluate-before", "fine-tune", "evaluate-after", "register"}
     annotate_run = next(ch for ch in children if ch.data.tags["mlflow.runName"] == "annotate stage1")
     inputs = c.get_run(annotate_run.info.run_id).inputs.dataset_inputs
     assert inputs and inputs[0].dataset.digest == s["label_versions"][0][:36]
+    finetune = next(ch for ch in children if ch.data.tags["mlflow.runName"] == "fine-tune")
+    assert len(c.get_metric_history(finetune.info.run_id, "posecnn.train_loss")) >= 2
 
     # A finished round re-run with nothing changed (the same starting champions): every heavy
     # step comes from the cache, the same label table is written, nothing new is registered.
     for n, v in start.items():
         registry.set_alias(n, v)
-    again = self_learning_round([str(scene)], str(dataset / "models"), "champion", cfg_path, str(out))
+    again = self_learning_round([str(scene)], models, "champion", cfg_path, str(out), init_poses=[init])
     assert again["label_versions"] == s["label_versions"]
     assert again["auc_after"] == s["auc_after"]
     assert again["registered"][0]["version"] == new_version and again["registered"][0]["reused"]
+    ann = json.loads((out / "annotations" / "stage1" / "summary.json").read_text())
+    assert len(ann["cached_stages"]) == 8
+
+
+def test_round_with_too_few_labels_keeps_the_champion(bootstrapped: dict, tiny_yaml: Path, tmp_path: Path) -> None:
+    """The tiny champion cannot label the scene: the round ends with a refusal and its reasons."""
+    from flows.self_learning_round import self_learning_round
+
+    scene = _stage(bootstrapped, tiny_yaml, "stage2")
+    pose_name = registry.model_name("pose", [1])
+    before = registry.get_alias(pose_name).version
+    s = self_learning_round([str(scene)], str(Path(bootstrapped["dataset"]) / "models"), "champion",
+                            str(tiny_yaml), str(tmp_path / "r2"))
+    if s["n_labelled"] >= 3:
+        pytest.skip("the tiny champion labelled this scene; the refusal path is not reached")
+    assert s["auc_after"] is None and not s["decision"]["promote"]
+    assert "too few to fine-tune" in s["decision"]["reason"]
+    assert registry.get_alias(pose_name).version == before
+    run = registry.client().get_run(s["mlflow_parent_run_id"])
+    assert run.data.tags["promotion"] == "refused"

@@ -15,6 +15,7 @@ refinement is rejected too. With one frame the camera is the world frame.
 
 from __future__ import annotations
 
+import re
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -85,7 +86,8 @@ def odometry(
             src.rgbd, dst.rgbd, src.K, o3d.core.Tensor(init), 1.0, cfg.odometry_max_depth_m, crit,
             METHODS[cfg.odometry_method])
     except RuntimeError as err:
-        return None, 0.0, None, f"odometry failed: {str(err).splitlines()[0][:80]}"
+        text = re.sub(r"\x1b\[[0-9;]*m", "", str(err)).strip()  # Open3D colours its messages
+        return None, 0.0, None, f"odometry failed: {(text.splitlines() or [''])[0][:80]}"
     T = res.transformation.numpy().astype(np.float64)
     fit = float(res.fitness)
     if not np.all(np.isfinite(T)):

@@ -47,6 +47,9 @@ def round_(
     alias: str = typer.Option("champion", "--alias", help="registry alias of the models to start from"),
     out: Path | None = typer.Option(None, "--out", help="round folder (default: WORKDIR/rounds/round-HASH)"),
     camera_poses: str | None = typer.Option(None, "--camera-poses", help="device | slam (default: config)"),
+    init_poses: list[Path] | None = typer.Option(
+        None, "--init-poses", help="per scene (in order), initial poses in scene_gt.json format that replace the "
+                                   "champion in stages 2-3"),
 ) -> None:
     """One self-learning round as one Prefect flow run. Re-run the same command to resume a
     failed round: finished steps are reused from Prefect's cache."""
@@ -54,7 +57,7 @@ def round_(
 
     params = {"scenes": [str(s) for s in scenes], "models_dir": str(models), "alias": alias,
               "config_path": None if config is None else str(config), "out_dir": None if out is None else str(out),
-              "camera_poses": camera_poses}
+              "camera_poses": camera_poses, "init_poses": [str(p) for p in init_poses] if init_poses else None}
     validate_round(params)  # bad parameters: one line, exit 2, before any work
     s = self_learning_round(**{k: v for k, v in params.items()})
     _print_round(s)
@@ -62,6 +65,10 @@ def round_(
 
 def _print_round(s: dict) -> None:
     d = s["decision"]
+    if s["auc_before"] is None:
+        typer.echo(f"round {Path(s['round_dir']).name}: not promoted: {d['reason']}")
+        typer.echo(f"summary: {s['round_dir']}/summary.json")
+        return
     typer.echo(f"round {Path(s['round_dir']).name}: test AUC {s['auc_before']:.2f} (champion, no fine-tuning) -> "
                f"{s['auc_after']:.2f} (fine-tuned); ADD<2cm {100 * s['acc_2cm_before']:.1f}% -> "
                f"{100 * s['acc_2cm_after']:.1f}%; {'PROMOTED' if d['promote'] else 'not promoted'}: {d['reason']}")

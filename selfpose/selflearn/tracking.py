@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import subprocess
 from pathlib import Path
 from typing import Any
@@ -71,13 +72,18 @@ def log_metrics(run_id: str, metrics: dict[str, Any], step: int = 0) -> None:
 
     ts = int(time.time() * 1000)
     items = [
-        Metric(k, float(v), ts, step)
+        Metric(metric_name(k), float(v), ts, step)
         for k, v in flatten(metrics).items()
         if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(float(v))
     ]
     c = client()
     for i in range(0, len(items), 500):
         c.log_batch(run_id, metrics=items[i : i + 500])
+
+
+def metric_name(key: str) -> str:
+    """``key`` with the characters MLflow refuses in metric names replaced by ``_``."""
+    return re.sub(r"[^A-Za-z0-9_\-. :/]", "_", key)[:250]
 
 
 def set_tags(run_id: str, tags: dict[str, Any]) -> None:
