@@ -127,7 +127,7 @@ class AnnotateConfig(Strict):
     box_margin_px: int = Field(12, ge=0, description="boxes from initial poses grow by this")
     seg_distance_m: float = Field(0.08, gt=0, description="depth points this close to the posed model are segmented")
     # 4 selection
-    min_confidence: float = Field(0.3, ge=0, le=1)
+    min_confidence: float = Field(0.15, ge=0, le=1, description="6DPoseCNN confidence x detector score below: not selected")
     min_mask_px: int = Field(150, ge=1, description="masks smaller than this are not selected")
     min_mask_depth_fraction: float = Field(0.3, ge=0, le=1, description="share of mask pixels with valid depth")
     # 5 local ICP (Eq. 1), multi-scale, Tukey kernel, point-to-plane against the model's normals

@@ -84,7 +84,7 @@ def evaluate_task(pose_checkpoint: str, detector_checkpoint: str | None, dataset
                   out_dir: str, max_frames: int | None = None) -> dict:
     """Score a model on BOP scenes with labels: ADD(-S), < 2 cm, AUC; metrics.json and the
     accuracy-threshold plot in ``out_dir``. Returns the summary and the file paths."""
-    from selfpose.selflearn.evaluation import evaluate_checkpoint
+    from selfpose.pose.evaluate import evaluate_checkpoint
 
     return evaluate_checkpoint(pose_checkpoint, detector_checkpoint, dataset_dir, scenes, out_dir, max_frames)
 

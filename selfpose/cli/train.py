@@ -68,24 +68,11 @@ def evaluate(
     max_frames: int | None = typer.Option(None, "--max-frames", help="frames per scene (evenly spread)"),
 ) -> None:
     """ADD(-S), < 2 cm, AUC (and box AP50/IoU) of a trained model on BOP scenes with GT."""
-    from selfpose.io.models import load_models
-    from selfpose.pose.data import read_bop_frames
-    from selfpose.pose.evaluate import evaluate_detection, evaluate_pose, write_evaluation
-    from selfpose.pose.inference import PoseEstimator
+    from selfpose.pose.evaluate import evaluate_checkpoint
 
-    est = PoseEstimator.load(checkpoint, detector)
-    use_gt = gt_boxes or est.detector is None
     sc = _scenes(dataset, scenes, None)
     if not scenes:
         sc = [s for s in sc if not s.startswith("sim_")] or sc
-    models = load_models(dataset / "models")
-    frames = list(read_bop_frames(dataset, sc, max_frames))
-    res = evaluate_pose(est, frames, models, use_gt_boxes=use_gt)
-    extra = {"checkpoint": str(checkpoint), "scenes": sc, "boxes": "gt" if use_gt else "detector",
-             "kind": est.system.kind}
-    if est.detector is not None:
-        extra["detection"] = evaluate_detection(est, frames)
-    path = write_evaluation(out, {est.system.kind: res}, extra, {est.system.kind: est.meta.get("history", [])})
-    s = res.summary()
-    typer.echo(f"{est.system.kind} on {sc}: n={s['n']} ADD<2cm {100 * s['acc_2cm']:.1f}% AUC {s['auc']:.2f} "
-               f"mean {100 * s['mean_m']:.2f} cm missed {s['missed']} -> {path}")
+    s = evaluate_checkpoint(checkpoint, detector, dataset, sc, out, max_frames, use_gt_boxes=gt_boxes)
+    typer.echo(f"{s['kind']} on {sc}: n={s['n']} ADD<2cm {100 * s['acc_2cm']:.1f}% AUC {s['auc']:.2f} "
+               f"mean {100 * s['mean_m']:.2f} cm missed {s['missed']} -> {s['metrics_path']}")
