@@ -33,6 +33,7 @@ from tasks.annotate import (
     local_icp_task,
     select_task,
 )
+from tasks.caching import run_task
 
 
 def _slug(s: str) -> str:
@@ -77,9 +78,9 @@ def annotate_flow(
     n_steps = 8
 
     def run(t, **kw) -> StageRecord:
-        state = (t.with_options(refresh_cache=True) if refresh_cache else t)(**kw, return_state=True)
-        rec = StageRecord.from_json(state.result())
-        if state.name == "Cached":
+        result, was_cached = run_task(t, lambda r: [v["path"] for v in r["tables"].values()], refresh_cache, **kw)
+        rec = StageRecord.from_json(result)
+        if was_cached:
             cached.append(rec.stage)
         records.append(rec)
         update_progress_artifact(progress_id, progress=100.0 * len(records) / n_steps)

@@ -20,6 +20,7 @@ from selfpose.io.models import load_models_info
 from selfpose.registry import model_name
 from selfpose.selflearn.tracking import git_commit
 from tasks.selflearn import (
+    call,
     evaluate_task,
     log_task,
     promote_task,
@@ -46,7 +47,7 @@ def bootstrap_flow(models_dir: str | None = None, config_path: str | None = None
     work = Path(workdir or cfg.workdir).resolve()
     dataset = work / "dataset"
     out = work / "bootstrap"
-    synth_task(cfg, str(dataset), models_dir, train=True, stages=False)
+    call(synth_task, cfg=cfg, dataset_dir=str(dataset), models_dir=models_dir, train=True, stages=False)
     obj_ids = sorted(load_models_info(dataset / "models"))
     parent = start_run_task(cfg.round.experiment, "bootstrap", tags={"selfpose.kind": "bootstrap"})
     link_runs(parent, "bootstrap")
@@ -58,14 +59,15 @@ def bootstrap_flow(models_dir: str | None = None, config_path: str | None = None
              end=False)
 
     run = start_run_task(cfg.round.experiment, "train", parent)
-    tr = train_task(cfg, str(dataset), train_scenes, str(out / "train"))
+    tr = call(train_task, cfg=cfg, dataset_dir=str(dataset), scenes=train_scenes, out_dir=str(out / "train"))
     log_task(run, params={"pose": cfg.pose.model_dump(mode="json")},
              metrics={"n_train_frames": tr["n_train_frames"], "n_val_frames": tr["n_val_frames"],
                       "seconds": tr["seconds"]},
              history=tr["history"], artifacts=[tr["loss_curve"]])
 
     run = start_run_task(cfg.round.experiment, "evaluate-sim", parent)
-    ev = evaluate_task(tr["pose_checkpoint"], tr["detector_checkpoint"], str(dataset), held_out, str(out / "eval"))
+    ev = call(evaluate_task, pose_checkpoint=tr["pose_checkpoint"], detector_checkpoint=tr["detector_checkpoint"],
+              dataset_dir=str(dataset), scenes=held_out, out_dir=str(out / "eval"))
     log_task(run, metrics=_eval_metrics(ev), artifacts=[ev["metrics_path"], ev["curve_path"]])
 
     run = start_run_task(cfg.round.experiment, "register", parent)

@@ -31,6 +31,7 @@ from selfpose.io.files import atomic_write_json
 from selfpose.io.models import load_models_info
 from selfpose.selflearn.tracking import git_commit
 from tasks.selflearn import (
+    call,
     champion_task,
     evaluate_task,
     log_dataset_task,
@@ -155,7 +156,8 @@ def self_learning_round(scenes: list[str], models_dir: str, alias: str = "champi
         return _no_labels(round_dir, annotated, versions, champ, parent, links, n_labelled, rejects)
 
     run = start_run_task(exp, "split", parent)
-    split = split_task(annotated, versions, str(p.models_dir), str(round_dir), rc.split_seed)
+    split = call(split_task, annotated=annotated, label_versions=versions, models_dir=str(p.models_dir),
+                 round_dir=str(round_dir), seed=rc.split_seed)
     log_dataset_task(run, "split", split["split"], "split")
     log_task(run, params={"train_fraction": rc.train_fraction, "split_seed": rc.split_seed,
                           "test_labels": split["test_labels"]},
@@ -163,22 +165,23 @@ def self_learning_round(scenes: list[str], models_dir: str, alias: str = "champi
 
     ds, test = split["dataset_dir"], split["test_scenes"]
     run = start_run_task(exp, "evaluate-before", parent)
-    before = evaluate_task(champ["pose_checkpoint"], champ.get("detector_checkpoint"), ds, test,
-                           str(round_dir / "eval_before"), rc.eval_max_frames)
+    before = call(evaluate_task, pose_checkpoint=champ["pose_checkpoint"],
+                  detector_checkpoint=champ.get("detector_checkpoint"), dataset_dir=ds, scenes=test,
+                  out_dir=str(round_dir / "eval_before"), max_frames=rc.eval_max_frames)
     log_task(run, metrics=_eval_metrics(before), artifacts=[before["metrics_path"], before["curve_path"]])
 
     run = start_run_task(exp, "fine-tune", parent)
     ft_cfg = finetune_config(cfg)
-    ft = train_task(ft_cfg, ds, split["train_scenes"], str(round_dir / "finetune"),
-                    init_checkpoint=champ["pose_checkpoint"], init_detector=champ.get("detector_checkpoint"),
-                    detector=rc.finetune_detector and champ.get("detector_checkpoint") is not None)
+    ft = call(train_task, cfg=ft_cfg, dataset_dir=ds, scenes=split["train_scenes"], out_dir=str(round_dir / "finetune"),
+              init_checkpoint=champ["pose_checkpoint"], init_detector=champ.get("detector_checkpoint"),
+              detector=rc.finetune_detector and champ.get("detector_checkpoint") is not None)
     log_task(run, params={"train": ft_cfg.pose.train.model_dump(mode="json")},
              metrics={"n_train_frames": ft["n_train_frames"], "seconds": ft["seconds"]},
              history=ft["history"], artifacts=[ft["loss_curve"]])
 
     run = start_run_task(exp, "evaluate-after", parent)
-    after = evaluate_task(ft["pose_checkpoint"], ft["detector_checkpoint"], ds, test,
-                          str(round_dir / "eval_after"), rc.eval_max_frames)
+    after = call(evaluate_task, pose_checkpoint=ft["pose_checkpoint"], detector_checkpoint=ft["detector_checkpoint"],
+                 dataset_dir=ds, scenes=test, out_dir=str(round_dir / "eval_after"), max_frames=rc.eval_max_frames)
     log_task(run, metrics=_eval_metrics(after), artifacts=[after["metrics_path"], after["curve_path"]])
 
     run = start_run_task(exp, "register", parent)

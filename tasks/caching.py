@@ -60,3 +60,17 @@ def content_cache_key(
         return h.hexdigest()
 
     return key
+
+
+def run_task(task: Any, outputs: Callable[[Any], Iterable[str | None]], refresh: bool = False,
+             **kwargs: Any) -> tuple[Any, bool]:
+    """Run ``task(**kwargs)``; returns (result, whether it came from the cache).
+
+    A cached result that names files (``outputs(result)``) which no longer exist, because
+    someone deleted the outputs, is not trusted: the task runs again with a refreshed cache."""
+    state = (task.with_options(refresh_cache=True) if refresh else task)(**kwargs, return_state=True)
+    result = state.result()
+    cached = state.name == "Cached"
+    if cached and not all(Path(p).exists() for p in outputs(result) if p):
+        result, cached = task.with_options(refresh_cache=True)(**kwargs), False
+    return result, cached

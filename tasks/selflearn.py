@@ -184,3 +184,19 @@ def champion_task(obj_ids: list[int], alias: str, download_dir: str) -> dict:
 def read_summary(path: str) -> dict:
     """A JSON summary written by an earlier step."""
     return read_json(path)
+
+
+OUTPUTS = {
+    "synthesize": lambda r: [r["path"]],
+    "train": lambda r: [r["pose_checkpoint"], r["detector_checkpoint"]],
+    "evaluate": lambda r: [r["metrics_path"]],
+    "split-pseudo-labels": lambda r: [r["dataset_dir"], r["split"]["path"]],
+}
+
+
+def call(task, **kwargs: Any) -> Any:
+    """Run one of this module's cached tasks; a cached result whose files were deleted is
+    recomputed (tasks.caching.run_task)."""
+    from tasks.caching import run_task
+
+    return run_task(task, OUTPUTS[task.name], **kwargs)[0]

@@ -4,6 +4,7 @@ accuracy against ground truth, BOP outputs, caching, robustness, CLI errors."""
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -98,9 +99,9 @@ def test_bad_frames_are_rejected_with_reasons_never_labelled_wrong(prefect_serve
             assert np.linalg.norm(inst.T_cam_obj[:3, 3] - truth[fid][0].T_cam_obj[:3, 3]) < 0.01
 
 
-def _cli(*args):
+def _cli(*args, env=None):
     return subprocess.run([sys.executable, "-m", "selfpose.cli.app", *args], capture_output=True, text=True,
-                          cwd=REPO, timeout=120)
+                          cwd=REPO, timeout=120, env=env)
 
 
 def test_cli_corrupt_scene_file_is_one_line_and_exit_2(scene, tmp_path):
@@ -116,5 +117,9 @@ def test_cli_corrupt_scene_file_is_one_line_and_exit_2(scene, tmp_path):
 
 
 def test_cli_without_init_poses_or_model_is_exit_2(scene, tmp_path):
-    r = _cli("annotate", str(scene.scene_dir), "--models", str(scene.models_dir), "--out", str(tmp_path / "o"))
-    assert r.returncode == 2 and "error" in r.stderr.strip().splitlines()[-1]
+    """No --init-poses and no champion in the (empty) registry: one line naming it, exit 2."""
+    env = {**os.environ, "MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path / 'empty.db'}"}
+    r = _cli("annotate", str(scene.scene_dir), "--models", str(scene.models_dir), "--out", str(tmp_path / "o"),
+             env=env)
+    last = r.stderr.strip().splitlines()[-1]
+    assert r.returncode == 2 and "error" in last and "champion" in last and "bootstrap" in last

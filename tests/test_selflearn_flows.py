@@ -162,3 +162,16 @@ def test_round_with_too_few_labels_keeps_the_champion(bootstrapped: dict, tiny_y
     assert registry.get_alias(pose_name).version == before
     run = registry.client().get_run(s["mlflow_parent_run_id"])
     assert run.data.tags["promotion"] == "refused"
+
+
+def test_deleted_outputs_are_recomputed_not_trusted_from_the_cache(bootstrapped: dict, tiny_yaml: Path) -> None:
+    """A cached evaluation whose metrics file was deleted runs again instead of pointing at nothing."""
+    from tasks.selflearn import call, evaluate_task
+
+    ev = bootstrapped["sim_eval"]
+    kw = dict(pose_checkpoint=str(Path(ev["metrics_path"]).parent.parent / "train" / "pose.pt"),
+              detector_checkpoint=str(Path(ev["metrics_path"]).parent.parent / "train" / "detector.pt"),
+              dataset_dir=bootstrapped["dataset"], scenes=["sim_0002"], out_dir=str(Path(ev["metrics_path"]).parent))
+    Path(ev["metrics_path"]).unlink()
+    again = call(evaluate_task, **kw)
+    assert Path(again["metrics_path"]).is_file() and again["auc"] == ev["auc"]

@@ -84,7 +84,7 @@ def run(
     captured stage; prints the AUC before/after and where to look."""
     from flows.bootstrap import bootstrap_flow
     from flows.self_learning_round import self_learning_round
-    from tasks.selflearn import synth_task
+    from tasks.selflearn import call, synth_task
 
     cfg = load_config(config)
     cfg_path = None if config is None else str(config)
@@ -92,7 +92,7 @@ def run(
     b = bootstrap_flow(None, cfg_path, str(work))
     typer.echo(f"bootstrap: simulated held-out AUC {b['sim_eval']['auc']:.2f}")
     dataset = work / "dataset"
-    synth_task(cfg, str(dataset), None, train=False, stages=True)
+    call(synth_task, cfg=cfg, dataset_dir=str(dataset), models_dir=None, train=False, stages=True)
     name = stage or cfg.sim.stages[0].name
     s = self_learning_round([str(dataset / "scenes" / name)], str(dataset / "models"), "champion", cfg_path,
                             str(work / "rounds" / name))
