@@ -68,7 +68,7 @@ def bootstrap_flow(models_dir: str | None = None, config_path: str | None = None
     run = start_run_task(cfg.round.experiment, "evaluate-sim", parent)
     ev = call(evaluate_task, pose_checkpoint=tr["pose_checkpoint"], detector_checkpoint=tr["detector_checkpoint"],
               dataset_dir=str(dataset), scenes=held_out, out_dir=str(out / "eval"))
-    log_task(run, metrics=_eval_metrics(ev), artifacts=[ev["metrics_path"], ev["curve_path"]])
+    log_task(run, metrics=ev, artifacts=[ev["metrics_path"], ev["curve_path"]])
 
     run = start_run_task(cfg.round.experiment, "register", parent)
     versions = [register_task("pose", obj_ids, run, tr["pose_checkpoint"], tr["pose_digest"],
@@ -85,10 +85,3 @@ def bootstrap_flow(models_dir: str | None = None, config_path: str | None = None
              artifacts=[str(out / "summary.json")])
     return summary
 
-
-def _eval_metrics(ev: dict) -> dict:
-    """The numeric part of an evaluation summary (detection metrics flattened)."""
-    m = {k: v for k, v in ev.items() if isinstance(v, int | float) and not isinstance(v, bool)}
-    if isinstance(ev.get("detection"), dict):
-        m.update({f"detection.{k}": v for k, v in ev["detection"].items()})
-    return m

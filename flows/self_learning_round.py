@@ -23,7 +23,6 @@ from prefect.artifacts import create_markdown_artifact
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from flows.annotate import annotate_flow
-from flows.bootstrap import _eval_metrics
 from flows.links import link_runs
 from selfpose.config import SelfposeConfig, format_validation_error, load_config
 from selfpose.errors import InputError
@@ -148,7 +147,7 @@ def self_learning_round(scenes: list[str], models_dir: str, alias: str = "champi
         labels = summary["tables"]["labels"]
         log_dataset_task(run, f"labels-{sid}", labels, "training")
         arts = [str(out / "summary.json")] + [str(f) for f in (out / "fused_cloud.ply",) if f.is_file()]
-        log_task(run, metrics=_flat_numbers(summary), artifacts=arts + [labels["path"]])
+        log_task(run, metrics=summary, artifacts=arts + [labels["path"]])
         annotated.append({"scene_id": sid, "scene_dir": str(scene.resolve()), "labels_dir": str(out)})
         versions.append(labels["version"])
 
@@ -168,7 +167,7 @@ def self_learning_round(scenes: list[str], models_dir: str, alias: str = "champi
     before = call(evaluate_task, pose_checkpoint=champ["pose_checkpoint"],
                   detector_checkpoint=champ.get("detector_checkpoint"), dataset_dir=ds, scenes=test,
                   out_dir=str(round_dir / "eval_before"), max_frames=rc.eval_max_frames)
-    log_task(run, metrics=_eval_metrics(before), artifacts=[before["metrics_path"], before["curve_path"]])
+    log_task(run, metrics=before, artifacts=[before["metrics_path"], before["curve_path"]])
 
     run = start_run_task(exp, "fine-tune", parent)
     ft_cfg = finetune_config(cfg)
@@ -182,7 +181,7 @@ def self_learning_round(scenes: list[str], models_dir: str, alias: str = "champi
     run = start_run_task(exp, "evaluate-after", parent)
     after = call(evaluate_task, pose_checkpoint=ft["pose_checkpoint"], detector_checkpoint=ft["detector_checkpoint"],
                  dataset_dir=ds, scenes=test, out_dir=str(round_dir / "eval_after"), max_frames=rc.eval_max_frames)
-    log_task(run, metrics=_eval_metrics(after), artifacts=[after["metrics_path"], after["curve_path"]])
+    log_task(run, metrics=after, artifacts=[after["metrics_path"], after["curve_path"]])
 
     run = start_run_task(exp, "register", parent)
     tags = {"round": round_dir.name, "test_auc": f"{after['auc']:.3f}"}
@@ -226,16 +225,6 @@ def _no_labels(round_dir: Path, annotated: list[dict], versions: list[str], cham
     create_markdown_artifact(key="round-summary", markdown=f"# Round {round_dir.name}\n\n{decision['reason']}\n",
                              description=f"self-learning round {round_dir.name}")
     return summary
-
-
-def _flat_numbers(d: dict, prefix: str = "") -> dict[str, float]:
-    out: dict[str, float] = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flat_numbers(v, f"{prefix}{k}."))
-        elif isinstance(v, int | float) and not isinstance(v, bool):
-            out[f"{prefix}{k}"] = float(v)
-    return out
 
 
 def round_markdown(s: dict) -> str:

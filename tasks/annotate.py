@@ -12,51 +12,19 @@ reruns only the stages downstream of it. The run directory is part of the key, t
 
 from __future__ import annotations
 
-import hashlib
-from pathlib import Path
-from typing import Any
-
 from prefect import task
-from prefect.context import TaskRunContext
 
 from selfpose.annotate import boxes, collect, fusion, icp, initial_pose, labels, select, slam
 from selfpose.annotate.modelset import prepare_models
 from selfpose.config import AnnotateConfig
 from selfpose.io.bop import read_scene_gt
-from selfpose.io.files import file_digest, tree_digest
+from tasks.caching import content_cache_key
 
-ANNOTATE_DIR = Path(boxes.__file__).resolve().parent
 CONTENT_DIRS = {"scene_dir", "models_dir"}
 CONTENT_FILES = {"boxes_file", "init_poses_file", "selection_file", "pose_checkpoint", "detector_checkpoint"}
-
-
-def code_digest() -> str:
-    """sha256 over the annotate library's source: a code change invalidates the cache."""
-    return tree_digest(ANNOTATE_DIR, "*.py")
-
-
-def _param_token(name: str, value: Any) -> str:
-    if value is None:
-        return "none"
-    if isinstance(value, AnnotateConfig):
-        return value.digest()
-    if isinstance(value, dict) and "version" in value:
-        return f"table:{value['name']}:{value['version']}"
-    if name in CONTENT_DIRS:
-        return "tree:" + tree_digest(value)
-    if name in CONTENT_FILES:
-        return "file:" + file_digest(value)
-    return repr(value)
-
-
-def stage_cache_key(context: TaskRunContext, parameters: dict[str, Any]) -> str:
-    """Cache key of a stage task (see module doc)."""
-    h = hashlib.sha256()
-    h.update(context.task.name.encode())
-    h.update(code_digest().encode())
-    for k in sorted(parameters):
-        h.update(f"{k}={_param_token(k, parameters[k])};".encode())
-    return h.hexdigest()
+# the annotate code, and for stages 2-3 the learned models' inference code, key the cache
+stage_cache_key = content_cache_key(["annotate", "pose", "selflearn", "io", "render.py", "camera.py"],
+                                    dirs=CONTENT_DIRS, files=CONTENT_FILES)
 
 
 def _models(models_dir: str, cfg: AnnotateConfig):

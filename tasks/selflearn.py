@@ -17,7 +17,7 @@ from prefect.context import TaskRunContext
 
 from selfpose import registry
 from selfpose.config import SelfposeConfig
-from selfpose.io.files import file_digest, read_json
+from selfpose.io.files import file_digest
 from selfpose.selflearn import tracking
 from selfpose.selflearn.pseudo import AnnotatedScene, build_pseudo_dataset
 from tasks.caching import content_cache_key
@@ -179,11 +179,6 @@ def champion_task(obj_ids: list[int], alias: str, download_dir: str) -> dict:
     from selfpose.selflearn.champion import fetch_models
 
     return fetch_models(obj_ids, alias, Path(download_dir))
-
-
-def read_summary(path: str) -> dict:
-    """A JSON summary written by an earlier step."""
-    return read_json(path)
 
 
 OUTPUTS = {

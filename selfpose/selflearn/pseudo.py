@@ -24,7 +24,6 @@ from pathlib import Path
 import pyarrow as pa
 
 from selfpose.errors import InputError
-from selfpose.io import bop
 from selfpose.io.files import atomic_write_json, read_json
 from selfpose.io.store import TableRef, to_table, write_table
 from selfpose.split import split_frames
@@ -121,8 +120,3 @@ def build_pseudo_dataset(
     ref = write_table(round_dir / "tables", "split", to_table(rows, SPLIT))
     return PseudoDataset(ds, train_ids, test_ids, ref, "ground_truth" if use_gt else "pseudo", len(train), len(test))
 
-
-def scene_ground_truth(scene_dir: Path) -> dict[int, list[bop.GtInstance]] | None:
-    """The scene's ``scene_gt.json`` if it has one (used for evaluation only)."""
-    p = scene_dir / "scene_gt.json"
-    return bop.read_scene_gt(p) if p.is_file() else None
