@@ -15,6 +15,7 @@ without ``--dataset`` the dataset is simulated with the config first. Writes
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -120,7 +121,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--epochs", type=int, nargs=2, default=None, metavar=("PREDICT", "REFINE"))
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--keep", type=Path, default=None, help="keep the trained checkpoints in this folder")
-    args = ap.parse_args(argv)
+    args = ap.parse_args([] if argv is None else argv)  # run_all calls main(): its own argv is not ours
     cfg = load_config(args.config)
     if args.epochs:
         cfg = cfg.model_copy(update={"pose": cfg.pose.model_copy(update={"train": cfg.pose.train.model_copy(
@@ -205,4 +206,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    main(sys.argv[1:])
