@@ -200,8 +200,9 @@ def run_fusion(
             for c in read_table(camera_poses_path, CAMERA_POSES).to_pylist() if c["tracked"]}
     loc = [r for r in read_table(local_icp_path, LOCAL_ICP).to_pylist()
            if r["converged"] and int(r["frame_id"]) in cams]
-    masks = {(int(p["frame_id"]), int(p["inst_id"])): p["mask_png"]
-             for p in read_table(predictions_path, PREDICTIONS).select(["frame_id", "inst_id", "mask_png"]).to_pylist()}
+    preds = read_table(predictions_path, PREDICTIONS).select(
+        ["frame_id", "inst_id", "obj_id", "confidence", "mask_png"]).to_pylist()
+    masks = {(int(p["frame_id"]), int(p["inst_id"])): p["mask_png"] for p in preds}
     scene_id = next(iter(rows_f.values()))["scene_id"] if rows_f else ""
     pose_rows, cloud_p, cloud_c, cloud_n = [], [], [], []
     frame_cache: dict = {}
@@ -244,8 +245,6 @@ def run_fusion(
             per_instance[instance] = (model, views_pts, pcd)
             instance += 1
     if cfg.global_registration_fallback:
-        preds = read_table(predictions_path, PREDICTIONS).select(
-            ["frame_id", "inst_id", "obj_id", "confidence"]).to_pylist()
         for oid in sorted({int(p["obj_id"]) for p in preds} & set(models)):
             best: dict[int, dict] = {}  # the most confident prediction of the object per tracked view
             for p in preds:

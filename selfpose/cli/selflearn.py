@@ -59,7 +59,7 @@ def round_(
               "config_path": None if config is None else str(config), "out_dir": None if out is None else str(out),
               "camera_poses": camera_poses, "init_poses": [str(p) for p in init_poses] if init_poses else None}
     validate_round(params)  # bad parameters: one line, exit 2, before any work
-    s = self_learning_round(**{k: v for k, v in params.items()})
+    s = self_learning_round(**params)
     _print_round(s)
 
 

@@ -11,6 +11,7 @@ import json
 import math
 import re
 import subprocess
+import time
 from pathlib import Path
 from typing import Any
 
@@ -66,8 +67,6 @@ def log_params(run_id: str, params: dict[str, Any]) -> None:
 
 def log_metrics(run_id: str, metrics: dict[str, Any], step: int = 0) -> None:
     """Log the finite numeric values of ``metrics`` (flattened) at ``step``."""
-    import time
-
     from mlflow.entities import Metric
 
     ts = int(time.time() * 1000)
