@@ -10,6 +10,11 @@ stage and frames/min of the rounds' annotation (detector boxes). Then: the first
 re-run unchanged (time and label hash vs the first run), and a round killed in its
 fine-tune step and resumed (which stages were redone).
 
+All rounds talk to one long-lived Prefect server started here (``prefect server start``,
+as a scheduled deployment would), so the ~13 s start of Prefect's temporary server is not
+charged to any single round; the re-run is also timed once with a temporary server
+(``PREFECT_API_URL`` unset) to show that fixed cost.
+
 MLflow and Prefect state go to ``$SELFPOSE_BENCH_DIR`` (default ``outputs/bench_round``).
 Results: ``benchmarks/results/round.{json,md}``.
 """
@@ -19,9 +24,12 @@ from __future__ import annotations
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
+import urllib.request
+from contextlib import contextmanager
 from pathlib import Path
 
 from benchmarks.common import markdown, write_results
@@ -35,6 +43,36 @@ def _env(work: Path) -> dict[str, str]:
     env.setdefault("MLFLOW_TRACKING_URI", f"sqlite:///{work / 'mlflow.db'}")
     env.setdefault("PREFECT_HOME", str(work / "prefect"))
     return env
+
+
+@contextmanager
+def prefect_server(env: dict[str, str], log: Path):
+    """A long-lived ``prefect server start`` on a free local port; yields its API URL."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    url = f"http://127.0.0.1:{port}/api"
+    with open(log, "wb") as fh:
+        p = subprocess.Popen([sys.executable, "-m", "prefect", "server", "start", "--host", "127.0.0.1",
+                              "--port", str(port)], env=env, stdout=fh, stderr=subprocess.STDOUT,
+                             start_new_session=True)
+        try:
+            for _ in range(240):
+                try:
+                    with urllib.request.urlopen(f"{url}/health", timeout=2) as r:
+                        if r.status == 200:
+                            break
+                except OSError:
+                    pass
+                if p.poll() is not None:
+                    raise RuntimeError(f"prefect server exited ({p.returncode}); see {log}")
+                time.sleep(0.5)
+            else:
+                raise RuntimeError(f"prefect server did not answer in 120 s; see {log}")
+            yield url
+        finally:
+            os.killpg(p.pid, signal.SIGTERM)
+            p.wait(timeout=30)
 
 
 def _cli(args: list[str], env: dict[str, str], cwd: Path) -> float:
@@ -64,6 +102,11 @@ def main() -> None:
     work = Path(os.environ.get("SELFPOSE_BENCH_DIR", REPO / "outputs" / "bench_round")).resolve()
     work.mkdir(parents=True, exist_ok=True)
     env = _env(work)
+    with prefect_server(env, work / "prefect_server.log") as api_url:
+        _run(cfg, cfg_path, work, {**env, "PREFECT_API_URL": api_url}, env)
+
+
+def _run(cfg, cfg_path: Path, work: Path, env: dict[str, str], env_temporary_server: dict[str, str]) -> None:
     wd = Path(cfg.workdir) if Path(cfg.workdir).is_absolute() else work / cfg.workdir
     t_boot = _cli(["bootstrap", "--config", str(cfg_path), "--workdir", str(wd)], env, work)
     dataset = wd / "dataset"
@@ -89,6 +132,9 @@ def main() -> None:
     t_rerun = _cli(["round", str(dataset / "scenes" / stages[0]), "--models", str(dataset / "models"),
                     "--config", str(cfg_path), "--out", str(out1)], env, work)
     rerun = json.loads((out1 / "summary.json").read_text())
+    t_rerun_temp = _cli(["round", str(dataset / "scenes" / stages[0]), "--models", str(dataset / "models"),
+                         "--config", str(cfg_path), "--out", str(out1)], env_temporary_server, work)
+    rerun_temp = json.loads((out1 / "summary.json").read_text())
 
     # Kill a round in its fine-tune step (a fresh round folder, same annotation inputs), resume it.
     out_k = wd / "rounds" / "killed"
@@ -117,6 +163,8 @@ def main() -> None:
         t2.append(row)
     extra = {"table": "rerun/resume", "bootstrap_s": t_boot, "round1_first_s": times[1], "round1_rerun_s": t_rerun,
              "rerun_share": t_rerun / times[1], "same_label_hash": rerun["label_versions"] == r1["label_versions"],
+             "rerun_temporary_server_s": t_rerun_temp,
+             "same_label_hash_temporary_server": rerun_temp["label_versions"] == r1["label_versions"],
              "killed_in_finetune": killed, "resume_s": t_resume,
              "resumed_cached_annotation_stages": len(ann.get("cached_stages", [])),
              "resumed_auc_after": resumed["auc_after"]}

@@ -257,6 +257,7 @@ class PoseModelConfig(Strict):
     w_pose: float = Field(1.0, ge=0, description="w1 on L_ct")
     w_seg: float = Field(1.0, ge=0, description="w2 on L_s")
     seg_threshold: float = Field(0.5, gt=0, lt=1)
+    pose_top_k: int = Field(1, ge=1, description="most confident target points whose poses are averaged (1: DenseFusion's argmax)")
 
 
 class TrainConfig(Strict):

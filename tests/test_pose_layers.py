@@ -165,3 +165,34 @@ def test_detector_shapes_gradients_and_nms():
     keep = nms(boxes, torch.tensor([0.9, 0.8, 0.7]), 0.5)
     assert keep.tolist() == [0, 2]
     assert float(box_iou_xyxy(boxes[:1], boxes[:1])) == pytest.approx(1.0)
+
+
+def test_top_k_vote_averages_the_most_confident_target_points():
+    from selfpose.geometry import axis_angle_to_matrix
+    from selfpose.pose.posecnn import PointPoseOutput
+
+    g = torch.Generator().manual_seed(0)
+    B, N = 2, 50
+    R0 = torch.as_tensor(axis_angle_to_matrix([0.3, -0.2, 0.5]), dtype=torch.float32)
+    noise = [torch.as_tensor(axis_angle_to_matrix(v), dtype=torch.float32)
+             for v in (0.05 * torch.randn(B * N, 3, generator=g)).tolist()]
+    R = (torch.stack(noise) @ R0).reshape(B, N, 3, 3)
+    t = torch.tensor([0.1, -0.2, 1.5]) + 0.02 * torch.randn(B, N, 3, generator=g)
+    conf = torch.rand(B, N, generator=g) * 0.5 + 0.25
+    seg = torch.full((B, N), 5.0)
+    seg[:, :10] = -5.0  # background points: never voted,
+    R[:, :10] = torch.eye(3)  # however confident and wrong
+    conf[:, :10] = 0.99
+    out = PointPoseOutput(R, t, conf, seg, torch.zeros(B, N, 1))
+    mask = torch.ones(B, N, dtype=torch.bool)
+    T1, c1, _ = select_pose(out, mask, top_k=1)
+    Tk, ck, target = select_pose(out, mask, top_k=32)
+    assert not bool(target[:, :10].any())
+    assert torch.allclose(c1, ck)
+    assert torch.allclose(Tk[:, :3, :3] @ Tk[:, :3, :3].transpose(1, 2), torch.eye(3).expand(B, 3, 3), atol=1e-5)
+    assert torch.allclose(torch.det(Tk[:, :3, :3]), torch.ones(B), atol=1e-5)
+    err = lambda T: (T[:, :3, 3] - torch.tensor([0.1, -0.2, 1.5])).norm(dim=1)  # noqa: E731
+    assert bool((err(Tk) < 0.01).all())
+    assert float(err(Tk).mean()) < float(err(T1).mean())
+    rot_err = lambda T: (T[:, :3, :3] - R0).norm(dim=(1, 2))  # noqa: E731
+    assert bool((rot_err(Tk) < 0.05).all())

@@ -11,7 +11,7 @@ import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -20,6 +20,9 @@ from selfpose.io.files import atomic_write_bytes, atomic_write_json
 from selfpose.io.models import ObjectModel, load_models
 from selfpose.pose.data import Frame, read_bop_frames
 from selfpose.pose.inference import PoseEstimator
+
+if TYPE_CHECKING:
+    from selfpose.pose.depth_refine import DepthRefiner
 
 
 def summarise_errors(errors: Sequence[float]) -> dict[str, float]:
@@ -39,17 +42,30 @@ def summarise_errors(errors: Sequence[float]) -> dict[str, float]:
 @dataclass
 class PoseEvalResult:
     """Per-instance records (scene_id, frame_id, obj_id, error_m (ADD or ADD-S, inf if missed),
-    metric, rot_err_deg, trans_err_m, confidence, box_iou) and the summary of the errors."""
+    metric, rot_err_deg, trans_err_m, confidence, box_iou; with a depth refiner also
+    error_icp_m and icp_reason) and the summary of the errors."""
 
     records: list[dict[str, Any]] = field(default_factory=list)
     seconds_per_frame: float = 0.0
 
     @property
     def errors(self) -> np.ndarray:
+        """(n,) ADD(-S) of the network's poses, metres (inf: missed)."""
         return np.array([r["error_m"] for r in self.records], dtype=np.float64)
 
+    @property
+    def errors_icp(self) -> np.ndarray | None:
+        """(n,) ADD(-S) after depth ICP refinement, metres; None without a depth refiner."""
+        if not self.records or "error_icp_m" not in self.records[0]:
+            return None
+        return np.array([r["error_icp_m"] for r in self.records], dtype=np.float64)
+
     def summary(self) -> dict[str, Any]:
+        """Summary of the network's errors; with a depth refiner also ``icp_*`` figures."""
         s: dict[str, Any] = summarise_errors(self.errors)
+        if (e_icp := self.errors_icp) is not None:
+            s.update({f"icp_{k}": v for k, v in summarise_errors(e_icp).items() if k != "n"})
+            s["icp_kept_network_pose"] = sum(bool(r.get("icp_reason")) for r in self.records)
         ious = [r["box_iou"] for r in self.records]
         s["mean_box_iou"] = float(np.mean(ious)) if ious else 0.0
         s["seconds_per_frame"] = self.seconds_per_frame
@@ -65,11 +81,13 @@ def evaluate_pose(
     refine: bool = True,
     n_model_points: int = 1000,
     use_gt_masks: bool = False,
+    depth_refiner: DepthRefiner | None = None,
 ) -> PoseEvalResult:
     """Run the estimator on every frame (detector boxes, or GT visible boxes with
     ``use_gt_boxes``; ``use_gt_masks`` also hands the GT visible masks to the baseline)
     and score each GT instance of the estimator's objects: ADD, or ADD-S for symmetric
-    models, on ``n_model_points`` surface points."""
+    models, on ``n_model_points`` surface points. With ``depth_refiner`` each prediction
+    is also ICP-refined on the depth and scored again (``error_icp_m``)."""
     pts = {o: m.sample_points(n_model_points, seed=123) for o, m in models.items()}
     res = PoseEvalResult()
     n_frames, t_total = 0, 0.0
@@ -99,6 +117,13 @@ def evaluate_pose(
                            rot_err_deg=metrics.rotation_error_deg(p.T_cam_obj, inst.T_cam_obj),
                            trans_err_m=metrics.translation_error(p.T_cam_obj, inst.T_cam_obj),
                            confidence=p.confidence, box_iou=metrics.box_iou(p.box, inst.box))
+            if depth_refiner is not None:
+                if cand:
+                    q, why = depth_refiner.refine(p, f.depth_m, f.K)
+                    rec.update(error_icp_m=metrics.pose_error(q.T_cam_obj, inst.T_cam_obj, pts[inst.obj_id], sym),
+                               icp_reason=why)
+                else:
+                    rec.update(error_icp_m=float("inf"), icp_reason="missed")
             res.records.append(rec)
     res.seconds_per_frame = t_total / max(n_frames, 1)
     return res

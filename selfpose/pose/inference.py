@@ -246,7 +246,7 @@ class PoseEstimator:
         out = self.system.net(batch["rgb"], batch["points"], batch["pix"], batch["mask"], batch["obj_index"])
         from selfpose.pose.posecnn import select_pose
 
-        _, conf, target = select_pose(out, batch["mask"], self.mcfg.seg_threshold)
+        _, conf, target = select_pose(out, batch["mask"], self.mcfg.seg_threshold, self.mcfg.pose_top_k)
         T0 = torch.as_tensor(np.asarray(T_init, dtype=np.float32))[None].to(self.device)
         n = self.mcfg.refine_iterations if iterations is None else iterations
         T = self.system.refiner.iterate(batch["points"], out.colour, target, T0, batch["obj_index"], n)[-1] if n else T0

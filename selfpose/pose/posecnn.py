@@ -107,11 +107,16 @@ class PoseCNN6D(nn.Module):
         return PointPoseOutput(R, t, conf, seg, colour)
 
 
-def select_pose(out: PointPoseOutput, mask: Tensor, seg_threshold: float = 0.5) -> tuple[Tensor, Tensor, Tensor]:
-    """Most confident per-point pose among points segmented as the target.
+def select_pose(
+    out: PointPoseOutput, mask: Tensor, seg_threshold: float = 0.5, top_k: int = 1
+) -> tuple[Tensor, Tensor, Tensor]:
+    """The pose of the most confident points among those segmented as the target.
 
-    Returns (T_cam_obj (B, 4, 4), confidence (B,), target mask (B, N) bool); falls back
-    to all valid points where none is segmented as target."""
+    ``top_k`` = 1 is DenseFusion's choice (the single most confident point's pose); for
+    k > 1 the k most confident target points vote: their rotations averaged with
+    confidence weights (chordal mean, projected onto SO(3) by SVD) and their translations
+    likewise. Returns (T_cam_obj (B, 4, 4), confidence (B,) of the best point, target mask
+    (B, N) bool); falls back to all valid points where none is segmented as target."""
     if out.seg_logit is not None:
         target = mask & (torch.sigmoid(out.seg_logit) > seg_threshold)
         none = target.sum(1) == 0
@@ -119,9 +124,23 @@ def select_pose(out: PointPoseOutput, mask: Tensor, seg_threshold: float = 0.5) 
     else:
         target = mask
     score = out.conf.masked_fill(~target, -1.0)
-    best = score.argmax(dim=1)
-    b = torch.arange(len(best))
-    return compose_pose(out.R[b, best], out.t[b, best]), out.conf[b, best], target
+    b = torch.arange(len(score))
+    k = max(1, min(int(top_k), score.shape[1]))
+    if k == 1:
+        best = score.argmax(dim=1)
+        return compose_pose(out.R[b, best], out.t[b, best]), out.conf[b, best], target
+    top, idx = score.topk(k, dim=1)
+    w = top.clamp_min(0.0) * (top > -1)
+    w = torch.where(w.sum(1, keepdim=True) > 0, w, (top > -1).to(w.dtype))
+    w = w / w.sum(1, keepdim=True).clamp_min(1e-12)
+    R_k, t_k = out.R[b[:, None], idx], out.t[b[:, None], idx]
+    M = (w[..., None, None] * R_k).sum(1)
+    U, _, Vh = torch.linalg.svd(M)
+    d = torch.linalg.det(U @ Vh)
+    D = torch.diag_embed(torch.stack([torch.ones_like(d), torch.ones_like(d), d], dim=-1))
+    R = U @ D @ Vh
+    t = (w[..., None] * t_k).sum(1)
+    return compose_pose(R, t), out.conf[b, idx[:, 0]], target
 
 
 class PoseRefiner(nn.Module):

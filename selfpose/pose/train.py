@@ -94,7 +94,7 @@ class PoseSystem(nn.Module):
         """Poses for a collated batch: T (B, 4, 4) (refined when ``refine``), T_init, conf (B,),
         target (B, N) bool points labelled target."""
         out = self.net(batch["rgb"], batch["points"], batch["pix"], batch["mask"], batch["obj_index"])
-        T0, conf, target = select_pose(out, batch["mask"], self.mcfg.seg_threshold)
+        T0, conf, target = select_pose(out, batch["mask"], self.mcfg.seg_threshold, self.mcfg.pose_top_k)
         T = T0
         if refine and self.mcfg.refine_iterations > 0:
             T = self.refiner.iterate(batch["points"], out.colour, target, T0, batch["obj_index"],
@@ -272,7 +272,7 @@ def _refine_step(system: PoseSystem, batch: dict[str, torch.Tensor]) -> torch.Te
     mcfg = system.mcfg
     with torch.no_grad():
         out = system.net(batch["rgb"], batch["points"], batch["pix"], batch["mask"], batch["obj_index"])
-        T0, _, target = select_pose(out, batch["mask"], mcfg.seg_threshold)
+        T0, _, target = select_pose(out, batch["mask"], mcfg.seg_threshold, mcfg.pose_top_k)
     Ts = system.refiner.iterate(batch["points"], out.colour, target, T0, batch["obj_index"], mcfg.refine_iterations)
     losses = [pose_distance(T, batch["model_points"], batch["T_gt"], batch["symmetric"]).mean() for T in Ts]
     return torch.stack(losses).mean()
