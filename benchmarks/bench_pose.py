@@ -4,6 +4,8 @@
   captured-stage frames (GT labels) and tested on the other 20 % (the paper: about 986 /
   247 frames at full scale): ADD(-S) < 2 cm and AUC, with detector boxes and GT boxes.
 - Domain gap: a model trained on the physics simulation alone, tested on the same frames.
+- Each model's poses also after depth ICP refinement (``*_icp`` columns, the "+ICP" of
+  PoseCNN / DenseFusion: :class:`selfpose.pose.depth_refine.DepthRefiner`).
 - Inference latency, detector + pose + refiner, one object, 320x288 (median ms).
 - Training throughput (samples/s) and pad-and-mask batches vs batch-1 gradient accumulation.
 
@@ -34,6 +36,7 @@ from selfpose.pose.data import (
     list_scenes,
     read_bop_frames,
 )
+from selfpose.pose.depth_refine import DepthRefiner
 from selfpose.pose.evaluate import (
     evaluate_detection,
     evaluate_pose,
@@ -147,6 +150,7 @@ def main(argv: list[str] | None = None) -> None:
     sim_fit, sim_val = split_frames(sim_frames, pc.train.val_fraction, cfg.seed + 1)
     print(f"stages {stages}: {len(train_f)} train / {len(test_f)} test frames; sim {sims}: {len(sim_frames)}", flush=True)
     out_dir = RESULTS_DIR / "pose"
+    refiner = DepthRefiner.from_models_dir(ds / "models", cfg.annotate)
     runs = {
         "6DPoseCNN": (fit_f, val_f, False, True),
         "DenseFusion-style": (fit_f, val_f, True, False),
@@ -167,11 +171,14 @@ def main(argv: list[str] | None = None) -> None:
                "train_pose_s": t_pose, "train_detector_s": t_det,
                "train_samples_per_s": float(np.median(thr)) if thr else 0.0}
         for boxes in ("detector", "gt"):
-            res = evaluate_pose(est, test_f, models, use_gt_boxes=boxes == "gt")
+            res = evaluate_pose(est, test_f, models, use_gt_boxes=boxes == "gt", depth_refiner=refiner)
             s = res.summary()
             rec.update({f"acc2cm_{boxes}": 100 * s["acc_2cm"], f"auc_{boxes}": s["auc"],
-                        f"mean_cm_{boxes}": 100 * s["mean_m"], f"missed_{boxes}": s["missed"]})
+                        f"mean_cm_{boxes}": 100 * s["mean_m"], f"missed_{boxes}": s["missed"],
+                        f"acc2cm_{boxes}_icp": 100 * s["icp_acc_2cm"], f"auc_{boxes}_icp": s["icp_auc"]})
             curves[f"{name} ({boxes} boxes)"] = res.errors
+            if boxes == "detector":
+                curves[f"{name} + depth ICP (detector boxes)"] = res.errors_icp
         if baseline:  # the baseline told the GT visible mask (an oracle segmentation)
             res = evaluate_pose(est, test_f, models, use_gt_masks=True)
             s = res.summary()
@@ -190,7 +197,8 @@ def main(argv: list[str] | None = None) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     plot_accuracy_curves(curves, out_dir / "accuracy_curve.png", "captured stages, test split")
     plot_loss_curves(hists, out_dir / "loss_curve.png")
-    cols = ["model", "train_frames", "test_frames", "acc2cm_detector", "auc_detector", "acc2cm_gt", "auc_gt",
+    cols = ["model", "train_frames", "test_frames", "acc2cm_detector", "auc_detector", "acc2cm_detector_icp",
+            "auc_detector_icp", "acc2cm_gt", "auc_gt",
             "mean_cm_detector", "box_ap50", "box_mean_iou", "train_samples_per_s", "train_pose_s"]
     extra = [{"model": records[0]["model"], **{k: v for k, v in records[0].items() if k not in cols}}]
     table = markdown(records, cols) + "\n\n" + markdown(extra, list(extra[0].keys()))

@@ -104,7 +104,8 @@ def finetune_config(cfg: SelfposeConfig) -> SelfposeConfig:
     """The config of the fine-tuning step: the round's epochs and learning rate."""
     train = cfg.pose.train.model_copy(update={"epochs_predict": cfg.round.finetune_epochs_predict,
                                               "epochs_refine": cfg.round.finetune_epochs_refine,
-                                              "lr": cfg.round.finetune_lr})
+                                              "lr": cfg.round.finetune_lr,
+                                              "confidence_warmup_epochs": cfg.round.finetune_confidence_warmup_epochs})
     return cfg.model_copy(update={"pose": cfg.pose.model_copy(update={"train": train})})
 
 
@@ -163,10 +164,11 @@ def self_learning_round(scenes: list[str], models_dir: str, alias: str = "champi
              metrics={"n_train": split["n_train"], "n_test": split["n_test"]}, artifacts=[split["split"]["path"]])
 
     ds, test = split["dataset_dir"], split["test_scenes"]
+    icp = cfg.annotate.model_dump(mode="json") if rc.eval_depth_icp else None
     run = start_run_task(exp, "evaluate-before", parent)
     before = call(evaluate_task, pose_checkpoint=champ["pose_checkpoint"],
                   detector_checkpoint=champ.get("detector_checkpoint"), dataset_dir=ds, scenes=test,
-                  out_dir=str(round_dir / "eval_before"), max_frames=rc.eval_max_frames)
+                  out_dir=str(round_dir / "eval_before"), max_frames=rc.eval_max_frames, depth_icp=icp)
     log_task(run, metrics=before, artifacts=[before["metrics_path"], before["curve_path"]])
 
     run = start_run_task(exp, "fine-tune", parent)
@@ -180,7 +182,8 @@ def self_learning_round(scenes: list[str], models_dir: str, alias: str = "champi
 
     run = start_run_task(exp, "evaluate-after", parent)
     after = call(evaluate_task, pose_checkpoint=ft["pose_checkpoint"], detector_checkpoint=ft["detector_checkpoint"],
-                 dataset_dir=ds, scenes=test, out_dir=str(round_dir / "eval_after"), max_frames=rc.eval_max_frames)
+                 dataset_dir=ds, scenes=test, out_dir=str(round_dir / "eval_after"), max_frames=rc.eval_max_frames,
+                 depth_icp=icp)
     log_task(run, metrics=after, artifacts=[after["metrics_path"], after["curve_path"]])
 
     run = start_run_task(exp, "register", parent)
@@ -195,10 +198,13 @@ def self_learning_round(scenes: list[str], models_dir: str, alias: str = "champi
                "label_versions": versions, "n_labelled": n_labelled, "split": split, "champion": champ,
                "auc_before": before["auc"], "auc_after": after["auc"],
                "acc_2cm_before": before["acc_2cm"], "acc_2cm_after": after["acc_2cm"],
+               "icp_auc_before": before.get("icp_auc"), "icp_auc_after": after.get("icp_auc"),
                "registered": new, "decision": decision, "mlflow_parent_run_id": parent, **links}
     atomic_write_json(round_dir / "summary.json", summary)
     log_task(parent, metrics={"auc_before": before["auc"], "auc_after": after["auc"],
-                              "acc_2cm_before": before["acc_2cm"], "acc_2cm_after": after["acc_2cm"]},
+                              "acc_2cm_before": before["acc_2cm"], "acc_2cm_after": after["acc_2cm"],
+                              **({"icp_auc_before": before["icp_auc"], "icp_auc_after": after["icp_auc"]}
+                                 if "icp_auc" in before and "icp_auc" in after else {})},
              tags={"promotion": "promoted" if decision["promote"] else "refused",
                    "promotion_reason": decision["reason"]},
              artifacts=[str(round_dir / "summary.json")])
@@ -235,7 +241,9 @@ def round_markdown(s: dict) -> str:
         f"| | AUC | ADD < 2 cm |\n|---|---|---|\n"
         f"| champion, no fine-tuning | {s['auc_before']:.2f} | {100 * s['acc_2cm_before']:.1f} % |\n"
         f"| fine-tuned | {s['auc_after']:.2f} | {100 * s['acc_2cm_after']:.1f} % |\n\n"
-        f"Split: {s['split']['n_train']} train / {s['split']['n_test']} test frames "
+        + (f"With depth ICP refinement: AUC {s['icp_auc_before']:.2f} -> {s['icp_auc_after']:.2f}.\n\n"
+           if s.get("icp_auc_before") is not None and s.get("icp_auc_after") is not None else "")
+        + f"Split: {s['split']['n_train']} train / {s['split']['n_test']} test frames "
         f"(test labels: {s['split']['test_labels']}).\n\n"
         f"Decision: **{'promoted' if d['promote'] else 'refused'}**: {d['reason']}\n"
     )

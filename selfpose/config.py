@@ -328,9 +328,14 @@ class RoundConfig(Strict):
     finetune_epochs_predict: int = Field(8, ge=0, description="prediction-stage epochs when fine-tuning")
     finetune_epochs_refine: int = Field(3, ge=0, description="refinement-stage epochs when fine-tuning")
     finetune_lr: float = Field(5e-4, gt=0)
+    finetune_confidence_warmup_epochs: int = Field(
+        0, ge=0, description="plain-ADD epochs before the confidence term when fine-tuning (the champion's "
+        "confidence head is trained already)")
     finetune_detector: bool = Field(True, description="also fine-tune the detector on the pseudo-labels")
     min_gain: float = Field(0.0, ge=0, description="promote only if the test AUC rises by more than this")
     eval_max_frames: int | None = Field(None, gt=0, description="cap on test frames per scene (None: all)")
+    eval_depth_icp: bool = Field(True, description="also score the poses after depth ICP refinement (icp_auc); "
+                                 "promotion still uses the network's own AUC")
     experiment: str = Field("selfpose", min_length=1, description="MLflow experiment name")
 
 

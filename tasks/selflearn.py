@@ -81,12 +81,17 @@ def train_task(cfg: SelfposeConfig, dataset_dir: str, scenes: list[str], out_dir
 @task(name="evaluate", cache_key_fn=_scenes_key(content_cache_key(["pose"], files={"pose_checkpoint",
                                                                                    "detector_checkpoint"})), **HEAVY)
 def evaluate_task(pose_checkpoint: str, detector_checkpoint: str | None, dataset_dir: str, scenes: list[str],
-                  out_dir: str, max_frames: int | None = None) -> dict:
-    """Score a model on BOP scenes with labels: ADD(-S), < 2 cm, AUC; metrics.json and the
-    accuracy-threshold plot in ``out_dir``. Returns the summary and the file paths."""
+                  out_dir: str, max_frames: int | None = None, depth_icp: dict | None = None) -> dict:
+    """Score a model on BOP scenes with labels: ADD(-S), < 2 cm, AUC (and, given the ICP
+    settings ``depth_icp`` (an annotate config dict), the same after depth ICP refinement);
+    metrics.json and the accuracy-threshold plot in ``out_dir``. Returns the summary and
+    the file paths."""
+    from selfpose.config import AnnotateConfig
     from selfpose.pose.evaluate import evaluate_checkpoint
 
-    return evaluate_checkpoint(pose_checkpoint, detector_checkpoint, dataset_dir, scenes, out_dir, max_frames)
+    icp = AnnotateConfig.model_validate(depth_icp) if depth_icp is not None else None
+    return evaluate_checkpoint(pose_checkpoint, detector_checkpoint, dataset_dir, scenes, out_dir, max_frames,
+                               depth_icp=icp)
 
 
 @task(name="split-pseudo-labels", cache_key_fn=content_cache_key(["selflearn", "split.py"]), **HEAVY)

@@ -112,6 +112,7 @@ def test_round_end_to_end(bootstrapped: dict, tiny_yaml: Path, tmp_path: Path) -
     assert s["split"]["n_train"] >= 2 and s["split"]["n_test"] >= 1
     assert s["split"]["test_labels"] == "ground_truth"
     assert 0.0 <= s["auc_before"] <= 100.0 and 0.0 <= s["auc_after"] <= 100.0
+    assert 0.0 <= s["icp_auc_before"] <= 100.0 and 0.0 <= s["icp_auc_after"] <= 100.0  # depth-ICP scores beside
     saved = json.loads((out / "summary.json").read_text())
     assert saved["decision"] == s["decision"]
     champ = registry.get_alias(pose_name)

@@ -72,6 +72,8 @@ def _print_round(s: dict) -> None:
     typer.echo(f"round {Path(s['round_dir']).name}: test AUC {s['auc_before']:.2f} (champion, no fine-tuning) -> "
                f"{s['auc_after']:.2f} (fine-tuned); ADD<2cm {100 * s['acc_2cm_before']:.1f}% -> "
                f"{100 * s['acc_2cm_after']:.1f}%; {'PROMOTED' if d['promote'] else 'not promoted'}: {d['reason']}")
+    if s.get("icp_auc_before") is not None and s.get("icp_auc_after") is not None:
+        typer.echo(f"  with depth ICP refinement: test AUC {s['icp_auc_before']:.2f} -> {s['icp_auc_after']:.2f}")
     typer.echo(f"summary: {s['round_dir']}/summary.json")
 
 

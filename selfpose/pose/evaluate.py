@@ -22,6 +22,7 @@ from selfpose.pose.data import Frame, read_bop_frames
 from selfpose.pose.inference import PoseEstimator
 
 if TYPE_CHECKING:
+    from selfpose.config import AnnotateConfig
     from selfpose.pose.depth_refine import DepthRefiner
 
 
@@ -217,7 +218,9 @@ def write_evaluation(out_dir: str | Path, results: dict[str, PoseEvalResult], ex
     payload = {"summary": {k: r.summary() for k, r in results.items()},
                "records": {k: r.records for k, r in results.items()}, **(extra or {})}
     path = atomic_write_json(out_dir / "metrics.json", _jsonable(payload))
-    plot_accuracy_curves({k: r.errors for k, r in results.items()}, out_dir / "accuracy_curve.png")
+    curves = {k: r.errors for k, r in results.items()}
+    curves |= {f"{k} + depth ICP": r.errors_icp for k, r in results.items() if r.errors_icp is not None}
+    plot_accuracy_curves(curves, out_dir / "accuracy_curve.png")
     if histories:
         plot_loss_curves(histories, out_dir / "loss_curve.png")
     return path
@@ -244,9 +247,12 @@ def evaluate_checkpoint(
     out_dir: str | Path,
     max_frames: int | None = None,
     use_gt_boxes: bool = False,
+    depth_icp: AnnotateConfig | None = None,
 ) -> dict:
     """ADD(-S), < 2 cm and AUC of a pose checkpoint (with its detector's boxes, or the
     labelled visible boxes when there is no detector) on ``scenes`` of ``dataset_dir``.
+    With ``depth_icp`` (the ICP settings) the poses are also refined by depth ICP and
+    scored again: ``icp_auc``, ``icp_acc_2cm``, ... beside the network's figures.
 
     Writes ``out_dir/metrics.json`` and ``accuracy_curve.png``; returns the summary
     (``n``, ``acc_2cm`` 0-1, ``auc`` 0-100, ...) with ``metrics_path``, ``curve_path``,
@@ -255,7 +261,12 @@ def evaluate_checkpoint(
     use_gt = use_gt_boxes or est.detector is None
     models = load_models(Path(dataset_dir) / "models")
     frames = list(read_bop_frames(dataset_dir, scenes, max_frames))
-    res = evaluate_pose(est, frames, models, use_gt_boxes=use_gt)
+    refiner = None
+    if depth_icp is not None:
+        from selfpose.pose.depth_refine import DepthRefiner
+
+        refiner = DepthRefiner.from_models_dir(Path(dataset_dir) / "models", depth_icp)
+    res = evaluate_pose(est, frames, models, use_gt_boxes=use_gt, depth_refiner=refiner)
     extra = {"checkpoint": str(pose_checkpoint), "scenes": scenes, "boxes": "gt" if use_gt else "detector",
              "kind": est.system.kind}
     if est.detector is not None:
