@@ -4,8 +4,8 @@ workdir: outputs
 sim:
   camera: {width: 320, height: 288, fx: 252.0, fy: 252.0, depth_scale_m: 0.0001}
   train:
-    n_scenes: 6
-    frames_per_scene: 40
+    n_scenes: 16
+    frames_per_scene: 50
     n_distractors: [2, 5]
     light_intensity: [0.8, 1.2]
     upright_probability: 0.8
@@ -26,9 +26,12 @@ sim:
       appearance: {light_intensity: 0.8, hue_shift_deg: 12.0, saturation: 0.9, specular: 0.2, color_temperature_shift: 0.5, rgb_noise: 0.025}
 # Learned models: sized to train in minutes on a 2-core CPU (pad-and-mask batches).
 pose:
-  detector: {input_scale: 0.5, widths: [16, 32, 48, 64], epochs: 15, batch_size: 8}
-  model: {crop_size: 64, max_points: 256, baseline_points: 256, randla_dims: [16, 32, 64], knn: 12, refine_iterations: 2}
-  train: {epochs_predict: 30, epochs_refine: 8, batch_size: 8, lr: 0.002, refine_lr: 0.001, confidence_warmup_epochs: 5, num_threads: 2}
+  detector: {input_scale: 0.5, widths: [16, 32, 48, 64], epochs: 8, batch_size: 8}
+  # pose_top_k: the 64 most confident target points vote (rotation chordal mean, translation mean)
+  model: {crop_size: 64, max_points: 256, baseline_points: 256, randla_dims: [16, 32, 64], knn: 12, refine_iterations: 2, pose_top_k: 64}
+  # Plain ADD (confidence held at 1) for the first 24 epochs: with the confidence term from
+  # the start, the net lowers its confidences instead of learning rotation (sim-only AUC ~0).
+  train: {epochs_predict: 36, epochs_refine: 6, batch_size: 8, lr: 0.002, refine_lr: 0.001, confidence_warmup_epochs: 24, num_threads: 2}
 # Annotation module (stages 1-7): camera poses from SLAM by default; lengths in metres.
 annotate: {camera_poses: slam, refine_camera_poses: 0}
 
