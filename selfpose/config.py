@@ -130,9 +130,16 @@ class AnnotateConfig(Strict):
     min_confidence: float = Field(0.15, ge=0, le=1, description="6DPoseCNN confidence x detector score below: not selected")
     min_mask_px: int = Field(150, ge=1, description="masks smaller than this are not selected")
     min_mask_depth_fraction: float = Field(0.3, ge=0, le=1, description="share of mask pixels with valid depth")
+    # per-frame work of stages 5-6 (ICP, odometry, object observations)
+    workers: int = Field(
+        2, ge=1, description="threads for per-frame work in stages 5-6; Open3D runs single-threaded inside them, "
+        "so results do not depend on this or on thread timing")
     # 5 local ICP (Eq. 1), multi-scale, Tukey kernel, point-to-plane against the model's normals
     icp_model_points: int = Field(20000, ge=100, description="points sampled on the model surface")
-    icp_voxel_m: float = Field(0.01, gt=0, description="observed points are voxel-downsampled by this")
+    icp_target_points: int = Field(
+        4000, ge=100, description="local ICP's (stage 5) Open3D target: the first this many model samples (at most "
+        "icp_model_points, exact normals); Open3D rebuilds the target's KD-tree every call, so a smaller target is faster")
+    icp_voxel_m: float = Field(0.015, gt=0, description="observed points are voxel-downsampled by this")
     icp_thresholds_m: tuple[float, ...] = Field((0.06, 0.025, 0.01), description="correspondence distance per scale")
     icp_iterations: tuple[int, ...] = Field((12, 8, 6), description="iterations per scale")
     icp_min_points: int = Field(60, ge=3, description="fewer segmented points: the view is rejected")
@@ -183,6 +190,9 @@ class AnnotateConfig(Strict):
     graph_motion_weight: float = Field(1.0, gt=0, description="scales the information of camera-motion edges")
     graph_object_weight: float = Field(4.0, gt=0, description="scales the information of object observations")
     graph_voxel_m: float = Field(0.015, gt=0, description="observed points of the object edges: voxel")
+    graph_icp_max_points: int = Field(
+        800, ge=6, description="object-edge ICP uses at most this many of the voxelised points (a fixed "
+        "subsample; the edge's information uses all of them)")
     # 7 labels (Eq. 3) and their checks against observed depth
     visib_delta_m: float = Field(0.015, gt=0, description="BOP depth test tolerance for mask_visib")
     agree_tolerance_m: float = Field(0.02, gt=0, description="|observed - rendered| within this agrees")

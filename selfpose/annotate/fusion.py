@@ -31,8 +31,9 @@ from selfpose.annotate.global_registration import (
 from selfpose.annotate.icp import multiscale_icp, point_to_plane_quality
 from selfpose.annotate.masks import decode_mask
 from selfpose.annotate.modelset import PreparedModel
-from selfpose.annotate.objectgraph import refine_with_objects
+from selfpose.annotate.objectgraph import odometry_frames_of, refine_with_objects
 from selfpose.annotate.records import StageRecord
+from selfpose.annotate.registration import open3d_single_threaded, ordered_map
 from selfpose.camera import backproject_depth
 from selfpose.config import AnnotateConfig
 from selfpose.geometry import (
@@ -183,6 +184,7 @@ def write_ply(path: str | Path, points: NDArray, colors: NDArray, normals: NDArr
     return atomic_write_bytes(path, header.encode() + rec.tobytes())
 
 
+@open3d_single_threaded()
 def run_fusion(
     frames_path: str | Path,
     predictions_path: str | Path,
@@ -193,7 +195,9 @@ def run_fusion(
     cfg: AnnotateConfig,
     models: Mapping[int, PreparedModel],
 ) -> StageRecord:
-    """Stage 6b: fused_cloud and global_pose tables, ``out_dir/fused_cloud.ply``."""
+    """Stage 6b: fused_cloud and global_pose tables, ``out_dir/fused_cloud.ply``. Open3D runs
+    single-threaded (per-frame work on ``cfg.workers`` threads): the results do not depend on
+    thread timing."""
     t0 = time.perf_counter()
     rows_f = {int(r["frame_id"]): r for r in frame_rows(frames_path)}
     cams = {int(c["frame_id"]): transform_from_list(c["T_world_cam"])
@@ -275,9 +279,12 @@ def run_fusion(
     graph_in = [(g["instance"], models[g["obj_id"]], transform_from_list(g["T_world_obj"]))
                 for g in pose_rows if g["accepted"] and g["fitness"] >= cfg.graph_min_fitness]
     if cfg.object_pose_graph and graph_in and len(cams) > 1:
-        frames = [frame_cache.get(fid) or load_frame(rows_f[fid], cfg, with_rgb=False) for fid in sorted(cams)]
+        frames = ordered_map(lambda fid: frame_cache.get(fid) or load_frame(rows_f[fid], cfg, with_rgb=False),
+                             sorted(cams), cfg.workers)
+        od = odometry_frames_of(frames, cfg)
         for k in range(cfg.graph_rounds):
-            cams_refined, objs, obs = refine_with_objects(frames, cams_refined, graph_in, cfg, wide=k == 0)
+            cams_refined, objs, obs = refine_with_objects(frames, cams_refined, graph_in, cfg, wide=k == 0,
+                                                          odometry_frames=od)
             graph_in = [(i, m, objs[i]) for i, m, _ in graph_in]
         n_obs = len(obs)
         for g in pose_rows:

@@ -5,6 +5,11 @@ Source: the view's segmented points (camera frame, voxel-downsampled); target: p
 sampled on the model with its exact normals (object frame), so the point-to-plane error
 uses good normals everywhere. Multi-scale (shrinking correspondence distance) with a Tukey
 robust kernel (Open3D). The estimate is ``T_cam_obj = inv(T_obj_cam)``.
+
+Open3D rebuilds the target's KD-tree on every call, so the ICP target is a subset of the
+model samples (``icp_target_points``, exact normals); the fitness / RMSE gates are measured
+against all samples. Frames are processed on ``cfg.workers`` threads with single-threaded
+Open3D calls (deterministic, see :func:`~selfpose.annotate.registration.ordered_map`).
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ from selfpose.annotate.collect import frame_rows, load_frame
 from selfpose.annotate.masks import decode_mask
 from selfpose.annotate.modelset import PreparedModel
 from selfpose.annotate.records import StageRecord
+from selfpose.annotate.registration import open3d_single_threaded, ordered_map
 from selfpose.camera import backproject_depth
 from selfpose.config import AnnotateConfig
 from selfpose.geometry import invert_transform, transform_from_list, transform_to_list
@@ -50,16 +56,20 @@ def multiscale_icp(
     thresholds: Sequence[float],
     iterations: Sequence[int],
     target_tree: cKDTree | None = None,
+    quality_target: o3d.geometry.PointCloud | None = None,
 ) -> IcpResult:
     """Point-to-plane ICP of (N, 3) ``source_pts`` onto ``target`` (which must have normals),
-    Tukey kernel with k = the scale's threshold; returns the final transform and quality."""
+    Tukey kernel with k = the scale's threshold; returns the final transform and quality,
+    measured against ``quality_target`` (default ``target``; ``target_tree`` is a KD-tree
+    over the quality target's points)."""
     src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(source_pts, dtype=np.float64)))
     T = np.asarray(T_init, dtype=np.float64).copy()
     for thr, it in zip(thresholds, iterations, strict=True):
         est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=thr))
         res = reg.registration_icp(src, target, thr, T, est, reg.ICPConvergenceCriteria(max_iteration=it))
         T = np.asarray(res.transformation)
-    fitness, rmse = point_to_plane_quality(np.asarray(src.points), target, T, thresholds[-1], target_tree)
+    qt = quality_target if quality_target is not None else target
+    fitness, rmse = point_to_plane_quality(np.asarray(src.points), qt, T, thresholds[-1], target_tree)
     return IcpResult(T, fitness, rmse, len(src.points))
 
 
@@ -90,6 +100,17 @@ def point_to_plane_quality(
     return float(inl.mean()), float(np.sqrt(np.mean(res[inl] ** 2)))
 
 
+def icp_target(model: PreparedModel, n_points: int) -> o3d.geometry.PointCloud:
+    """Open3D ICP target: the first ``n_points`` of the model's samples (object frame, metres;
+    the samples are i.i.d. area-weighted, so this is a uniform subsample) with their exact
+    normals; all samples when ``n_points`` >= their number."""
+    if n_points >= len(model.points):
+        return model.o3d_cloud
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model.points[:n_points]))
+    pcd.normals = o3d.utility.Vector3dVector(model.normals[:n_points])
+    return pcd
+
+
 def local_icp(
     depth: NDArray[np.float32],
     K: NDArray[np.float64],
@@ -97,16 +118,21 @@ def local_icp(
     model: PreparedModel,
     T_cam_obj_init: NDArray[np.float64],
     cfg: AnnotateConfig,
+    target: o3d.geometry.PointCloud | None = None,
 ) -> tuple[NDArray[np.float64], IcpResult | None, str]:
-    """Eq. 1 for one view: (T_cam_obj, ICP result or None, reject reason or "")."""
+    """Eq. 1 for one view: (T_cam_obj, ICP result or None, reject reason or ""). ``target``:
+    the ICP target (default :func:`icp_target` with ``cfg.icp_target_points``); fitness and
+    RMSE are measured against all model samples."""
     pts, _ = backproject_depth(depth, K, mask)
     if len(pts) >= cfg.icp_min_points:
         pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(cfg.icp_voxel_m)
         pts = np.asarray(pcd.points)
     if len(pts) < cfg.icp_min_points:
         return T_cam_obj_init, None, f"too few segmented depth points ({len(pts)} < {cfg.icp_min_points})"
-    res = multiscale_icp(pts, model.o3d_cloud, invert_transform(T_cam_obj_init), cfg.icp_thresholds_m,
-                         cfg.icp_iterations, model.kdtree)
+    if target is None:
+        target = icp_target(model, cfg.icp_target_points)
+    res = multiscale_icp(pts, target, invert_transform(T_cam_obj_init), cfg.icp_thresholds_m,
+                         cfg.icp_iterations, model.kdtree, quality_target=model.o3d_cloud)
     T = invert_transform(res.T)
     if not np.all(np.isfinite(T)):
         return T_cam_obj_init, None, "ICP diverged (non-finite pose)"
@@ -115,6 +141,16 @@ def local_icp(
     if res.inlier_rmse > cfg.icp_max_rmse_m:
         return T, res, f"ICP failed: inlier RMSE {res.inlier_rmse * 1000:.1f} mm > {cfg.icp_max_rmse_m * 1000:.1f}"
     return T, res, ""
+
+
+def icp_row(pred: dict, T: NDArray[np.float64], res: IcpResult | None, reason: str) -> dict:
+    """The local_icp table row (schema LOCAL_ICP) of one prediction row and its ICP outcome."""
+    return {
+        "scene_id": pred["scene_id"], "frame_id": int(pred["frame_id"]), "inst_id": pred["inst_id"],
+        "obj_id": pred["obj_id"], "T_cam_obj_init": pred["T_cam_obj"], "T_cam_obj": transform_to_list(T),
+        "fitness": res.fitness if res else 0.0, "inlier_rmse": res.inlier_rmse if res else float("nan"),
+        "n_points": res.n_points if res else 0, "converged": reason == "", "reject_reason": reason,
+    }
 
 
 def run_local_icp(
@@ -132,22 +168,26 @@ def run_local_icp(
            if s["selected"]}
     preds = [p for p in read_table(predictions_path, PREDICTIONS).to_pylist()
              if (int(p["frame_id"]), int(p["inst_id"])) in sel]
-    out = []
-    frame_cache: dict[int, object] = {}
+    targets = {oid: icp_target(m, cfg.icp_target_points) for oid, m in models.items()}
+    for m in models.values():  # built once here, not lazily inside the worker threads
+        _ = m.kdtree, m.o3d_cloud
+    by_frame: dict[int, list[dict]] = {}
     for p in preds:
-        fid = int(p["frame_id"])
-        if fid not in frame_cache:
-            frame_cache.clear()
-            frame_cache[fid] = load_frame(rows_f[fid], cfg, with_rgb=False)
-        f = frame_cache[fid]
-        T0 = transform_from_list(p["T_cam_obj"])
-        T, res, reason = local_icp(f.depth, f.K, decode_mask(p["mask_png"]), models[int(p["obj_id"])], T0, cfg)
-        out.append({
-            "scene_id": p["scene_id"], "frame_id": fid, "inst_id": p["inst_id"], "obj_id": p["obj_id"],
-            "T_cam_obj_init": p["T_cam_obj"], "T_cam_obj": transform_to_list(T),
-            "fitness": res.fitness if res else 0.0, "inlier_rmse": res.inlier_rmse if res else float("nan"),
-            "n_points": res.n_points if res else 0, "converged": reason == "", "reject_reason": reason,
-        })
+        by_frame.setdefault(int(p["frame_id"]), []).append(p)
+
+    def frame_icp(fid: int) -> list[dict]:
+        f = load_frame(rows_f[fid], cfg, with_rgb=False)
+        rows = []
+        for p in by_frame[fid]:
+            oid = int(p["obj_id"])
+            T, res, reason = local_icp(f.depth, f.K, decode_mask(p["mask_png"]), models[oid],
+                                       transform_from_list(p["T_cam_obj"]), cfg, targets[oid])
+            rows.append(icp_row(p, T, res, reason))
+        return rows
+
+    with open3d_single_threaded():
+        per_frame = ordered_map(frame_icp, list(by_frame), cfg.workers)
+    out = [r for rows in per_frame for r in rows]
     ref = write_table(store_root, "local_icp", to_table(out, LOCAL_ICP))
     return StageRecord("local_icp", {"local_icp": ref}, time.perf_counter() - t0, len({r["frame_id"] for r in out}),
                        {"n_converged": sum(r["converged"] for r in out)})

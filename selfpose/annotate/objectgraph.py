@@ -8,6 +8,9 @@ view's model-to-depth ICP started from the current Eq. 3 prediction (a few milli
 off, so it converges where the 15-degree initial pose did not), marked uncertain so that
 wrong observations are pruned by Open3D's line process. Optimised with Levenberg-Marquardt;
 device or SLAM drift is removed where the object is seen.
+
+The per-frame work (observations, motion-edge information) runs on ``cfg.workers`` threads
+with single-threaded Open3D calls; results are in frame order, independent of thread timing.
 """
 
 from __future__ import annotations
@@ -23,8 +26,14 @@ from selfpose.annotate.boxes import projected_box
 from selfpose.annotate.collect import Frame
 from selfpose.annotate.initial_pose import segment_by_model
 from selfpose.annotate.modelset import PreparedModel
-from selfpose.annotate.registration import IndexedTarget, information_matrix, point_to_plane_icp
-from selfpose.annotate.slam import prepare_odometry_frame
+from selfpose.annotate.registration import (
+    IndexedTarget,
+    information_matrix,
+    open3d_single_threaded,
+    ordered_map,
+    point_to_plane_icp,
+)
+from selfpose.annotate.slam import OdoFrame, prepare_odometry_frame
 from selfpose.camera import backproject_depth
 from selfpose.config import AnnotateConfig
 from selfpose.geometry import invert_transform
@@ -45,12 +54,20 @@ class Observation:
     information: NDArray[np.float64]
 
 
+def icp_subsample(points: NDArray[np.float64], max_points: int) -> NDArray[np.float64]:
+    """At most ``max_points`` of (N, 3) ``points``: every ceil(N / max_points)-th one (a fixed,
+    deterministic subsample; voxel-downsampled points are in no spatial order)."""
+    step = max(1, -(-len(points) // max_points))
+    return points[::step]
+
+
 def observe(f: Frame, model: PreparedModel, target: IndexedTarget, T_pred: NDArray[np.float64],
             cfg: AnnotateConfig, wide: bool = False
             ) -> tuple[NDArray[np.float64], float, float, NDArray[np.float64]] | None:
     """ICP of the model to the frame's depth from ``T_pred`` (T_cam_obj); None if it fails.
     ``wide``: the first round's larger segmentation distance and ICP scales (predictions from
-    unrefined cameras may be centimetres off)."""
+    unrefined cameras may be centimetres off). The ICP uses at most ``graph_icp_max_points``
+    of the voxelised points; the edge's information uses all of them."""
     h, w = f.depth.shape
     box = projected_box(model, T_pred, f.K, w, h, 4)
     seg = cfg.graph_first_seg_distance_m if wide else cfg.graph_seg_distance_m
@@ -61,11 +78,23 @@ def observe(f: Frame, model: PreparedModel, target: IndexedTarget, T_pred: NDArr
         return None
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(cfg.graph_voxel_m)
     src = np.asarray(pcd.points)
-    T_oc, fit, rmse = point_to_plane_icp(src, target, invert_transform(T_pred), thresholds, cfg.graph_icp_iterations)
+    T_oc, fit, rmse = point_to_plane_icp(icp_subsample(src, cfg.graph_icp_max_points), target,
+                                         invert_transform(T_pred), thresholds, cfg.graph_icp_iterations)
     if fit < cfg.icp_min_fitness or not np.all(np.isfinite(T_oc)):
         return None
     T_co = invert_transform(T_oc)
     return T_co, fit, rmse, information_matrix(src) * cfg.graph_object_weight
+
+
+def motion_information(a: OdoFrame, b: OdoFrame, T_ab: NDArray[np.float64], cfg: AnnotateConfig
+                       ) -> NDArray[np.float64]:
+    """(6, 6) information of the camera-motion edge b -> a (``T_ab`` = T_cam_a_cam_b) from the
+    two depth images (Open3D); 100 x identity where Open3D cannot compute it."""
+    try:
+        return odo.compute_odometry_information_matrix(b.depth, a.depth, b.K, o3d.core.Tensor(T_ab), 0.02, 1.0,
+                                                       cfg.odometry_max_depth_m).numpy().astype(np.float64)
+    except RuntimeError:
+        return np.eye(6) * 100.0
 
 
 def refine_with_objects(
@@ -74,24 +103,30 @@ def refine_with_objects(
     objects: Sequence[tuple[int, PreparedModel, NDArray[np.float64]]],
     cfg: AnnotateConfig,
     wide: bool = False,
+    odometry_frames: Mapping[int, OdoFrame] | None = None,
 ) -> tuple[dict[int, NDArray[np.float64]], dict[int, NDArray[np.float64]], list[Observation]]:
     """Optimise cameras and objects jointly. ``objects``: (instance, model, T_world_obj).
-    Returns (cameras {frame_id: T_world_cam}, objects {instance: T_world_obj}, the
-    observations used)."""
+    ``odometry_frames``: the frames prepared for odometry (:func:`odometry_frames_of`), reused
+    across rounds; prepared here when None. Returns (cameras {frame_id: T_world_cam},
+    objects {instance: T_world_obj}, the observations used)."""
     fr = [f for f in frames if f.frame_id in cams]
     if len(fr) < 2 or not objects:
         return dict(cams), {i: T for i, _, T in objects}, []
     targets = {i: m.indexed for i, m, _ in objects}
-    obs: list[Observation] = []
-    for f in fr:
+
+    def frame_observations(f: Frame) -> list[Observation]:
+        out = []
         for i, m, T_wo in objects:
             r = observe(f, m, targets[i], invert_transform(cams[f.frame_id]) @ T_wo, cfg, wide)
             if r is not None:
-                obs.append(Observation(f.frame_id, i, *r))
+                out.append(Observation(f.frame_id, i, *r))
+        return out
+
+    with open3d_single_threaded():
+        obs = [o for per_frame in ordered_map(frame_observations, fr, cfg.workers) for o in per_frame]
     if not obs:
         return dict(cams), {i: T for i, _, T in objects}, []
-    scale = max(1, int(np.ceil(fr[0].depth.shape[1] / cfg.odometry_max_width)))
-    od = {f.frame_id: prepare_odometry_frame(f, scale) for f in fr}
+    od = odometry_frames if odometry_frames is not None else odometry_frames_of(fr, cfg)
     pg = reg.PoseGraph()
     index = {}
     for f in fr:
@@ -101,14 +136,12 @@ def refine_with_objects(
     for i, _, T_wo in objects:
         obj_index[i] = len(pg.nodes)
         pg.nodes.append(reg.PoseGraphNode(T_wo))
-    for a, b in zip(fr[:-1], fr[1:], strict=True):
-        T_ab = invert_transform(cams[a.frame_id]) @ cams[b.frame_id]
-        try:
-            info = odo.compute_odometry_information_matrix(od[b.frame_id].depth, od[a.frame_id].depth,
-                                                           od[b.frame_id].K, o3d.core.Tensor(T_ab), 0.02, 1.0,
-                                                           cfg.odometry_max_depth_m).numpy().astype(np.float64)
-        except RuntimeError:
-            info = np.eye(6) * 100.0
+    pairs = list(zip(fr[:-1], fr[1:], strict=True))
+    rel = [invert_transform(cams[a.frame_id]) @ cams[b.frame_id] for a, b in pairs]
+    with open3d_single_threaded():
+        infos = ordered_map(lambda k: motion_information(od[pairs[k][0].frame_id], od[pairs[k][1].frame_id],
+                                                         rel[k], cfg), range(len(pairs)), cfg.workers)
+    for (a, b), T_ab, info in zip(pairs, rel, infos, strict=True):
         pg.edges.append(reg.PoseGraphEdge(index[b.frame_id], index[a.frame_id], T_ab,
                                           info * cfg.graph_motion_weight, uncertain=False))
     for o in obs:
@@ -122,3 +155,11 @@ def refine_with_objects(
     new_cams = {fid: np.asarray(pg.nodes[k].pose).copy() for fid, k in index.items()}
     new_objs = {i: np.asarray(pg.nodes[k].pose).copy() for i, k in obj_index.items()}
     return new_cams, new_objs, obs
+
+
+def odometry_frames_of(frames: Sequence[Frame], cfg: AnnotateConfig) -> dict[int, OdoFrame]:
+    """{frame_id: frame prepared for odometry} at the subsampling of ``cfg.odometry_max_width``."""
+    if not frames:
+        return {}
+    scale = max(1, int(np.ceil(frames[0].depth.shape[1] / cfg.odometry_max_width)))
+    return {f.frame_id: prepare_odometry_frame(f, scale) for f in frames}

@@ -3,18 +3,58 @@
 Open3D's ``registration_icp`` rebuilds the target's KD-tree on every call; registering
 hundreds of frames to one scene map that way costs ~50 ms a call. Here the tree is built
 once and each Gauss-Newton step is a vectorised query plus a 6x6 solve.
+
+Also the per-frame parallelism the annotation stages share: :func:`ordered_map` runs a pure
+per-item function on a few threads (Open3D, scipy's KD-tree queries and numpy's large
+kernels release the GIL) and returns the results in the items' order, and
+:func:`open3d_single_threaded` keeps each Open3D call on its calling thread, so that its
+reductions, and with them the results, do not depend on thread timing.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import os
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
+import open3d as o3d
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from selfpose.geometry import axis_angle_to_matrix, make_transform
+
+A = TypeVar("A")
+B = TypeVar("B")
+
+
+@contextmanager
+def open3d_single_threaded() -> Iterator[None]:
+    """Inside the block Open3D uses one thread per call (process-wide limit, restored on
+    exit). Open3D's multi-threaded reductions (ICP, odometry) sum in an order that depends
+    on thread timing, so their results differ in the last bits run to run; single-threaded
+    calls, several in parallel from :func:`ordered_map`, are both deterministic and faster
+    on few cores."""
+    before = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(1)
+    try:
+        yield
+    finally:
+        # get_max_threads reports the hardware concurrency when no limit was set: restore "no limit"
+        o3d.utility.set_max_threads(0 if before >= (os.cpu_count() or 1) else before)
+
+
+def ordered_map(fn: Callable[[A], B], items: Sequence[A], workers: int) -> list[B]:
+    """``[fn(x) for x in items]`` computed on up to ``workers`` threads; the results are in
+    the items' order whatever the threads' timing (``fn`` must not depend on shared mutable
+    state). ``workers`` <= 1 runs in the calling thread."""
+    if workers <= 1 or len(items) <= 1:
+        return [fn(x) for x in items]
+    with ThreadPoolExecutor(max_workers=min(workers, len(items))) as ex:
+        return list(ex.map(fn, items))
 
 
 @dataclass

@@ -11,6 +11,10 @@ A frame whose odometry fails (too little overlap, implausible motion, an excepti
 against the frame before; if that fails too it is "lost" and recorded with the reason, and
 tracking resumes from the last tracked frame. A frame that disagrees with the map after
 refinement is rejected too. With one frame the camera is the world frame.
+
+Open3D runs single-threaded during tracking (deterministic results); the odometry chain runs
+on one thread while the edges' information matrices and the frames' preparation run on the
+others (``cfg.workers``).
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from __future__ import annotations
 import re
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,7 +32,12 @@ from numpy.typing import NDArray
 
 from selfpose.annotate.collect import Frame, frame_rows, load_frame
 from selfpose.annotate.records import StageRecord
-from selfpose.annotate.registration import IndexedTarget, point_to_plane_icp
+from selfpose.annotate.registration import (
+    IndexedTarget,
+    open3d_single_threaded,
+    ordered_map,
+    point_to_plane_icp,
+)
 from selfpose.camera import backproject_depth
 from selfpose.config import AnnotateConfig
 from selfpose.geometry import invert_transform, rotation_angle, transform_to_list
@@ -76,10 +86,10 @@ def prepare_odometry_frame(f: Frame, scale: int) -> OdoFrame:
 
 
 def odometry(
-    src: OdoFrame, dst: OdoFrame, init: NDArray[np.float64], cfg: AnnotateConfig
+    src: OdoFrame, dst: OdoFrame, init: NDArray[np.float64], cfg: AnnotateConfig, with_information: bool = True
 ) -> tuple[NDArray[np.float64] | None, float, NDArray[np.float64] | None, str]:
-    """RGB-D odometry of ``src`` into ``dst``: (T_dst_src or None, fitness, (6, 6) information,
-    failure reason or "")."""
+    """RGB-D odometry of ``src`` into ``dst``: (T_dst_src or None, fitness, (6, 6) information
+    (None when not ``with_information``: see :func:`odometry_information`), failure reason or "")."""
     crit = [odo.OdometryConvergenceCriteria(n) for n in cfg.odometry_iterations]
     try:
         res = odo.rgbd_odometry_multi_scale(
@@ -96,12 +106,19 @@ def odometry(
         return None, fit, None, f"odometry overlap {fit:.2f} < {cfg.odometry_min_fitness}"
     if np.linalg.norm(T[:3, 3] - init[:3, 3]) > cfg.odometry_max_motion_m:
         return None, fit, None, f"implausible motion {np.linalg.norm(T[:3, 3]):.2f} m"
+    return T, fit, odometry_information(src, dst, T, cfg) if with_information else None, ""
+
+
+def odometry_information(src: OdoFrame, dst: OdoFrame, T_dst_src: NDArray[np.float64], cfg: AnnotateConfig
+                         ) -> NDArray[np.float64]:
+    """(6, 6) information of the odometry edge ``src`` -> ``dst`` at ``T_dst_src`` (Open3D,
+    from the depth images); identity where Open3D cannot compute it."""
     try:
         info = odo.compute_odometry_information_matrix(
-            src.depth, dst.depth, src.K, o3d.core.Tensor(T), 0.02, 1.0, cfg.odometry_max_depth_m).numpy()
+            src.depth, dst.depth, src.K, o3d.core.Tensor(T_dst_src), 0.02, 1.0, cfg.odometry_max_depth_m).numpy()
     except RuntimeError:
         info = np.eye(6)
-    return T, fit, info.astype(np.float64), ""
+    return info.astype(np.float64)
 
 
 def frame_points(f: Frame, stride: int) -> NDArray[np.float64]:
@@ -116,24 +133,32 @@ def slam_track(frames: Sequence[Frame], cfg: AnnotateConfig,
     """Odometry chain + loop closures + pose graph (no refinement; see :func:`refine_track`)."""
     if not frames:
         return CameraTrack({}, {}, {}, "slam")
+    with open3d_single_threaded(), ThreadPoolExecutor(max_workers=max(1, cfg.workers - 1)) as pool:
+        return _slam_track(frames, cfg, pool, progress)
+
+
+def _slam_track(frames: Sequence[Frame], cfg: AnnotateConfig, pool: ThreadPoolExecutor,
+                progress: Callable[[int, int], None] | None) -> CameraTrack:
+    """:func:`slam_track`; the chain's information matrices are computed on ``pool`` meanwhile."""
     scale = max(1, int(np.ceil(frames[0].depth.shape[1] / cfg.odometry_max_width)))
-    odf = {f.frame_id: prepare_odometry_frame(f, scale) for f in frames}
+    odf = dict(zip([f.frame_id for f in frames],
+                   ordered_map(lambda f: prepare_odometry_frame(f, scale), frames, cfg.workers), strict=True))
     ids = [f.frame_id for f in frames]
     poses: dict[int, NDArray[np.float64]] = {ids[0]: np.eye(4)}
     fitness = {ids[0]: 1.0}
     lost: dict[int, str] = {}
-    edges: list[tuple[int, int, NDArray, NDArray, bool]] = []  # (src, dst, T_dst_src, info, uncertain)
+    edges: list[tuple[int, int, NDArray, Future | NDArray, bool]] = []  # (src, dst, T_dst_src, info, uncertain)
     tracked = [ids[0]]
     velocity = np.eye(4)
     for k, fid in enumerate(ids[1:], start=1):
         reason = ""
         for back, prev in enumerate(tracked[-1:-3:-1]):
             init = invert_transform(velocity) if back == 0 else np.eye(4)
-            T, fit, info, reason = odometry(odf[fid], odf[prev], init, cfg)
+            T, fit, _, reason = odometry(odf[fid], odf[prev], init, cfg, with_information=False)
             if T is not None:
                 poses[fid] = poses[prev] @ T
                 fitness[fid] = fit
-                edges.append((fid, prev, T, info, False))
+                edges.append((fid, prev, T, pool.submit(odometry_information, odf[fid], odf[prev], T, cfg), False))
                 velocity = invert_transform(T) if back == 0 else np.eye(4)
                 tracked.append(fid)
                 break
@@ -156,6 +181,7 @@ def slam_track(frames: Sequence[Frame], cfg: AnnotateConfig,
             T, fit, info, _ = odometry(odf[b], odf[a], T_ab, cfg)
             if T is not None:
                 edges.append((b, a, T, info, True))
+    edges = [(a, b, T, info.result() if isinstance(info, Future) else info, unc) for a, b, T, info, unc in edges]
     if any(e[4] for e in edges):
         poses = optimise_pose_graph(tracked, poses, edges)
     return CameraTrack(poses, fitness, lost, "slam")
@@ -253,7 +279,8 @@ def run_camera_poses(
     t0 = time.perf_counter()
     rows_f = frame_rows(frames_path)
     source = source or cfg.camera_poses
-    frames = [load_frame(r, cfg, with_rgb=cfg.odometry_method != "point_to_plane") for r in rows_f]
+    frames = ordered_map(lambda r: load_frame(r, cfg, with_rgb=cfg.odometry_method != "point_to_plane"), rows_f,
+                         cfg.workers)
     track = estimate_camera_poses(frames, cfg, source, progress)
     scene_id = rows_f[0]["scene_id"] if rows_f else ""
     rows = track_to_rows(scene_id, [f.frame_id for f in frames], track)
