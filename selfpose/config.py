@@ -137,9 +137,10 @@ class AnnotateConfig(Strict):
     # 5 local ICP (Eq. 1), multi-scale, Tukey kernel, point-to-plane against the model's normals
     icp_model_points: int = Field(20000, ge=100, description="points sampled on the model surface")
     icp_target_points: int = Field(
-        4000, ge=100, description="local ICP's (stage 5) Open3D target: the first this many model samples (at most "
-        "icp_model_points, exact normals); Open3D rebuilds the target's KD-tree every call, so a smaller target is faster")
-    icp_voxel_m: float = Field(0.015, gt=0, description="observed points are voxel-downsampled by this")
+        20000, ge=100, description="local ICP's (stage 5) Open3D target: the first this many model samples (at most "
+        "icp_model_points, exact normals); Open3D rebuilds the target's KD-tree every call, so a smaller target is "
+        "faster, but 4000 made stage-3 labels worse (AUC 97.9 -> 97.1)")
+    icp_voxel_m: float = Field(0.01, gt=0, description="observed points are voxel-downsampled by this")
     icp_thresholds_m: tuple[float, ...] = Field((0.06, 0.025, 0.01), description="correspondence distance per scale")
     icp_iterations: tuple[int, ...] = Field((12, 8, 6), description="iterations per scale")
     icp_min_points: int = Field(60, ge=3, description="fewer segmented points: the view is rejected")

@@ -14,7 +14,6 @@ from selfpose.annotate.icp import icp_target, multiscale_icp
 from selfpose.annotate.modelset import PreparedModel
 from selfpose.annotate.objectgraph import icp_subsample
 from selfpose.annotate.registration import open3d_single_threaded, ordered_map
-from selfpose.config import AnnotateConfig
 from selfpose.geometry import axis_angle_to_matrix, invert_transform, make_transform
 from selfpose.io.models import ObjectModel
 
@@ -71,7 +70,7 @@ def test_small_target_icp_recovers_the_pose_and_is_deterministic_on_threads():
     T_true = make_transform(axis_angle_to_matrix(np.array([0.05, -0.08, 0.1])), np.array([0.01, -0.005, 0.008]))
     src = (m.points[3000:4500] + rng.normal(0, 0.0005, (1500, 3)))  # object frame, other samples than the target
     src_cam = src @ invert_transform(T_true)[:3, :3].T + invert_transform(T_true)[:3, 3]
-    target = icp_target(m, AnnotateConfig().icp_target_points // 4)
+    target = icp_target(m, 1000)
 
     def run(_: int) -> np.ndarray:
         return multiscale_icp(src_cam, target, np.eye(4), (0.04, 0.015, 0.005), (15, 10, 10), m.kdtree,
