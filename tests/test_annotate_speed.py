@@ -53,6 +53,11 @@ def test_open3d_single_threaded_limits_and_restores():
     with pytest.raises(ValueError), open3d_single_threaded():
         raise ValueError("restored on errors too")
     assert o3d.utility.get_max_threads() == before
+    with open3d_single_threaded():
+        with open3d_single_threaded():
+            pass
+        assert o3d.utility.get_max_threads() == 1  # an inner (or another thread's) block ending keeps the limit
+    assert o3d.utility.get_max_threads() == before
 
 
 def test_icp_target_is_a_subset_with_the_exact_normals():

@@ -14,6 +14,7 @@ reductions, and with them the results, do not depend on thread timing.
 from __future__ import annotations
 
 import os
+import threading
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
@@ -31,20 +32,31 @@ A = TypeVar("A")
 B = TypeVar("B")
 
 
+_single = {"depth": 0, "before": 0}
+_single_lock = threading.Lock()
+
+
 @contextmanager
 def open3d_single_threaded() -> Iterator[None]:
-    """Inside the block Open3D uses one thread per call (process-wide limit, restored on
-    exit). Open3D's multi-threaded reductions (ICP, odometry) sum in an order that depends
-    on thread timing, so their results differ in the last bits run to run; single-threaded
-    calls, several in parallel from :func:`ordered_map`, are both deterministic and faster
-    on few cores."""
-    before = o3d.utility.get_max_threads()
-    o3d.utility.set_max_threads(1)
+    """Inside the block Open3D uses one thread per call (process-wide limit, restored when the
+    last of overlapping blocks, from any thread, exits). Open3D's multi-threaded reductions
+    (ICP, odometry, pose graphs) sum in an order that depends on thread timing, so their
+    results differ in the last bits run to run; single-threaded calls, several in parallel
+    from :func:`ordered_map`, are deterministic and about as fast on few cores."""
+    with _single_lock:
+        if _single["depth"] == 0:
+            _single["before"] = o3d.utility.get_max_threads()
+            o3d.utility.set_max_threads(1)
+        _single["depth"] += 1
     try:
         yield
     finally:
-        # get_max_threads reports the hardware concurrency when no limit was set: restore "no limit"
-        o3d.utility.set_max_threads(0 if before >= (os.cpu_count() or 1) else before)
+        with _single_lock:
+            _single["depth"] -= 1
+            if _single["depth"] == 0:
+                # get_max_threads reports the hardware concurrency when no limit was set: restore "no limit"
+                before = _single["before"]
+                o3d.utility.set_max_threads(0 if before >= (os.cpu_count() or 1) else before)
 
 
 def ordered_map(fn: Callable[[A], B], items: Sequence[A], workers: int) -> list[B]:
