@@ -12,7 +12,7 @@ import hashlib
 from pathlib import Path
 from typing import Any
 
-from prefect import task
+from prefect import get_run_logger, task
 from prefect.context import TaskRunContext
 
 from selfpose import registry
@@ -60,10 +60,19 @@ def train_task(cfg: SelfposeConfig, dataset_dir: str, scenes: list[str], out_dir
 
     Resumable: an interrupted run continues from the checkpoints already in ``out_dir``.
     Returns the checkpoint paths, their digests, the per-epoch history and sizes."""
-    from selfpose.pose.train import train_from_dataset
+    from selfpose.pose.train import EpochReport, train_from_dataset
+
+    logger = get_run_logger()
+    epochs = {"detect": cfg.pose.detector.epochs, "predict": cfg.pose.train.epochs_predict,
+              "refine": cfg.pose.train.epochs_refine}
+
+    def report(r: EpochReport) -> None:
+        m = " ".join(f"{k} {v:.4g}" for k, v in r.metrics.items())
+        logger.info(f"{r.model} {r.stage} epoch {r.epoch + 1}/{epochs.get(r.stage, '?')}: loss {r.train_loss:.4g} "
+                    f"{m} ({r.samples_per_s:.0f} samples/s)")
 
     res = train_from_dataset(dataset_dir, scenes, out_dir, cfg, baseline=baseline, detector=detector,
-                             init_checkpoint=init_checkpoint, val_scenes=val_scenes, resume=True)
+                             init_checkpoint=init_checkpoint, val_scenes=val_scenes, resume=True, callback=report)
     det = res.detector_checkpoint if res.detector_checkpoint is not None else init_detector
     return {
         "pose_checkpoint": str(res.pose_checkpoint),
