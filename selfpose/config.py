@@ -140,6 +140,9 @@ class AnnotateConfig(Strict):
         20000, ge=100, description="local ICP's (stage 5) Open3D target: the first this many model samples (at most "
         "icp_model_points, exact normals); Open3D rebuilds the target's KD-tree every call, so a smaller target is "
         "faster, but 4000 made stage-3 labels worse (AUC 97.9 -> 97.1)")
+    icp_facing_min_cos: float | None = Field(
+        -0.3, ge=-1, le=1, description="local ICP's target keeps the model samples whose normal faces the camera "
+        "at the initial pose with a cosine above this (None: the whole model)")
     icp_voxel_m: float = Field(0.01, gt=0, description="observed points are voxel-downsampled by this")
     icp_thresholds_m: tuple[float, ...] = Field((0.06, 0.025, 0.01), description="correspondence distance per scale")
     icp_iterations: tuple[int, ...] = Field((12, 8, 6), description="iterations per scale")

@@ -99,3 +99,18 @@ def test_icp_subsample_is_capped_and_spread(n: int, cap: int):
     assert sub[0, 0] == 0 and sub[-1, 0] >= n - 1 - step[0]
     if n <= cap:
         np.testing.assert_array_equal(sub, pts)
+
+
+def test_facing_target_keeps_the_faces_towards_the_camera():
+    from selfpose.annotate.icp import facing_target
+
+    m = box_model(3000)
+    T_cam_obj = make_transform(np.eye(3), [0.0, 0.0, 1.0])  # box 1 m in front, its -z face to the camera
+    sub = facing_target(m.o3d_cloud, T_cam_obj, -0.3)
+    n = np.asarray(sub.normals)
+    assert 0 < len(n) < len(m.points)
+    assert not (n[:, 2] > 0.99).any()  # the back face (+z, away from the camera) is gone
+    assert (n[:, 2] < -0.99).any()  # the front face stays
+    assert (np.abs(n[:, 0]) > 0.99).any()  # side faces seen edge-on stay within the margin
+    everything = facing_target(m.o3d_cloud, T_cam_obj, -1.0)
+    assert len(everything.points) == len(m.points)

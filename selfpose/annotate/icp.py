@@ -111,6 +111,24 @@ def icp_target(model: PreparedModel, n_points: int) -> o3d.geometry.PointCloud:
     return pcd
 
 
+def facing_target(
+    target: o3d.geometry.PointCloud, T_cam_obj: NDArray[np.float64], min_cos: float
+) -> o3d.geometry.PointCloud:
+    """The part of an ICP target (object frame, with normals) that faces the camera at the
+    pose ``T_cam_obj`` (4, 4): points whose normal makes a cosine above ``min_cos`` with the
+    direction to the camera. A negative ``min_cos`` keeps a margin of faces seen edge-on, for
+    an initial pose some degrees off. The back of the object cannot match the view's points;
+    dropping it halves the KD-tree Open3D builds on every call, and removes wrong matches."""
+    P, N = np.asarray(target.points), np.asarray(target.normals)
+    R, t = T_cam_obj[:3, :3], T_cam_obj[:3, 3]
+    to_cam = -(P @ R.T + t)
+    cos = np.einsum("nd,nd->n", N @ R.T, to_cam) / np.maximum(np.linalg.norm(to_cam, axis=1), 1e-9)
+    keep = cos > min_cos
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P[keep]))
+    pcd.normals = o3d.utility.Vector3dVector(N[keep])
+    return pcd
+
+
 def local_icp(
     depth: NDArray[np.float32],
     K: NDArray[np.float64],
@@ -121,8 +139,9 @@ def local_icp(
     target: o3d.geometry.PointCloud | None = None,
 ) -> tuple[NDArray[np.float64], IcpResult | None, str]:
     """Eq. 1 for one view: (T_cam_obj, ICP result or None, reject reason or ""). ``target``:
-    the ICP target (default :func:`icp_target` with ``cfg.icp_target_points``); fitness and
-    RMSE are measured against all model samples."""
+    the ICP target (default :func:`icp_target` with ``cfg.icp_target_points``), of which only
+    the part facing the camera at the initial pose is used (:func:`facing_target`, unless
+    ``cfg.icp_facing_min_cos`` is None); fitness and RMSE are measured against all model samples."""
     pts, _ = backproject_depth(depth, K, mask)
     if len(pts) >= cfg.icp_min_points:
         pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(cfg.icp_voxel_m)
@@ -131,6 +150,8 @@ def local_icp(
         return T_cam_obj_init, None, f"too few segmented depth points ({len(pts)} < {cfg.icp_min_points})"
     if target is None:
         target = icp_target(model, cfg.icp_target_points)
+    if cfg.icp_facing_min_cos is not None:
+        target = facing_target(target, T_cam_obj_init, cfg.icp_facing_min_cos)
     res = multiscale_icp(pts, target, invert_transform(T_cam_obj_init), cfg.icp_thresholds_m,
                          cfg.icp_iterations, model.kdtree, quality_target=model.o3d_cloud)
     T = invert_transform(res.T)
