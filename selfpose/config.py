@@ -144,6 +144,9 @@ class AnnotateConfig(Strict):
         -0.3, ge=-1, le=1, description="local ICP's target keeps the model samples whose normal faces the camera "
         "at the initial pose with a cosine above this (None: the whole model)")
     icp_voxel_m: float = Field(0.01, gt=0, description="observed points are voxel-downsampled by this")
+    icp_scale_voxels_m: tuple[float, ...] | None = Field(
+        (0.025, 0.015, 0.01), description="per ICP scale, a further voxel (metres) of the observed points: coarse "
+        "scales on fewer points (None: icp_voxel_m at every scale)")
     icp_thresholds_m: tuple[float, ...] = Field((0.06, 0.025, 0.01), description="correspondence distance per scale")
     icp_iterations: tuple[int, ...] = Field((12, 8, 6), description="iterations per scale")
     icp_min_points: int = Field(60, ge=3, description="fewer segmented points: the view is rejected")
@@ -210,6 +213,8 @@ class AnnotateConfig(Strict):
     def _scales_match(self) -> AnnotateConfig:
         if len(self.icp_thresholds_m) != len(self.icp_iterations) or not self.icp_thresholds_m:
             raise ValueError("icp_thresholds_m and icp_iterations must be non-empty and of equal length")
+        if self.icp_scale_voxels_m is not None and len(self.icp_scale_voxels_m) != len(self.icp_thresholds_m):
+            raise ValueError("icp_scale_voxels_m must have one voxel per ICP scale (icp_thresholds_m)")
         if len(self.global_icp_thresholds_m) != len(self.global_icp_iterations) or not self.global_icp_thresholds_m:
             raise ValueError("global_icp_thresholds_m and global_icp_iterations must match in length")
         if self.depth_min_m >= self.depth_max_m:

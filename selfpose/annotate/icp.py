@@ -57,14 +57,20 @@ def multiscale_icp(
     iterations: Sequence[int],
     target_tree: cKDTree | None = None,
     quality_target: o3d.geometry.PointCloud | None = None,
+    voxels: Sequence[float | None] | None = None,
 ) -> IcpResult:
     """Point-to-plane ICP of (N, 3) ``source_pts`` onto ``target`` (which must have normals),
     Tukey kernel with k = the scale's threshold; returns the final transform and quality,
     measured against ``quality_target`` (default ``target``; ``target_tree`` is a KD-tree
-    over the quality target's points)."""
-    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(source_pts, dtype=np.float64)))
+    over the quality target's points) with the last scale's source points. ``voxels``: per
+    scale, the source is voxel-downsampled by this (metres; None: as given), coarse scales
+    on fewer points."""
+    full = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(source_pts, dtype=np.float64)))
     T = np.asarray(T_init, dtype=np.float64).copy()
-    for thr, it in zip(thresholds, iterations, strict=True):
+    src = full
+    for k, (thr, it) in enumerate(zip(thresholds, iterations, strict=True)):
+        v = voxels[k] if voxels is not None else None
+        src = full.voxel_down_sample(v) if v else full
         est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=thr))
         res = reg.registration_icp(src, target, thr, T, est, reg.ICPConvergenceCriteria(max_iteration=it))
         T = np.asarray(res.transformation)
@@ -153,7 +159,8 @@ def local_icp(
     if cfg.icp_facing_min_cos is not None:
         target = facing_target(target, T_cam_obj_init, cfg.icp_facing_min_cos)
     res = multiscale_icp(pts, target, invert_transform(T_cam_obj_init), cfg.icp_thresholds_m,
-                         cfg.icp_iterations, model.kdtree, quality_target=model.o3d_cloud)
+                         cfg.icp_iterations, model.kdtree, quality_target=model.o3d_cloud,
+                         voxels=cfg.icp_scale_voxels_m)
     T = invert_transform(res.T)
     if not np.all(np.isfinite(T)):
         return T_cam_obj_init, None, "ICP diverged (non-finite pose)"
