@@ -350,7 +350,9 @@ class RoundConfig(Strict):
     finetune_confidence_warmup_epochs: int = Field(
         0, ge=0, description="plain-ADD epochs before the confidence term when fine-tuning (the champion's "
         "confidence head is trained already)")
-    finetune_detector: bool = Field(True, description="also fine-tune the detector on the pseudo-labels")
+    finetune_detector: bool = Field(
+        False, description="also fine-tune the detector on the pseudo-labels (off: in bench_round, fine-tuning it on "
+        "2/3 of one 120-frame stage lowered the test box IoU from 0.91 to 0.75, and the pose AUC with it)")
     min_gain: float = Field(0.0, ge=0, description="promote only if the test AUC rises by more than this")
     eval_max_frames: int | None = Field(None, gt=0, description="cap on test frames per scene (None: all)")
     eval_depth_icp: bool = Field(True, description="also score the poses after depth ICP refinement (icp_auc); "

@@ -105,3 +105,13 @@ def test_cli_train_and_evaluate(tmp_path):
     r = CliRunner().invoke(app, ["evaluate", "--checkpoint", str(tmp_path / "nope.pt"), "--dataset", str(ds),
                                  "--out", str(tmp_path / "ev2")])
     assert r.exit_code != 0
+
+
+def test_the_refiner_is_used_only_where_validation_says_it_helps():
+    from selfpose.pose.train import refiner_helps
+
+    rec = lambda init, ref: {"metrics": {"add_init": init, "add_refined": ref}}  # noqa: E731
+    assert refiner_helps([rec(0.05, 0.04)])
+    assert not refiner_helps([rec(0.04, 0.05)])
+    assert refiner_helps([rec(0.05, 0.06), rec(0.05, 0.045)])  # the last validation decides
+    assert refiner_helps([]) and refiner_helps([{"metrics": {}}])  # no validation: keep the refiner

@@ -70,6 +70,8 @@ class PoseEstimator:
         self.mcfg = system.mcfg
         self.model_points = {int(k): np.asarray(v) for k, v in self.meta.get("model_points", {}).items()}
         self.diameters = {int(k): float(v) for k, v in self.meta.get("diameters", {}).items()}
+        # the checkpoint's validation decided whether the refiner improves its poses (train.refiner_helps)
+        self.use_refiner = bool(self.meta.get("use_refiner", True))
 
     @classmethod
     def load(cls, pose_checkpoint: str | Path, detector_checkpoint: str | Path | None = None,
@@ -180,7 +182,8 @@ class PoseEstimator:
         """Poses of the objects in one frame.
 
         rgb (H, W, 3) uint8; depth_m (H, W) float32 metres (0 = missing); K (3, 3).
-        ``boxes``: [(obj_id, [x, y, w, h])] to use instead of the detector. ``masks``: one
+        ``refine``: apply the refiner (when the checkpoint's validation found that it helps,
+        ``use_refiner``). ``boxes``: [(obj_id, [x, y, w, h])] to use instead of the detector. ``masks``: one
         (H, W) bool object mask per box, used by the DenseFusion-style baseline (which has
         no segmentation head; without masks it gates the box by depth), ignored by
         6DPoseCNN. Crops with no depth point are dropped. One :class:`Prediction` per kept box."""
@@ -203,7 +206,7 @@ class PoseEstimator:
         if not crops:
             return []
         batch = self._batch(crops, [k[0] for k in keep])
-        est = self.system.estimate(batch, refine=refine)
+        est = self.system.estimate(batch, refine=refine and self.use_refiner)
         preds = []
         for i, (o, b, s) in enumerate(keep):
             n = len(crops[i].points)

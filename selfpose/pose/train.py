@@ -254,8 +254,19 @@ def train_pose(
     for p in system.net.parameters():
         p.requires_grad_(True)
     _save(out_path, {**meta, "net": system.net.state_dict(), "refiner": system.refiner.state_dict(),
-                     "history": history})
+                     "history": history, "use_refiner": refiner_helps(history)})
     return out_path
+
+
+def refiner_helps(history: list[dict[str, Any]]) -> bool:
+    """Whether inference should apply the refiner: the last validation of the run shows a
+    refined mean ADD no higher than the initial one (True when there was no validation).
+    A refiner trained for a few epochs on a small set can make poses worse; model selection
+    on the validation split decides, as it would for any other hyper-parameter."""
+    m = history[-1]["metrics"] if history else {}
+    if "add_init" not in m or "add_refined" not in m:
+        return True
+    return bool(m["add_refined"] <= m["add_init"])
 
 
 def _predict_step(
