@@ -15,6 +15,8 @@ as a scheduled deployment would), so the ~13 s start of Prefect's temporary serv
 charged to any single round; the re-run is also timed once with a temporary server
 (``PREFECT_API_URL`` unset) to show that fixed cost.
 
+``$SELFPOSE_BENCH_CAMERA_POSES`` (device | slam) overrides the config's camera poses for the
+rounds' annotation; results then go to ``results/round_<camera poses>.{json,md}``.
 MLflow and Prefect state go to ``$SELFPOSE_BENCH_DIR`` (default ``outputs/bench_round``).
 Results: ``benchmarks/results/round.{json,md}``.
 """
@@ -102,11 +104,16 @@ def main() -> None:
     work = Path(os.environ.get("SELFPOSE_BENCH_DIR", REPO / "outputs" / "bench_round")).resolve()
     work.mkdir(parents=True, exist_ok=True)
     env = _env(work)
+    # the temporary server of the timed re-run keeps its own database (the long-lived one holds
+    # PREFECT_HOME's); task results, and so the cache, stay in PREFECT_HOME/storage for both
+    env_temporary = {**env, "PREFECT_API_DATABASE_CONNECTION_URL": f"sqlite+aiosqlite:///{work / 'prefect_temp.db'}"}
     with prefect_server(env, work / "prefect_server.log") as api_url:
-        _run(cfg, cfg_path, work, {**env, "PREFECT_API_URL": api_url}, env)
+        _run(cfg, cfg_path, work, {**env, "PREFECT_API_URL": api_url}, env_temporary)
 
 
 def _run(cfg, cfg_path: Path, work: Path, env: dict[str, str], env_temporary_server: dict[str, str]) -> None:
+    cam = os.environ.get("SELFPOSE_BENCH_CAMERA_POSES")  # device | slam; unset: the config's
+    cam_args = ["--camera-poses", cam] if cam else []
     wd = Path(cfg.workdir) if Path(cfg.workdir).is_absolute() else work / cfg.workdir
     t_boot = _cli(["bootstrap", "--config", str(cfg_path), "--workdir", str(wd)], env, work)
     dataset = wd / "dataset"
@@ -116,7 +123,7 @@ def _run(cfg, cfg_path: Path, work: Path, env: dict[str, str], env_temporary_ser
     for k, st in enumerate(stages, start=1):
         out = wd / "rounds" / f"round{k}-{st}"
         times[k] = _cli(["round", str(dataset / "scenes" / st), "--models", str(dataset / "models"),
-                         "--config", str(cfg_path), "--out", str(out)], env, work)
+                         "--config", str(cfg_path), "--out", str(out), *cam_args], env, work)
         rounds.append(json.loads((out / "summary.json").read_text()))
 
     # Re-run round 1 unchanged: the same champion as its first run, everything from the cache.
@@ -130,16 +137,16 @@ def _run(cfg, cfg_path: Path, work: Path, env: dict[str, str], env_temporary_ser
         registry.set_alias(champ["detector_name"], champ["detector_version"])
     out1 = Path(r1["round_dir"])
     t_rerun = _cli(["round", str(dataset / "scenes" / stages[0]), "--models", str(dataset / "models"),
-                    "--config", str(cfg_path), "--out", str(out1)], env, work)
+                    "--config", str(cfg_path), "--out", str(out1), *cam_args], env, work)
     rerun = json.loads((out1 / "summary.json").read_text())
     t_rerun_temp = _cli(["round", str(dataset / "scenes" / stages[0]), "--models", str(dataset / "models"),
-                         "--config", str(cfg_path), "--out", str(out1)], env_temporary_server, work)
+                         "--config", str(cfg_path), "--out", str(out1), *cam_args], env_temporary_server, work)
     rerun_temp = json.loads((out1 / "summary.json").read_text())
 
     # Kill a round in its fine-tune step (a fresh round folder, same annotation inputs), resume it.
     out_k = wd / "rounds" / "killed"
     args = ["round", str(dataset / "scenes" / stages[0]), "--models", str(dataset / "models"),
-            "--config", str(cfg_path), "--out", str(out_k)]
+            "--config", str(cfg_path), "--out", str(out_k), *cam_args]
     killed = _kill_in_finetune(args, env, work, out_k / "finetune")
     t_resume = _cli(args, env, work)
     resumed = json.loads((out_k / "summary.json").read_text())
@@ -175,9 +182,9 @@ def _run(cfg, cfg_path: Path, work: Path, env: dict[str, str], env_temporary_ser
           + "\n\n## Table 2: annotation seconds per stage (detector boxes from the champion)\n\n"
           + markdown(t2, list(t2[0].keys())[1:])
           + "\n\n## Re-run and resume\n\n" + markdown([extra], list(extra.keys())[1:])
-          + f"\n\nconfig: {cfg_path.name}; simulation vs stages: light, object appearance (hue, saturation, "
+          + f"\n\nconfig: {cfg_path.name}; camera poses: {cam or cfg.annotate.camera_poses}; simulation vs stages: light, object appearance (hue, saturation, "
             "specular, colour temperature), camera path and sensor noise differ (see configs).\n")
-    write_results("round", records + t2 + [extra], md)
+    write_results("round" if not cam else f"round_{cam}", records + t2 + [extra], md)
     print(md)
 
 
