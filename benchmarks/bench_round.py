@@ -132,13 +132,18 @@ def _run(cfg, cfg_path: Path, work: Path, env: dict[str, str], env_temporary_ser
     os.environ.update({k: env[k] for k in ("MLFLOW_TRACKING_URI",)})
     r1 = rounds[0]
     champ = r1["champion"]
-    registry.set_alias(champ["pose_name"], champ["pose_version"])
-    if champ.get("detector_version"):
-        registry.set_alias(champ["detector_name"], champ["detector_version"])
+
+    def reset_champion() -> None:  # a re-run starts from round 1's champion, not the model it promoted
+        registry.set_alias(champ["pose_name"], champ["pose_version"])
+        if champ.get("detector_version"):
+            registry.set_alias(champ["detector_name"], champ["detector_version"])
+
+    reset_champion()
     out1 = Path(r1["round_dir"])
     t_rerun = _cli(["round", str(dataset / "scenes" / stages[0]), "--models", str(dataset / "models"),
                     "--config", str(cfg_path), "--out", str(out1), *cam_args], env, work)
     rerun = json.loads((out1 / "summary.json").read_text())
+    reset_champion()
     t_rerun_temp = _cli(["round", str(dataset / "scenes" / stages[0]), "--models", str(dataset / "models"),
                          "--config", str(cfg_path), "--out", str(out1), *cam_args], env_temporary_server, work)
     rerun_temp = json.loads((out1 / "summary.json").read_text())
