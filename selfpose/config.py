@@ -158,7 +158,9 @@ class AnnotateConfig(Strict):
     odometry_max_width: int = Field(320, ge=32, description="odometry images are subsampled to at most this width")
     odometry_iterations: tuple[int, ...] = Field((10, 6, 4), description="per pyramid level, coarse last")
     odometry_max_depth_m: float = Field(4.0, gt=0)
-    odometry_max_motion_m: float = Field(0.3, gt=0, description="larger frame-to-frame motion: lost track")
+    odometry_max_motion_m: float = Field(
+        0.08, gt=0, description="a step farther than this from the constant-velocity prediction is a failed "
+        "odometry (retried against the frame before, then lost track)")
     odometry_min_fitness: float = Field(0.3, ge=0, le=1, description="lower overlap: lost track")
     loop_closure_stride: int = Field(10, ge=1, description="keyframe spacing for loop-closure candidates")
     loop_closure_min_gap: int = Field(30, ge=2, description="frames apart for a loop-closure edge")
@@ -176,6 +178,8 @@ class AnnotateConfig(Strict):
     outlier_translation_m: float = Field(0.03, gt=0)
     global_icp_thresholds_m: tuple[float, ...] = Field((0.02, 0.008, 0.004))
     global_icp_iterations: tuple[int, ...] = Field((20, 20, 20))
+    global_icp_scale_voxels_m: tuple[float | None, ...] | None = Field(
+        None, description="per global-ICP scale, the fused cloud is voxel-downsampled by this (None: as fused)")
     global_min_fitness: float = Field(0.3, ge=0, le=1)
     global_registration_fallback: bool = Field(
         True, description="register the model to all views' segmented points when the view consensus is weak")
@@ -194,7 +198,14 @@ class AnnotateConfig(Strict):
     graph_first_seg_distance_m: float = Field(0.05, gt=0, description="first round (unrefined cameras)")
     graph_first_icp_thresholds_m: tuple[float, ...] = Field((0.04, 0.015, 0.006))
     graph_icp_iterations: int = Field(5, ge=1)
-    graph_motion_weight: float = Field(1.0, gt=0, description="scales the information of camera-motion edges")
+    graph_drift_chunk: int = Field(
+        8, ge=0, description="first round: frames observed in order this many at a time, each chunk predicted "
+        "from the camera correction of the chunks before (follows track drift); 0 = all from the raw track")
+    graph_motion_weight_device: float = Field(
+        1.0, gt=0, description="scales the information of camera-motion edges of device camera poses")
+    graph_motion_weight_slam: float = Field(
+        0.001, gt=0, description="scales the information of camera-motion edges of SLAM camera poses (Open3D's "
+        "odometry information is far more certain than the track's relative motion is: at 1 they hold its drift)")
     graph_object_weight: float = Field(4.0, gt=0, description="scales the information of object observations")
     graph_voxel_m: float = Field(0.015, gt=0, description="observed points of the object edges: voxel")
     graph_icp_max_points: int = Field(
@@ -217,6 +228,9 @@ class AnnotateConfig(Strict):
             raise ValueError("icp_scale_voxels_m must have one voxel per ICP scale (icp_thresholds_m)")
         if len(self.global_icp_thresholds_m) != len(self.global_icp_iterations) or not self.global_icp_thresholds_m:
             raise ValueError("global_icp_thresholds_m and global_icp_iterations must match in length")
+        if self.global_icp_scale_voxels_m is not None and len(self.global_icp_scale_voxels_m) != len(
+                self.global_icp_thresholds_m):
+            raise ValueError("global_icp_scale_voxels_m must have one voxel per global ICP scale")
         if self.depth_min_m >= self.depth_max_m:
             raise ValueError("depth_min_m must be below depth_max_m")
         return self

@@ -118,7 +118,8 @@ def register_model(pcd: o3d.geometry.PointCloud, model: PreparedModel, T_world_o
     if len(pcd.points) < cfg.icp_min_points:
         return T_world_obj, 0.0, float("nan")
     res = multiscale_icp(np.asarray(pcd.points), model.o3d_cloud, invert_transform(T_world_obj),
-                         cfg.global_icp_thresholds_m, cfg.global_icp_iterations, model.kdtree)
+                         cfg.global_icp_thresholds_m, cfg.global_icp_iterations, model.kdtree,
+                         voxels=cfg.global_icp_scale_voxels_m)
     return invert_transform(res.T), res.fitness, res.inlier_rmse
 
 
@@ -200,8 +201,10 @@ def run_fusion(
     thread timing."""
     t0 = time.perf_counter()
     rows_f = {int(r["frame_id"]): r for r in frame_rows(frames_path)}
-    cams = {int(c["frame_id"]): transform_from_list(c["T_world_cam"])
-            for c in read_table(camera_poses_path, CAMERA_POSES).to_pylist() if c["tracked"]}
+    cam_rows = read_table(camera_poses_path, CAMERA_POSES).to_pylist()
+    cams = {int(c["frame_id"]): transform_from_list(c["T_world_cam"]) for c in cam_rows if c["tracked"]}
+    device = any(c["tracked"] and c["source"].startswith("device") for c in cam_rows)
+    motion_weight = cfg.graph_motion_weight_device if device else cfg.graph_motion_weight_slam
     loc = [r for r in read_table(local_icp_path, LOCAL_ICP).to_pylist()
            if r["converged"] and int(r["frame_id"]) in cams]
     preds = read_table(predictions_path, PREDICTIONS).select(
@@ -284,7 +287,7 @@ def run_fusion(
         od = odometry_frames_of(frames, cfg)
         for k in range(cfg.graph_rounds):
             cams_refined, objs, obs = refine_with_objects(frames, cams_refined, graph_in, cfg, wide=k == 0,
-                                                          odometry_frames=od)
+                                                          odometry_frames=od, motion_weight=motion_weight)
             graph_in = [(i, m, objs[i]) for i, m, _ in graph_in]
         n_obs = len(obs)
         for g in pose_rows:
@@ -311,7 +314,6 @@ def run_fusion(
             cloud_p.append(np.asarray(pcd.points))
             cloud_c.append(np.asarray(pcd.colors))
             cloud_n.append(pn)
-    cam_rows = read_table(camera_poses_path, CAMERA_POSES).to_pylist()
     for c in cam_rows:
         fid = int(c["frame_id"])
         if fid in cams_refined:

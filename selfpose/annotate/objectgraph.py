@@ -36,7 +36,7 @@ from selfpose.annotate.registration import (
 from selfpose.annotate.slam import OdoFrame, prepare_odometry_frame
 from selfpose.camera import backproject_depth
 from selfpose.config import AnnotateConfig
-from selfpose.geometry import invert_transform
+from selfpose.geometry import average_rotations, invert_transform, make_transform
 
 odo = o3d.t.pipelines.odometry
 reg = o3d.pipelines.registration
@@ -104,26 +104,20 @@ def refine_with_objects(
     cfg: AnnotateConfig,
     wide: bool = False,
     odometry_frames: Mapping[int, OdoFrame] | None = None,
+    motion_weight: float = 1.0,
 ) -> tuple[dict[int, NDArray[np.float64]], dict[int, NDArray[np.float64]], list[Observation]]:
     """Optimise cameras and objects jointly. ``objects``: (instance, model, T_world_obj).
     ``odometry_frames``: the frames prepared for odometry (:func:`odometry_frames_of`), reused
-    across rounds; prepared here when None. Returns (cameras {frame_id: T_world_cam},
+    across rounds; prepared here when None. ``motion_weight`` scales the camera-motion edges'
+    information (how far the track's relative motion is trusted). Returns (cameras {frame_id: T_world_cam},
     objects {instance: T_world_obj}, the observations used)."""
     fr = [f for f in frames if f.frame_id in cams]
     if len(fr) < 2 or not objects:
         return dict(cams), {i: T for i, _, T in objects}, []
-    targets = {i: m.indexed for i, m, _ in objects}
-
-    def frame_observations(f: Frame) -> list[Observation]:
-        out = []
-        for i, m, T_wo in objects:
-            r = observe(f, m, targets[i], invert_transform(cams[f.frame_id]) @ T_wo, cfg, wide)
-            if r is not None:
-                out.append(Observation(f.frame_id, i, *r))
-        return out
-
-    with open3d_single_threaded():
-        obs = [o for per_frame in ordered_map(frame_observations, fr, cfg.workers) for o in per_frame]
+    if wide and cfg.graph_drift_chunk > 0:
+        obs, start = observe_following_drift(fr, cams, objects, cfg)
+    else:
+        obs, start = observe_all(fr, cams, objects, cfg, wide), dict(cams)
     if not obs:
         return dict(cams), {i: T for i, _, T in objects}, []
     od = odometry_frames if odometry_frames is not None else odometry_frames_of(fr, cfg)
@@ -131,7 +125,7 @@ def refine_with_objects(
     index = {}
     for f in fr:
         index[f.frame_id] = len(pg.nodes)
-        pg.nodes.append(reg.PoseGraphNode(cams[f.frame_id]))
+        pg.nodes.append(reg.PoseGraphNode(start[f.frame_id]))
     obj_index = {}
     for i, _, T_wo in objects:
         obj_index[i] = len(pg.nodes)
@@ -143,7 +137,7 @@ def refine_with_objects(
                                                          rel[k], cfg), range(len(pairs)), cfg.workers)
     for (a, b), T_ab, info in zip(pairs, rel, infos, strict=True):
         pg.edges.append(reg.PoseGraphEdge(index[b.frame_id], index[a.frame_id], T_ab,
-                                          info * cfg.graph_motion_weight, uncertain=False))
+                                          info * motion_weight, uncertain=False))
     for o in obs:
         pg.edges.append(reg.PoseGraphEdge(obj_index[o.instance], index[o.frame_id], o.T_cam_obj, o.information,
                                           uncertain=True))
@@ -155,6 +149,75 @@ def refine_with_objects(
     new_cams = {fid: np.asarray(pg.nodes[k].pose).copy() for fid, k in index.items()}
     new_objs = {i: np.asarray(pg.nodes[k].pose).copy() for i, k in obj_index.items()}
     return new_cams, new_objs, obs
+
+
+def frame_observations(f: Frame, T_world_cam: NDArray[np.float64],
+                       objects: Sequence[tuple[int, PreparedModel, NDArray[np.float64]]], cfg: AnnotateConfig,
+                       wide: bool) -> list[Observation]:
+    """The camera-object observations of one frame seen from ``T_world_cam``."""
+    out = []
+    for i, m, T_wo in objects:
+        r = observe(f, m, m.indexed, invert_transform(T_world_cam) @ T_wo, cfg, wide)
+        if r is not None:
+            out.append(Observation(f.frame_id, i, *r))
+    return out
+
+
+def observe_all(frames: Sequence[Frame], cams: Mapping[int, NDArray[np.float64]],
+                objects: Sequence[tuple[int, PreparedModel, NDArray[np.float64]]], cfg: AnnotateConfig,
+                wide: bool) -> list[Observation]:
+    """Observations of every frame predicted from its camera in ``cams`` (frame order)."""
+    with open3d_single_threaded():
+        per_frame = ordered_map(lambda f: frame_observations(f, cams[f.frame_id], objects, cfg, wide), frames,
+                                cfg.workers)
+    return [o for obs in per_frame for o in obs]
+
+
+def camera_correction(obs: Sequence[Observation], cams: Mapping[int, NDArray[np.float64]],
+                      objects: Mapping[int, NDArray[np.float64]]) -> NDArray[np.float64] | None:
+    """(4, 4) world-frame correction C with ``C @ T_world_cam`` = the camera that the
+    observations imply (``T_world_obj @ inv(T_cam_obj)``): chordal mean of the rotations,
+    median of the translations; None without observations."""
+    if not obs:
+        return None
+    Cs = np.asarray([objects[o.instance] @ invert_transform(o.T_cam_obj) @ invert_transform(cams[o.frame_id])
+                     for o in obs])
+    return make_transform(average_rotations(Cs[:, :3, :3]), np.median(Cs[:, :3, 3], axis=0))
+
+
+def observe_following_drift(
+    frames: Sequence[Frame],
+    cams: Mapping[int, NDArray[np.float64]],
+    objects: Sequence[tuple[int, PreparedModel, NDArray[np.float64]]],
+    cfg: AnnotateConfig,
+) -> tuple[list[Observation], dict[int, NDArray[np.float64]]]:
+    """First-round observations that follow the drift of the camera track.
+
+    Frames are observed in order, ``cfg.graph_drift_chunk`` at a time (those on
+    ``cfg.workers`` threads); each chunk is predicted from its cameras corrected by the
+    correction measured on the chunks before (:func:`camera_correction`), so a track that
+    drifts centimetres from the object over the sequence stays inside the ICP's capture
+    range; each chunk's correction comes from its later half (the frames after a jump of
+    the track). Returns the
+    observations and the corrected cameras (the graph's start)."""
+    T_wo = {i: T for i, _, T in objects}
+    C = np.eye(4)
+    obs: list[Observation] = []
+    start: dict[int, NDArray[np.float64]] = {}
+    n = cfg.graph_drift_chunk
+    for k in range(0, len(frames), n):
+        part = frames[k:k + n]
+        with open3d_single_threaded():
+            got = ordered_map(lambda f, C=C: frame_observations(f, C @ cams[f.frame_id], objects, cfg, True),
+                              part, cfg.workers)
+        for f in part:
+            start[f.frame_id] = C @ cams[f.frame_id]
+        latest = [o for per_frame in got[len(got) // 2:] for o in per_frame]
+        C_new = camera_correction(latest or [o for per_frame in got for o in per_frame], cams, T_wo)
+        if C_new is not None:
+            C = C_new
+        obs += [o for per_frame in got for o in per_frame]
+    return obs, start
 
 
 def odometry_frames_of(frames: Sequence[Frame], cfg: AnnotateConfig) -> dict[int, OdoFrame]:

@@ -150,21 +150,23 @@ def _slam_track(frames: Sequence[Frame], cfg: AnnotateConfig, pool: ThreadPoolEx
     edges: list[tuple[int, int, NDArray, Future | NDArray, bool]] = []  # (src, dst, T_dst_src, info, uncertain)
     tracked = [ids[0]]
     velocity = np.eye(4)
+    index = {fid: k for k, fid in enumerate(ids)}
     for k, fid in enumerate(ids[1:], start=1):
         reason = ""
-        for back, prev in enumerate(tracked[-1:-3:-1]):
-            init = invert_transform(velocity) if back == 0 else np.eye(4)
+        for prev in tracked[-1:-3:-1]:  # the last tracked frame, then the one before
+            steps = k - index[prev]  # constant velocity over the frames between
+            init = np.linalg.matrix_power(invert_transform(velocity), steps)
             T, fit, _, reason = odometry(odf[fid], odf[prev], init, cfg, with_information=False)
             if T is not None:
                 poses[fid] = poses[prev] @ T
                 fitness[fid] = fit
                 edges.append((fid, prev, T, pool.submit(odometry_information, odf[fid], odf[prev], T, cfg), False))
-                velocity = invert_transform(T) if back == 0 else np.eye(4)
+                if steps == 1:
+                    velocity = invert_transform(T)
                 tracked.append(fid)
                 break
         else:
             lost[fid] = f"lost track: {reason}"
-            velocity = np.eye(4)
         if progress is not None:
             progress(k, len(ids))
     # loop closures between keyframes the chain puts close together
