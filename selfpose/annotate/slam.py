@@ -12,9 +12,10 @@ against the frame before; if that fails too it is "lost" and recorded with the r
 tracking resumes from the last tracked frame. A frame that disagrees with the map after
 refinement is rejected too. With one frame the camera is the world frame.
 
-Open3D runs single-threaded during tracking (deterministic results); the odometry chain runs
-on one thread while the edges' information matrices and the frames' preparation run on the
-others (``cfg.workers``).
+Open3D runs single-threaded during tracking (deterministic results). With two or more
+``cfg.workers`` the two halves of the sequence are tracked by two odometry chains at once
+and joined by one odometry step; the edges' information matrices and the frames'
+preparation run on the other threads.
 """
 
 from __future__ import annotations
@@ -137,38 +138,92 @@ def slam_track(frames: Sequence[Frame], cfg: AnnotateConfig,
         return _slam_track(frames, cfg, pool, progress)
 
 
+@dataclass
+class Chain:
+    """Frame-to-frame odometry over a run of frames: ``poses`` relative to the run's first
+    frame, ``fitness``, ``lost`` reasons, ``edges`` (src, dst, T_dst_src, information
+    future, uncertain), ``tracked`` frame ids in order, and the last step's ``velocity``."""
+
+    poses: dict[int, NDArray[np.float64]]
+    fitness: dict[int, float]
+    lost: dict[int, str]
+    edges: list
+    tracked: list[int]
+    velocity: NDArray[np.float64]
+
+
+def odometry_chain(ids: Sequence[int], odf: dict, cfg: AnnotateConfig, pool: ThreadPoolExecutor,
+                   tick: Callable[[], None] | None = None, velocity: NDArray[np.float64] | None = None) -> Chain:
+    """Track ``ids`` in order from the first one (identity), constant-velocity starts (from
+    ``velocity``, T_prev_cam of one step, at first); a failed step is retried against the
+    tracked frame before, then the frame is lost."""
+    c = Chain({ids[0]: np.eye(4)}, {ids[0]: 1.0}, {}, [], [ids[0]], np.eye(4) if velocity is None else velocity)
+    index = {fid: k for k, fid in enumerate(ids)}
+    for k, fid in enumerate(ids[1:], start=1):
+        reason = ""
+        for prev in c.tracked[-1:-3:-1]:  # the last tracked frame, then the one before
+            steps = k - index[prev]  # constant velocity over the frames between
+            init = np.linalg.matrix_power(invert_transform(c.velocity), steps)
+            T, fit, _, reason = odometry(odf[fid], odf[prev], init, cfg, with_information=False)
+            if T is not None:
+                c.poses[fid] = c.poses[prev] @ T
+                c.fitness[fid] = fit
+                c.edges.append((fid, prev, T, pool.submit(odometry_information, odf[fid], odf[prev], T, cfg), False))
+                if steps == 1:
+                    c.velocity = invert_transform(T)
+                c.tracked.append(fid)
+                break
+        else:
+            c.lost[fid] = f"lost track: {reason}"
+        if tick is not None:
+            tick()
+    return c
+
+
+def join_chains(a: Chain, b: Chain, odf: dict, cfg: AnnotateConfig, pool: ThreadPoolExecutor) -> Chain | None:
+    """``b`` appended to ``a`` by one odometry step from a's last tracked frame (constant
+    velocity) or the one before; None when neither step works."""
+    first = b.tracked[0]
+    for back, prev in enumerate(a.tracked[-1:-3:-1]):
+        init = np.linalg.matrix_power(invert_transform(a.velocity), back + 1)
+        T, fit, _, _ = odometry(odf[first], odf[prev], init, cfg, with_information=False)
+        if T is not None:
+            T_w_b = a.poses[prev] @ T
+            edge = (first, prev, T, pool.submit(odometry_information, odf[first], odf[prev], T, cfg), False)
+            return Chain(a.poses | {f: T_w_b @ P for f, P in b.poses.items()},
+                         a.fitness | b.fitness | {first: fit}, a.lost | b.lost, a.edges + [edge] + b.edges,
+                         a.tracked + b.tracked, b.velocity)
+    return None
+
+
 def _slam_track(frames: Sequence[Frame], cfg: AnnotateConfig, pool: ThreadPoolExecutor,
                 progress: Callable[[int, int], None] | None) -> CameraTrack:
-    """:func:`slam_track`; the chain's information matrices are computed on ``pool`` meanwhile."""
+    """:func:`slam_track`; the chain's information matrices are computed on ``pool`` meanwhile.
+    With ``cfg.workers`` >= 2 the two halves of the sequence are tracked concurrently, then
+    joined by one odometry step; sequentially from the first half's end if that fails or if
+    the second half lost most of its frames (its first frame was bad)."""
     scale = max(1, int(np.ceil(frames[0].depth.shape[1] / cfg.odometry_max_width)))
     odf = dict(zip([f.frame_id for f in frames],
                    ordered_map(lambda f: prepare_odometry_frame(f, scale), frames, cfg.workers), strict=True))
     ids = [f.frame_id for f in frames]
-    poses: dict[int, NDArray[np.float64]] = {ids[0]: np.eye(4)}
-    fitness = {ids[0]: 1.0}
-    lost: dict[int, str] = {}
-    edges: list[tuple[int, int, NDArray, Future | NDArray, bool]] = []  # (src, dst, T_dst_src, info, uncertain)
-    tracked = [ids[0]]
-    velocity = np.eye(4)
-    index = {fid: k for k, fid in enumerate(ids)}
-    for k, fid in enumerate(ids[1:], start=1):
-        reason = ""
-        for prev in tracked[-1:-3:-1]:  # the last tracked frame, then the one before
-            steps = k - index[prev]  # constant velocity over the frames between
-            init = np.linalg.matrix_power(invert_transform(velocity), steps)
-            T, fit, _, reason = odometry(odf[fid], odf[prev], init, cfg, with_information=False)
-            if T is not None:
-                poses[fid] = poses[prev] @ T
-                fitness[fid] = fit
-                edges.append((fid, prev, T, pool.submit(odometry_information, odf[fid], odf[prev], T, cfg), False))
-                if steps == 1:
-                    velocity = invert_transform(T)
-                tracked.append(fid)
-                break
-        else:
-            lost[fid] = f"lost track: {reason}"
+    done = [0]
+
+    def tick() -> None:
+        done[0] += 1
         if progress is not None:
-            progress(k, len(ids))
+            progress(done[0], len(ids))
+
+    half = len(ids) // 2
+    if cfg.workers >= 2 and half >= 8:
+        with ThreadPoolExecutor(max_workers=1) as second:
+            later = second.submit(odometry_chain, ids[half:], odf, cfg, pool, tick)
+            chain = odometry_chain(ids[:half], odf, cfg, pool, tick)
+            b = later.result()
+            joined = join_chains(chain, b, odf, cfg, pool) if len(b.lost) < len(b.tracked) else None
+        chain = joined if joined is not None else odometry_chain_from(chain, ids[half:], odf, cfg, pool)
+    else:
+        chain = odometry_chain(ids, odf, cfg, pool, tick)
+    poses, fitness, lost, edges, tracked = chain.poses, chain.fitness, chain.lost, chain.edges, chain.tracked
     # loop closures between keyframes the chain puts close together
     keys = tracked[:: cfg.loop_closure_stride]
     pos = {i: tracked.index(i) for i in keys}
@@ -187,6 +242,15 @@ def _slam_track(frames: Sequence[Frame], cfg: AnnotateConfig, pool: ThreadPoolEx
     if any(e[4] for e in edges):
         poses = optimise_pose_graph(tracked, poses, edges)
     return CameraTrack(poses, fitness, lost, "slam")
+
+
+def odometry_chain_from(a: Chain, ids: Sequence[int], odf: dict, cfg: AnnotateConfig,
+                        pool: ThreadPoolExecutor) -> Chain:
+    """``a`` continued over ``ids`` sequentially (the fall-back when two chains do not join)."""
+    b = odometry_chain([a.tracked[-1], *ids], odf, cfg, pool, velocity=a.velocity)
+    T = a.poses[a.tracked[-1]]
+    return Chain(a.poses | {f: T @ P for f, P in b.poses.items()}, a.fitness | {f: v for f, v in b.fitness.items()
+                 if f != a.tracked[-1]}, a.lost | b.lost, a.edges + b.edges, a.tracked + b.tracked[1:], b.velocity)
 
 
 def optimise_pose_graph(
