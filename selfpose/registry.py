@@ -15,6 +15,7 @@ from typing import Any
 
 CHAMPION = "champion"
 DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
+STATE_DICT_FILE = "state_dict.pth"  # the file name mlflow.pytorch.log_state_dict gives a state_dict
 
 
 def tracking_uri() -> str:
@@ -50,9 +51,27 @@ def log_checkpoint(run_id: str, checkpoint: dict[str, Any], artifact_path: str) 
 
     c = client()
     with tempfile.TemporaryDirectory() as tmp:
-        torch.save(checkpoint, Path(tmp) / "state_dict.pth")
+        torch.save(checkpoint, Path(tmp) / STATE_DICT_FILE)
         c.log_artifacts(run_id, tmp, artifact_path)
     return f"runs:/{run_id}/{artifact_path}"
+
+
+def download_checkpoint(source: str, dst: str | Path) -> Path:
+    """Write the checkpoint file logged by :func:`log_checkpoint` at ``source`` (a version's
+    source, ``runs:/`` or ``models:/``) to ``dst`` as it is, without loading it (no torch).
+
+    The file is replaced only when its bytes differ, so a file that already holds this
+    checkpoint keeps its content digest (and the caches keyed on it)."""
+    import tempfile
+
+    from selfpose.io.files import atomic_write_bytes, file_digest
+
+    dst = Path(dst)
+    with tempfile.TemporaryDirectory() as tmp:
+        src = download_source(source, tmp) / STATE_DICT_FILE
+        if not (dst.is_file() and file_digest(dst) == file_digest(src)):
+            atomic_write_bytes(dst, src.read_bytes())
+    return dst
 
 
 def load_checkpoint(uri: str) -> dict[str, Any]:

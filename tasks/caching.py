@@ -44,6 +44,18 @@ def param_token(name: str, value: Any, dirs: set[str], files: set[str]) -> str:
     return repr(value)
 
 
+def scene_token(scene_dir: str | Path) -> str:
+    """A fast content token of a BOP scene folder: the bytes of its JSON files (poses,
+    cameras, labels) and the names and sizes of the others (images, masks), which are
+    written once and never edited in place."""
+    root = Path(scene_dir)
+    h = hashlib.sha256(tree_digest(root, "**/*.json").encode())
+    for p in sorted(root.rglob("*")):
+        if p.is_file() and p.suffix != ".json":
+            h.update(f"{p.relative_to(root)}:{p.stat().st_size};".encode())
+    return h.hexdigest()
+
+
 def content_cache_key(
     packages: Iterable[str], dirs: Iterable[str] = (), files: Iterable[str] = ()
 ) -> Callable[[TaskRunContext, dict[str, Any]], str]:

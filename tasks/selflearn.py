@@ -20,7 +20,7 @@ from selfpose.config import SelfposeConfig
 from selfpose.io.files import file_digest
 from selfpose.selflearn import tracking
 from selfpose.selflearn.pseudo import AnnotatedScene, build_pseudo_dataset
-from tasks.caching import content_cache_key
+from tasks.caching import content_cache_key, scene_token
 
 HEAVY = dict(persist_result=True, retries=0)
 
@@ -29,11 +29,9 @@ def _scenes_key(base):
     """Wrap a cache key fn to also hash the content of ``dataset_dir/scenes/<s>`` for ``scenes``."""
 
     def key(context: TaskRunContext, parameters: dict[str, Any]) -> str:
-        from selfpose.pose.data import dataset_digest
-
         h = hashlib.sha256(base(context, parameters).encode())
-        digest = dataset_digest(parameters["dataset_dir"], parameters["scenes"])
-        h.update(repr(sorted(digest.items())).encode())
+        for s in sorted(parameters["scenes"]):
+            h.update(f"{s}={scene_token(Path(parameters['dataset_dir']) / 'scenes' / s)};".encode())
         return h.hexdigest()
 
     return key
@@ -159,12 +157,12 @@ def register_task(kind: str, obj_ids: list[int], run_id: str, checkpoint: str, d
     """Log ``checkpoint`` (a torch file) as a state_dict artifact of ``run_id`` and register it
     as a new version of ``selfpose-KIND-objNNNNNN``. A version with the same checkpoint
     digest is reused (a re-run registers nothing new)."""
-    import torch
-
     name = registry.model_name(kind, obj_ids)
     existing = registry.find_version_by_tag(name, "checkpoint_digest", digest)
     if existing is not None:
         return {"name": name, "version": existing.version, "source": existing.source, "reused": True}
+    import torch  # only to register a new version: a re-run reuses the version and never loads torch
+
     ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
     uri = registry.log_checkpoint(run_id, ck, f"{kind}_checkpoint")
     ref = registry.register_version(name, uri, run_id, {"checkpoint_digest": digest, **(tags or {})})

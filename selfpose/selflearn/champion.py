@@ -5,8 +5,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import torch
-
 from selfpose import registry
 from selfpose.errors import InputError
 
@@ -30,8 +28,7 @@ def fetch_models(obj_ids: list[int], alias: str, download_dir: Path) -> dict:
                 registry.tracking_uri(),
                 f"no '{alias}' version of registered model {name}: run `selfpose bootstrap` for these objects first",
             )
-        path = download_dir / f"{kind}.pt"
-        torch.save(registry.load_checkpoint(ref.source), path)
+        path = registry.download_checkpoint(ref.source, download_dir / f"{kind}.pt")
         out[f"{kind}_checkpoint"] = str(path)
         out[f"{kind}_version"] = ref.version
         out[f"{kind}_name"] = name
