@@ -1,7 +1,9 @@
 """Prefect flow: annotate one BOP scene (stages 1-7 as cached tasks, DESIGN.md §1).
 
-Artifacts: a progress artifact updated after every stage, and at the end a markdown
-artifact (the summary) and a table artifact (seconds per stage, Table 2 style).
+Artifacts: a progress artifact updated after every stage that ran (a stage reused from the
+cache moves it with the next one, or at the end), and at the end a markdown artifact (the
+summary) and a table artifact (seconds per stage, Table 2 style). The summary is a cached
+task too, so a fully cached run loads neither the models nor the stages' libraries for it.
 """
 
 from __future__ import annotations
@@ -9,7 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from prefect import flow
+from prefect import flow, task
 from prefect.artifacts import (
     create_markdown_artifact,
     create_progress_artifact,
@@ -17,10 +19,7 @@ from prefect.artifacts import (
     update_progress_artifact,
 )
 
-from selfpose.annotate.modelset import prepare_models
-from selfpose.annotate.pipeline import AnnotateInputs, store_root
 from selfpose.annotate.records import StageRecord
-from selfpose.annotate.summary import build_summary, summary_markdown, write_timings
 from selfpose.config import AnnotateConfig, load_config
 from selfpose.io.files import atomic_write_json
 from tasks.annotate import (
@@ -33,7 +32,7 @@ from tasks.annotate import (
     local_icp_task,
     select_task,
 )
-from tasks.caching import run_task
+from tasks.caching import content_cache_key, run_task
 
 
 def _slug(s: str) -> str:
@@ -43,6 +42,25 @@ def _slug(s: str) -> str:
 def annotate_config(config_path: str | Path | None) -> AnnotateConfig:
     """The annotate section of a config file (default: configs/default.yaml)."""
     return load_config(config_path).annotate
+
+
+@task(name="annotate-summary", cache_key_fn=content_cache_key(["annotate", "io", "metrics.py", "geometry.py"],
+                                                             dirs={"scene_dir", "models_dir"}),
+      persist_result=True, retries=0)
+def summary_task(records: list[dict], labels: dict, scene_dir: str, models_dir: str, store_root: str,
+                 extra: dict, seed: int) -> dict:
+    """The timings table and the summary of a run from its stage records (accuracy against
+    the scene's scene_gt.json when it has one), with its Markdown. Cached like the stages:
+    a re-run whose stages all come from the cache loads no model and no mesh library."""
+    from selfpose.annotate.modelset import prepare_models
+    from selfpose.annotate.summary import build_summary, summary_markdown, write_timings
+
+    recs = [StageRecord.from_json(r) for r in records]
+    timings = write_timings(store_root, recs)
+    tables = {k: v.to_json() for r in recs for k, v in r.tables.items()} | {"timings": timings.to_json()}
+    summary = build_summary(recs, labels["path"], scene_dir, prepare_models(models_dir, 2000, seed),
+                            {"tables": tables, **extra})
+    return {"summary": summary, "markdown": summary_markdown(summary)}
 
 
 @flow(name="annotate", validate_parameters=False)
@@ -62,6 +80,8 @@ def annotate_flow(
 ) -> dict[str, Any]:
     """Annotate ``scene_dir``; labels, tables, fused cloud and summary.json go to ``out_dir``.
     Returns the summary (with ``cached_stages``: stages whose cached result was reused)."""
+    from selfpose.annotate.pipeline import AnnotateInputs, store_root
+
     cfg = cfg if cfg is not None else annotate_config(config_path)
     inputs = AnnotateInputs(Path(scene_dir), Path(models_dir), Path(out_dir),
                             Path(init_poses) if init_poses else None, Path(boxes) if boxes else None,
@@ -80,10 +100,11 @@ def annotate_flow(
     def run(t, **kw) -> StageRecord:
         result, was_cached = run_task(t, lambda r: [v["path"] for v in r["tables"].values()], refresh_cache, **kw)
         rec = StageRecord.from_json(result)
-        if was_cached:
+        if was_cached:  # done at once: the progress moves with the next stage that runs, or at the end
             cached.append(rec.stage)
         records.append(rec)
-        update_progress_artifact(progress_id, progress=100.0 * len(records) / n_steps)
+        if not was_cached or len(records) == n_steps:
+            update_progress_artifact(progress_id, progress=100.0 * len(records) / n_steps)
         return rec
 
     r1 = run(collect_task, scene_dir=scene_dir, store_root=st, cfg=cfg)
@@ -106,14 +127,13 @@ def annotate_flow(
               out_dir=out, cfg=cfg, models_dir=models_dir)
     r7 = run(labels_task, frames=frames, camera_poses=r6b.tables["camera_poses_refined"].to_json(), global_pose=r6b.tables["global_pose"].to_json(),
              local_icp=loc, store_root=st, out_dir=out, cfg=cfg, models_dir=models_dir)
-    timings = write_timings(st, records)
-    models = prepare_models(models_dir, 2000, cfg.seed)
-    summary = build_summary(records, r7.tables["labels"].path, scene_dir, models,
-                            {"tables": {k: v.to_json() for r in records for k, v in r.tables.items()}
-                             | {"timings": timings.to_json()},
-                             "camera_poses": source, "cached_stages": cached})
+    res, _ = run_task(summary_task, lambda r: [r["summary"]["tables"]["timings"]["path"]], refresh_cache,
+                      records=[r.to_json() for r in records], labels=r7.tables["labels"].to_json(),
+                      scene_dir=scene_dir, models_dir=models_dir, store_root=st, extra={"camera_poses": source},
+                      seed=cfg.seed)
+    summary = {**res["summary"], "cached_stages": cached}
     atomic_write_json(Path(out) / "summary.json", summary)
-    create_markdown_artifact(summary_markdown(summary), key=f"annotate-summary-{_slug(Path(scene_dir).name)}",
+    create_markdown_artifact(res["markdown"], key=f"annotate-summary-{_slug(Path(scene_dir).name)}",
                              description="annotation summary")
     create_table_artifact([{k: s[k] for k in ("row", "seconds", "frames")} for s in summary["stages"]],
                           key=f"annotate-stages-{_slug(Path(scene_dir).name)}", description="seconds per stage")
