@@ -18,14 +18,13 @@ from selfpose.config import load_config
 from selfpose.io.files import atomic_write_json
 from selfpose.io.models import load_models_info
 from selfpose.registry import model_name
-from selfpose.selflearn.tracking import git_commit
+from selfpose.selflearn.tracking import git_commit, log_run, start_run
 from tasks.selflearn import (
     call,
+    call_cached,
     evaluate_task,
-    log_task,
     promote_task,
     register_task,
-    start_run_task,
     synth_task,
     train_task,
 )
@@ -49,39 +48,41 @@ def bootstrap_flow(models_dir: str | None = None, config_path: str | None = None
     out = work / "bootstrap"
     call(synth_task, cfg=cfg, dataset_dir=str(dataset), models_dir=models_dir, train=True, stages=False)
     obj_ids = sorted(load_models_info(dataset / "models"))
-    parent = start_run_task(cfg.round.experiment, "bootstrap", tags={"selfpose.kind": "bootstrap"})
+    parent = start_run(cfg.round.experiment, "bootstrap", tags={"selfpose.kind": "bootstrap"})
     link_runs(parent, "bootstrap")
     scenes = sim_scene_ids(dataset)
     held_out = scenes[-1:] if len(scenes) > 1 else scenes
     train_scenes = scenes[:-1] if len(scenes) > 1 else scenes
-    log_task(parent, params={"config": cfg.model_dump(mode="json"), "seed": cfg.seed, "git_commit": git_commit(),
-                             "obj_ids": obj_ids, "train_scenes": train_scenes, "held_out_scenes": held_out},
-             end=False)
+    log_run(parent, params={"config": cfg.model_dump(mode="json"), "seed": cfg.seed, "git_commit": git_commit(),
+                            "obj_ids": obj_ids, "train_scenes": train_scenes, "held_out_scenes": held_out},
+            end=False)
 
-    run = start_run_task(cfg.round.experiment, "train", parent)
-    tr = call(train_task, cfg=cfg, dataset_dir=str(dataset), scenes=train_scenes, out_dir=str(out / "train"))
-    log_task(run, params={"pose": cfg.pose.model_dump(mode="json")},
-             metrics={"n_train_frames": tr["n_train_frames"], "n_val_frames": tr["n_val_frames"],
-                      "seconds": tr["seconds"]},
-             history=tr["history"], artifacts=[tr["loss_curve"]])
+    run = start_run(cfg.round.experiment, "train", parent)
+    tr, cached = call_cached(train_task, cfg=cfg, dataset_dir=str(dataset), scenes=train_scenes,
+                             out_dir=str(out / "train"))
+    log_run(run, params={"pose": cfg.pose.model_dump(mode="json")},
+            metrics={"n_train_frames": tr["n_train_frames"], "n_val_frames": tr["n_val_frames"],
+                     "seconds": tr["seconds"]},
+            history=tr["history"], step_artifacts=[tr["loss_curve"]], cached=cached)
 
-    run = start_run_task(cfg.round.experiment, "evaluate-sim", parent)
-    ev = call(evaluate_task, pose_checkpoint=tr["pose_checkpoint"], detector_checkpoint=tr["detector_checkpoint"],
-              dataset_dir=str(dataset), scenes=held_out, out_dir=str(out / "eval"))
-    log_task(run, metrics=ev, artifacts=[ev["metrics_path"], ev["curve_path"]])
+    run = start_run(cfg.round.experiment, "evaluate-sim", parent)
+    ev, cached = call_cached(evaluate_task, pose_checkpoint=tr["pose_checkpoint"],
+                             detector_checkpoint=tr["detector_checkpoint"], dataset_dir=str(dataset), scenes=held_out,
+                             out_dir=str(out / "eval"))
+    log_run(run, metrics=ev, step_artifacts=[ev["metrics_path"], ev["curve_path"]], cached=cached)
 
-    run = start_run_task(cfg.round.experiment, "register", parent)
+    run = start_run(cfg.round.experiment, "register", parent)
     versions = [register_task("pose", obj_ids, run, tr["pose_checkpoint"], tr["pose_digest"],
                               {"sim_auc": f"{ev['auc']:.3f}", "round": "0"})]
     if tr["detector_checkpoint"]:
         versions.append(register_task("detector", obj_ids, run, tr["detector_checkpoint"], tr["detector_digest"],
                                       {"round": "0"}))
     decision = promote_task(versions, None, ev["auc"], 0.0, run)
-    log_task(run)
+    log_run(run)
     summary = {"obj_ids": obj_ids, "dataset": str(dataset), "versions": versions, "sim_eval": ev,
                "decision": decision, "mlflow_parent_run_id": parent, "pose_model": model_name("pose", obj_ids)}
     atomic_write_json(out / "summary.json", summary)
-    log_task(parent, metrics={"sim_auc": ev["auc"], "sim_acc_2cm": ev["acc_2cm"]},
-             artifacts=[str(out / "summary.json")])
+    log_run(parent, metrics={"sim_auc": ev["auc"], "sim_acc_2cm": ev["acc_2cm"]},
+            artifacts=[str(out / "summary.json")])
     return summary
 

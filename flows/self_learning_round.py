@@ -8,7 +8,10 @@ move ``champion`` only if the test AUC improved, recording the decision and why.
 Every heavy step is a task cached on its inputs' content: re-running a finished round
 reuses everything, and a round that failed in a step resumes there (run it again with
 the same parameters) without redoing the finished stages. MLflow: one parent run,
-nested runs per step, run ids passed explicitly.
+nested runs per step, run ids passed explicitly, logged from the flow itself (no task per
+log call). A step whose result came from the cache logs its params and metrics again and
+is tagged ``selfpose.cached``; its artifacts are not uploaded again but linked to the run
+that logged them (``selfpose.artifacts_run_id``, selflearn.tracking.log_step_artifacts).
 """
 
 from __future__ import annotations
@@ -28,17 +31,14 @@ from selfpose.config import SelfposeConfig, format_validation_error, load_config
 from selfpose.errors import InputError
 from selfpose.io.files import atomic_write_json
 from selfpose.io.models import load_models_info
-from selfpose.selflearn.tracking import git_commit
+from selfpose.selflearn.tracking import git_commit, log_run, start_run
 from tasks.selflearn import (
-    call,
+    call_cached,
     champion_task,
     evaluate_task,
-    log_dataset_task,
-    log_task,
     promote_task,
     register_task,
     split_task,
-    start_run_task,
     train_task,
 )
 
@@ -123,19 +123,19 @@ def self_learning_round(scenes: list[str], models_dir: str, alias: str = "champi
     obj_ids = sorted(load_models_info(p.models_dir))
     exp = rc.experiment
 
-    parent = start_run_task(exp, f"round {round_dir.name}", tags={"selfpose.kind": "round"})
+    parent = start_run(exp, f"round {round_dir.name}", tags={"selfpose.kind": "round"})
     links = link_runs(parent, "round")
-    log_task(parent, params={"config": cfg.model_dump(mode="json"), "seed": cfg.seed, "git_commit": git_commit(),
-                             "scenes": [str(s) for s in p.scenes], "alias": p.alias, "obj_ids": obj_ids},
-             end=False)
+    log_run(parent, params={"config": cfg.model_dump(mode="json"), "seed": cfg.seed, "git_commit": git_commit(),
+                            "scenes": [str(s) for s in p.scenes], "alias": p.alias, "obj_ids": obj_ids},
+            end=False)
     champ = champion_task(obj_ids, p.alias, str(round_dir / "champion"))
-    log_task(parent, tags={"champion.pose_version": champ["pose_version"],
-                           "champion.detector_version": champ.get("detector_version")}, end=False)
+    log_run(parent, tags={"champion.pose_version": champ["pose_version"],
+                          "champion.detector_version": champ.get("detector_version")}, end=False)
 
     annotated, versions, n_labelled, rejects = [], [], 0, {}
     for k, scene in enumerate(p.scenes):
         sid = scene.resolve().name
-        run = start_run_task(exp, f"annotate {sid}", parent)
+        run = start_run(exp, f"annotate {sid}", parent)
         out = round_dir / "annotations" / sid
         ip = p.init_poses[k] if p.init_poses else None
         summary = annotate_flow(str(scene), str(p.models_dir), str(out), camera_poses=p.camera_poses,
@@ -146,53 +146,56 @@ def self_learning_round(scenes: list[str], models_dir: str, alias: str = "champi
         for reason, n in summary["label_quality"].get("reject_reasons", {}).items():
             rejects[reason] = rejects.get(reason, 0) + n
         labels = summary["tables"]["labels"]
-        log_dataset_task(run, f"labels-{sid}", labels, "training")
-        arts = [str(out / "summary.json")] + [str(f) for f in (out / "fused_cloud.ply",) if f.is_file()]
-        log_task(run, metrics=summary, artifacts=arts + [labels["path"]])
+        cached = set(summary["cached_stages"]) >= {st["stage"] for st in summary["stages"]}
+        log_run(run, metrics=summary, artifacts=[str(out / "summary.json")],
+                step_artifacts=[str(out / "fused_cloud.ply"), labels["path"]], cached=cached,
+                datasets=[{"name": f"labels-{sid}", "table": labels, "context": "training"}])
         annotated.append({"scene_id": sid, "scene_dir": str(scene.resolve()), "labels_dir": str(out)})
         versions.append(labels["version"])
 
     if n_labelled < 3:  # nothing to fine-tune on or test with: the champion stays, and why is recorded
         return _no_labels(round_dir, annotated, versions, champ, parent, links, n_labelled, rejects)
 
-    run = start_run_task(exp, "split", parent)
-    split = call(split_task, annotated=annotated, label_versions=versions, models_dir=str(p.models_dir),
-                 round_dir=str(round_dir), seed=rc.split_seed)
-    log_dataset_task(run, "split", split["split"], "split")
-    log_task(run, params={"train_fraction": rc.train_fraction, "split_seed": rc.split_seed,
-                          "test_labels": split["test_labels"]},
-             metrics={"n_train": split["n_train"], "n_test": split["n_test"]}, artifacts=[split["split"]["path"]])
+    run = start_run(exp, "split", parent)
+    split, cached = call_cached(split_task, annotated=annotated, label_versions=versions,
+                                models_dir=str(p.models_dir), round_dir=str(round_dir), seed=rc.split_seed)
+    log_run(run, params={"train_fraction": rc.train_fraction, "split_seed": rc.split_seed,
+                         "test_labels": split["test_labels"]},
+            metrics={"n_train": split["n_train"], "n_test": split["n_test"]},
+            step_artifacts=[split["split"]["path"]], cached=cached,
+            datasets=[{"name": "split", "table": split["split"], "context": "split"}])
 
     ds, test = split["dataset_dir"], split["test_scenes"]
     icp = cfg.annotate.model_dump(mode="json") if rc.eval_depth_icp else None
-    run = start_run_task(exp, "evaluate-before", parent)
-    before = call(evaluate_task, pose_checkpoint=champ["pose_checkpoint"],
-                  detector_checkpoint=champ.get("detector_checkpoint"), dataset_dir=ds, scenes=test,
-                  out_dir=str(round_dir / "eval_before"), max_frames=rc.eval_max_frames, depth_icp=icp)
-    log_task(run, metrics=before, artifacts=[before["metrics_path"], before["curve_path"]])
+    run = start_run(exp, "evaluate-before", parent)
+    before, cached = call_cached(evaluate_task, pose_checkpoint=champ["pose_checkpoint"],
+                                 detector_checkpoint=champ.get("detector_checkpoint"), dataset_dir=ds, scenes=test,
+                                 out_dir=str(round_dir / "eval_before"), max_frames=rc.eval_max_frames, depth_icp=icp)
+    log_run(run, metrics=before, step_artifacts=[before["metrics_path"], before["curve_path"]], cached=cached)
 
-    run = start_run_task(exp, "fine-tune", parent)
+    run = start_run(exp, "fine-tune", parent)
     ft_cfg = finetune_config(cfg)
-    ft = call(train_task, cfg=ft_cfg, dataset_dir=ds, scenes=split["train_scenes"], out_dir=str(round_dir / "finetune"),
-              init_checkpoint=champ["pose_checkpoint"], init_detector=champ.get("detector_checkpoint"),
-              detector=rc.finetune_detector and champ.get("detector_checkpoint") is not None)
-    log_task(run, params={"train": ft_cfg.pose.train.model_dump(mode="json")},
-             metrics={"n_train_frames": ft["n_train_frames"], "seconds": ft["seconds"]},
-             history=ft["history"], artifacts=[ft["loss_curve"]])
+    ft, cached = call_cached(train_task, cfg=ft_cfg, dataset_dir=ds, scenes=split["train_scenes"],
+                             out_dir=str(round_dir / "finetune"), init_checkpoint=champ["pose_checkpoint"],
+                             init_detector=champ.get("detector_checkpoint"),
+                             detector=rc.finetune_detector and champ.get("detector_checkpoint") is not None)
+    log_run(run, params={"train": ft_cfg.pose.train.model_dump(mode="json")},
+            metrics={"n_train_frames": ft["n_train_frames"], "seconds": ft["seconds"]},
+            history=ft["history"], step_artifacts=[ft["loss_curve"]], cached=cached)
 
-    run = start_run_task(exp, "evaluate-after", parent)
-    after = call(evaluate_task, pose_checkpoint=ft["pose_checkpoint"], detector_checkpoint=ft["detector_checkpoint"],
-                 dataset_dir=ds, scenes=test, out_dir=str(round_dir / "eval_after"), max_frames=rc.eval_max_frames,
-                 depth_icp=icp)
-    log_task(run, metrics=after, artifacts=[after["metrics_path"], after["curve_path"]])
+    run = start_run(exp, "evaluate-after", parent)
+    after, cached = call_cached(evaluate_task, pose_checkpoint=ft["pose_checkpoint"],
+                                detector_checkpoint=ft["detector_checkpoint"], dataset_dir=ds, scenes=test,
+                                out_dir=str(round_dir / "eval_after"), max_frames=rc.eval_max_frames, depth_icp=icp)
+    log_run(run, metrics=after, step_artifacts=[after["metrics_path"], after["curve_path"]], cached=cached)
 
-    run = start_run_task(exp, "register", parent)
+    run = start_run(exp, "register", parent)
     tags = {"round": round_dir.name, "test_auc": f"{after['auc']:.3f}"}
     new = [register_task("pose", obj_ids, run, ft["pose_checkpoint"], ft["pose_digest"], tags)]
     if ft["detector_checkpoint"] and ft["detector_checkpoint"] != champ.get("detector_checkpoint"):
         new.append(register_task("detector", obj_ids, run, ft["detector_checkpoint"], ft["detector_digest"], tags))
     decision = promote_task(new, before["auc"], after["auc"], rc.min_gain, run)
-    log_task(run)
+    log_run(run)
 
     summary = {"round_dir": str(round_dir), "scenes": [a["scene_id"] for a in annotated],
                "label_versions": versions, "n_labelled": n_labelled, "split": split, "champion": champ,
@@ -201,13 +204,13 @@ def self_learning_round(scenes: list[str], models_dir: str, alias: str = "champi
                "icp_auc_before": before.get("icp_auc"), "icp_auc_after": after.get("icp_auc"),
                "registered": new, "decision": decision, "mlflow_parent_run_id": parent, **links}
     atomic_write_json(round_dir / "summary.json", summary)
-    log_task(parent, metrics={"auc_before": before["auc"], "auc_after": after["auc"],
-                              "acc_2cm_before": before["acc_2cm"], "acc_2cm_after": after["acc_2cm"],
-                              **({"icp_auc_before": before["icp_auc"], "icp_auc_after": after["icp_auc"]}
-                                 if "icp_auc" in before and "icp_auc" in after else {})},
-             tags={"promotion": "promoted" if decision["promote"] else "refused",
-                   "promotion_reason": decision["reason"]},
-             artifacts=[str(round_dir / "summary.json")])
+    log_run(parent, metrics={"auc_before": before["auc"], "auc_after": after["auc"],
+                             "acc_2cm_before": before["acc_2cm"], "acc_2cm_after": after["acc_2cm"],
+                             **({"icp_auc_before": before["icp_auc"], "icp_auc_after": after["icp_auc"]}
+                                if "icp_auc" in before and "icp_auc" in after else {})},
+            tags={"promotion": "promoted" if decision["promote"] else "refused",
+                  "promotion_reason": decision["reason"]},
+            artifacts=[str(round_dir / "summary.json")])
     create_markdown_artifact(key="round-summary", markdown=round_markdown(summary),
                              description=f"self-learning round {round_dir.name}")
     return summary
@@ -225,9 +228,9 @@ def _no_labels(round_dir: Path, annotated: list[dict], versions: list[str], cham
                "acc_2cm_before": None, "acc_2cm_after": None, "registered": [], "decision": decision,
                "mlflow_parent_run_id": parent, **links}
     atomic_write_json(round_dir / "summary.json", summary)
-    log_task(parent, metrics={"n_labelled": n_labelled},
-             tags={"promotion": "refused", "promotion_reason": decision["reason"]},
-             artifacts=[str(round_dir / "summary.json")])
+    log_run(parent, metrics={"n_labelled": n_labelled},
+            tags={"promotion": "refused", "promotion_reason": decision["reason"]},
+            artifacts=[str(round_dir / "summary.json")])
     create_markdown_artifact(key="round-summary", markdown=f"# Round {round_dir.name}\n\n{decision['reason']}\n",
                              description=f"self-learning round {round_dir.name}")
     return summary

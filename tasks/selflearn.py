@@ -1,9 +1,11 @@
 """Prefect tasks of bootstrap and the self-learning round: simulate, train, evaluate,
-build the pseudo-labelled dataset, and the MLflow side (log, register, promote).
+build the pseudo-labelled dataset, and the MLflow registry side (champion, register, promote).
 
 Heavy tasks are cached on input content (tasks.caching) with persisted results, so a
-re-run of a finished round, or a resumed one, redoes nothing that finished. MLflow
-tasks are never cached: each flow run logs into its own runs, by explicit run id.
+re-run of a finished round, or a resumed one, redoes nothing that finished. The registry
+tasks (resolve the champion, register, promote) are never cached. Logging into MLflow runs
+is no task: the flows call :mod:`selfpose.selflearn.tracking` directly, by explicit run id
+(each task run costs the Prefect server about 25 ms of CPU, and a round logs 18 times).
 """
 
 from __future__ import annotations
@@ -112,43 +114,7 @@ def split_task(annotated: list[dict], label_versions: list[str], models_dir: str
             "split": ds.split.to_json(), "test_labels": ds.test_labels, "n_train": ds.n_train, "n_test": ds.n_test}
 
 
-# ---------------------------------------------------------------- MLflow (never cached)
-
-
-@task(name="mlflow-start-run")
-def start_run_task(experiment: str, name: str, parent_run_id: str | None = None,
-                   tags: dict[str, str] | None = None) -> str:
-    """Create an MLflow run (nested if ``parent_run_id``) and return its id."""
-    return tracking.start_run(experiment, name, parent_run_id, tags)
-
-
-@task(name="mlflow-log")
-def log_task(run_id: str, params: dict | None = None, metrics: dict | None = None,
-             artifacts: list[str] | None = None, tags: dict | None = None,
-             history: dict[str, list[dict]] | None = None, end: bool = True) -> str:
-    """Log params, metrics, per-epoch history (metrics with ``step`` = epoch), tags and
-    artifact files into ``run_id``; finish the run if ``end``."""
-    if params:
-        tracking.log_params(run_id, params)
-    if metrics:
-        tracking.log_metrics(run_id, metrics)
-    for model, epochs in (history or {}).items():
-        for e in epochs:
-            step = int(e.get("epoch", 0)) + (1000 if e.get("stage") == "refine" else 0)
-            tracking.log_metrics(run_id, {f"{model}.{k}": v for k, v in e.items() if k not in ("epoch",)}, step)
-    if tags:
-        tracking.set_tags(run_id, tags)
-    for a in artifacts or []:
-        tracking.log_artifact(run_id, a)
-    if end:
-        tracking.end_run(run_id)
-    return run_id
-
-
-@task(name="mlflow-log-dataset")
-def log_dataset_task(run_id: str, name: str, table: dict, context: str) -> None:
-    """Record a Parquet table (path + content version) as an MLflow dataset input."""
-    tracking.log_dataset(run_id, name, table["path"], table["version"], context)
+# ------------------------------------------- MLflow registry (never cached)
 
 
 @task(name="register-model")
@@ -204,6 +170,11 @@ OUTPUTS = {
 def call(task, **kwargs: Any) -> Any:
     """Run one of this module's cached tasks; a cached result whose files were deleted is
     recomputed (tasks.caching.run_task)."""
+    return call_cached(task, **kwargs)[0]
+
+
+def call_cached(task, **kwargs: Any) -> tuple[Any, bool]:
+    """:func:`call`, and whether the result came from the cache."""
     from tasks.caching import run_task
 
-    return run_task(task, OUTPUTS[task.name], **kwargs)[0]
+    return run_task(task, OUTPUTS[task.name], **kwargs)

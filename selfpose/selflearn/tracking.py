@@ -7,6 +7,7 @@ Nested runs are ordinary runs tagged with ``mlflow.parentRunId``.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import re
@@ -67,17 +68,24 @@ def log_params(run_id: str, params: dict[str, Any]) -> None:
 
 def log_metrics(run_id: str, metrics: dict[str, Any], step: int = 0) -> None:
     """Log the finite numeric values of ``metrics`` (flattened) at ``step``."""
+    log_metric_steps(run_id, [(step, metrics)])
+
+
+def log_metric_steps(run_id: str, steps: list[tuple[int, dict[str, Any]]]) -> None:
+    """Log ``(step, metrics)`` pairs (each flattened, finite numbers only) in as few batches
+    as MLflow takes (1000 values each): a training history is one or two calls, not one per epoch."""
     from mlflow.entities import Metric
 
     ts = int(time.time() * 1000)
     items = [
         Metric(metric_name(k), float(v), ts, step)
+        for step, metrics in steps
         for k, v in flatten(metrics).items()
         if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(float(v))
     ]
     c = client()
-    for i in range(0, len(items), 500):
-        c.log_batch(run_id, metrics=items[i : i + 500])
+    for i in range(0, len(items), 1000):
+        c.log_batch(run_id, metrics=items[i : i + 1000])
 
 
 def metric_name(key: str) -> str:
@@ -86,10 +94,11 @@ def metric_name(key: str) -> str:
 
 
 def set_tags(run_id: str, tags: dict[str, Any]) -> None:
-    """Set string tags on a run."""
-    c = client()
-    for k, v in tags.items():
-        c.set_tag(run_id, k, str(v))
+    """Set string tags on a run (one batch)."""
+    from mlflow.entities import RunTag
+
+    if tags:
+        client().log_batch(run_id, tags=[RunTag(k, str(v)) for k, v in tags.items()])
 
 
 def log_artifact(run_id: str, path: str | Path, artifact_path: str | None = None) -> None:
@@ -100,6 +109,88 @@ def log_artifact(run_id: str, path: str | Path, artifact_path: str | None = None
         c.log_artifacts(run_id, str(p), artifact_path)
     elif p.is_file():
         c.log_artifact(run_id, str(p), artifact_path)
+
+
+ARTIFACTS_KEY_TAG = "selfpose.artifacts_key"
+ARTIFACTS_RUN_TAG = "selfpose.artifacts_run_id"
+ARTIFACTS_URI_TAG = "selfpose.artifacts_uri"
+CACHED_TAG = "selfpose.cached"
+NOTE_TAG = "mlflow.note.content"
+
+
+def artifacts_key(paths: list[str | Path]) -> str:
+    """A key of files as they are on disk now: the path, size and modification time of each
+    (of each file under a folder). The files a cached step made keep their key; a step that
+    ran again writes them anew, and they get a new one."""
+    h = hashlib.sha256()
+    for path in paths:
+        p = Path(path).resolve()
+        files = sorted(q for q in p.rglob("*") if q.is_file()) if p.is_dir() else [p]
+        for f in files:
+            st = f.stat() if f.exists() else None
+            h.update(f"{f}:{st.st_size if st else -1}:{st.st_mtime_ns if st else -1};".encode())
+    return h.hexdigest()
+
+
+def log_step_artifacts(run_id: str, paths: list[str], cached: bool) -> str:
+    """Log the files a step made into ``run_id``, once: when the step's result came from the
+    cache (``cached``) and an earlier run of the experiment logged exactly these files (same
+    :func:`artifacts_key`), ``run_id`` records that and links to that run's artifacts instead
+    of uploading them again. Returns the id of the run that holds the artifacts."""
+    paths = [str(p) for p in paths if p and Path(p).exists()]
+    if not paths:
+        return run_id
+    key = artifacts_key(paths)
+    c = client()
+    if cached:
+        exp = c.get_run(run_id).info.experiment_id
+        hits = c.search_runs([exp], f"tags.`{ARTIFACTS_KEY_TAG}` = '{key}'", max_results=1,
+                             order_by=["attributes.start_time ASC"])
+        if hits and hits[0].info.run_id != run_id:
+            src = hits[0].info
+            set_tags(run_id, {CACHED_TAG: "true", ARTIFACTS_RUN_TAG: src.run_id, ARTIFACTS_URI_TAG: src.artifact_uri,
+                              NOTE_TAG: f"Cached step: its results came from Prefect's cache, and its artifacts "
+                                        f"({', '.join(Path(p).name for p in paths)}) are those of the run that made "
+                                        f"them, [{src.run_id}]({run_url(src.run_id, src.experiment_id)})."})
+            return src.run_id
+    for p in paths:
+        log_artifact(run_id, p)
+    set_tags(run_id, {ARTIFACTS_KEY_TAG: key, CACHED_TAG: str(cached).lower()})
+    return run_id
+
+
+def log_run(run_id: str, params: dict | None = None, metrics: dict | None = None,
+            artifacts: list[str] | None = None, tags: dict | None = None,
+            history: dict[str, list[dict]] | None = None, end: bool = True,
+            step_artifacts: list[str | None] | None = None, cached: bool = False,
+            datasets: list[dict] | None = None) -> str:
+    """Log params, metrics, per-epoch history (metrics with ``step`` = epoch), tags, dataset
+    inputs (``{"name", "table", "context"}``, ``table`` a table reference) and artifact files
+    into ``run_id``; finish the run if ``end``.
+
+    ``artifacts`` are uploaded every time. ``step_artifacts`` are the files the step's task
+    made: when its result came from the cache (``cached``) and an earlier run logged exactly
+    these files, the run links to that run's artifacts instead (:func:`log_step_artifacts`)."""
+    if params:
+        log_params(run_id, params)
+    steps = [(0, metrics)] if metrics else []
+    for model, epochs in (history or {}).items():
+        for e in epochs:
+            step = int(e.get("epoch", 0)) + (1000 if e.get("stage") == "refine" else 0)
+            steps.append((step, {f"{model}.{k}": v for k, v in e.items() if k not in ("epoch",)}))
+    if steps:
+        log_metric_steps(run_id, steps)
+    if tags:
+        set_tags(run_id, tags)
+    for d in datasets or []:
+        log_dataset(run_id, d["name"], d["table"]["path"], d["table"]["version"], d["context"])
+    for a in artifacts or []:
+        log_artifact(run_id, a)
+    if step_artifacts:
+        log_step_artifacts(run_id, [a for a in step_artifacts if a], cached)
+    if end:
+        end_run(run_id)
+    return run_id
 
 
 def log_dataset(run_id: str, name: str, source: str | Path, digest: str, context: str) -> None:
@@ -127,11 +218,11 @@ def git_commit(repo: str | Path | None = None) -> str:
     return sha.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
 
 
-def run_url(run_id: str) -> str:
+def run_url(run_id: str, experiment_id: str | None = None) -> str:
     """A link to the run for the MLflow UI (``mlflow ui`` on its default port for local stores)."""
     from selfpose.registry import tracking_uri
 
     uri = tracking_uri()
     base = uri if uri.startswith("http") else "http://127.0.0.1:5000"
-    exp = client().get_run(run_id).info.experiment_id
+    exp = experiment_id or client().get_run(run_id).info.experiment_id
     return f"{base.rstrip('/')}/#/experiments/{exp}/runs/{run_id}"
