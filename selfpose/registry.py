@@ -23,6 +23,15 @@ def tracking_uri() -> str:
     return os.environ.get("MLFLOW_TRACKING_URI", DEFAULT_TRACKING_URI)
 
 
+def client_modules() -> list[str]:
+    """The MLflow modules a :func:`client` on :func:`tracking_uri` loads (for importing them
+    up front): MLflow, and the SQLAlchemy stores for a database URI."""
+    scheme = tracking_uri().split(":", 1)[0].split("+", 1)[0]
+    db = scheme in ("sqlite", "postgresql", "mysql", "mssql")
+    return ["mlflow"] + (["mlflow.store.tracking.sqlalchemy_store", "mlflow.store.model_registry.sqlalchemy_store"]
+                         if db else [])
+
+
 def client():
     """An :class:`mlflow.MlflowClient` on :func:`tracking_uri` (imported lazily: MLflow is slow to import)."""
     import mlflow

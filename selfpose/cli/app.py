@@ -6,6 +6,8 @@ the process exits with status 2 (DESIGN.md §5).
 
 from __future__ import annotations
 
+import gc
+import importlib
 import sys
 
 import typer
@@ -26,6 +28,26 @@ def _root() -> None:
     """Keep ``selfpose VERB`` a group even while one verb is registered (typer would
     otherwise collapse a single command into the bare program)."""
 
+
+def preload(*modules: str) -> None:
+    """Import a verb's heavy modules (Prefect, MLflow, the flows) with the cyclic garbage
+    collector paused, then freeze all that is loaded out of its reach (``gc.freeze``).
+
+    Importing them makes a few hundred thousand objects that live as long as the process;
+    left to the collector, each full collection during the imports and the run walks all of
+    them again (about 0.6 s of a cached ``selfpose round``). Collection goes on as usual for
+    what the command itself allocates."""
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        for m in modules:
+            importlib.import_module(m)
+    finally:
+        gc.freeze()
+        if enabled:
+            gc.enable()
+
+
 # Each verb module registers its commands on ``app`` when imported.
 from selfpose.cli import (  # noqa: E402
     annotate,
@@ -35,11 +57,21 @@ from selfpose.cli import (  # noqa: E402
     train,
 )
 
-__all__ = ["annotate", "overlay", "selflearn", "synth", "train", "app", "main"]
+__all__ = ["annotate", "overlay", "selflearn", "synth", "train", "app", "main", "preload"]
 
 
 def main() -> None:
     """Console entry point: run the app, turning bad input into one line and exit 2."""
+    try:
+        _run()
+    finally:
+        # The process ends here: spare the interpreter a last collection over every module
+        # loaded (up to 0.9 s after a round). atexit handlers (Prefect's log and event
+        # workers, MLflow's) still run; the project closes what it writes itself.
+        gc.freeze()
+
+
+def _run() -> None:
     try:
         app(standalone_mode=False)
     except InputError as err:

@@ -11,23 +11,19 @@ import os
 import tempfile
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import cv2
-import numpy as np
 import typer
 
 from selfpose.cli.app import app
 from selfpose.config import load_config
 from selfpose.errors import InputError
-from selfpose.geometry import transform_to_list
-from selfpose.io.bop import read_depth, read_rgb, read_scene_camera, read_scene_gt
-from selfpose.io.files import atomic_write_json, write_png
-from selfpose.io.schemas import ONLINE_POSES
-from selfpose.io.store import to_table, write_table
-from selfpose.online.api import OverlaySession, make_estimator
-from selfpose.online.guidance import load_guidance
-from selfpose.online.overlay import contact_sheet, draw_overlay, guidance_pixel_errors
-from selfpose.online.tracker import image_roi
+
+if TYPE_CHECKING:  # the online modules import OpenCV and Open3D: loaded by the command, not the CLI
+    import cv2
+    import numpy as np
+
+    from selfpose.online.api import OverlaySession
 
 SHEET_TILES = 8
 TILE_WIDTH = 480
@@ -46,6 +42,8 @@ def step_schedule(n_frames: int, n_steps: int, step: int | None) -> list[int | N
 def object_crop(session: OverlaySession, T_cam_obj, K, w: int, h: int, margin: float = 0.3) -> tuple[int, int, int, int]:
     """Image region around the object at ``T_cam_obj`` grown by ``margin`` per side, with the
     image's aspect ratio, inside the image (the whole image if the object is not in it)."""
+    from selfpose.online.tracker import image_roi
+
     roi = image_roi(session.tracker.geometry, T_cam_obj, K, w, h)
     if roi is None:
         return 0, 0, w, h
@@ -72,6 +70,8 @@ class _Mp4:
         self.writer: cv2.VideoWriter | None = None
 
     def write(self, rgb: np.ndarray) -> None:
+        import cv2
+
         if self.writer is None:
             h, w = rgb.shape[:2]
             self.writer = cv2.VideoWriter(str(self.tmp), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (w, h))
@@ -107,6 +107,18 @@ def overlay(
 ) -> None:
     """Track the object frame by frame (ICP from the previous pose, detection when lost) and
     draw the guidance onto each frame: Parquet poses, MP4, contact sheet, summary.json."""
+    import cv2
+    import numpy as np
+
+    from selfpose.geometry import transform_to_list
+    from selfpose.io.bop import read_depth, read_rgb, read_scene_camera, read_scene_gt
+    from selfpose.io.files import atomic_write_json, write_png
+    from selfpose.io.schemas import ONLINE_POSES
+    from selfpose.io.store import to_table, write_table
+    from selfpose.online.api import OverlaySession, make_estimator
+    from selfpose.online.guidance import load_guidance
+    from selfpose.online.overlay import contact_sheet, draw_overlay, guidance_pixel_errors
+
     if camera_poses not in ("device", "none"):
         raise InputError("--camera-poses", f"must be 'device' or 'none', got {camera_poses!r}")
     cfg = load_config(config).online

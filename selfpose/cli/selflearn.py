@@ -7,8 +7,9 @@ from pathlib import Path
 
 import typer
 
-from selfpose.cli.app import app
+from selfpose.cli.app import app, preload
 from selfpose.config import load_config
+from selfpose.registry import client_modules
 
 
 def _where_to_look() -> str:
@@ -28,6 +29,7 @@ def bootstrap(
     workdir: Path | None = typer.Option(None, "--workdir", help="where dataset and checkpoints go (default: config)"),
 ) -> None:
     """Round 0: simulate the objects, train detector + 6DPoseCNN, register both as `champion`."""
+    preload("flows.bootstrap", *client_modules())
     from flows.bootstrap import bootstrap_flow
 
     load_config(config)  # bad config: one line, exit 2, before the flow starts
@@ -53,6 +55,7 @@ def round_(
 ) -> None:
     """One self-learning round as one Prefect flow run. Re-run the same command to resume a
     failed round: finished steps are reused from Prefect's cache."""
+    preload("flows.self_learning_round", *client_modules())
     from flows.self_learning_round import self_learning_round, validate_round
 
     params = {"scenes": [str(s) for s in scenes], "models_dir": str(models), "alias": alias,
@@ -84,6 +87,7 @@ def run(
 ) -> None:
     """The main job: simulate, bootstrap the champion, then one self-learning round on a
     captured stage; prints the AUC before/after and where to look."""
+    preload("flows.bootstrap", "flows.self_learning_round", *client_modules())
     from flows.bootstrap import bootstrap_flow
     from flows.self_learning_round import self_learning_round
     from tasks.selflearn import call, synth_task

@@ -6,11 +6,9 @@ import time
 from pathlib import Path
 
 import typer
-from threadpoolctl import threadpool_limits
 
 from selfpose.cli.app import app
 from selfpose.config import load_config
-from selfpose.io.files import atomic_write_bytes
 
 
 @app.command()
@@ -28,6 +26,9 @@ def synth(
     progress: bool = typer.Option(True, "--progress/--no-progress", help="show progress bars"),
 ) -> None:
     """Simulate the dataset: DATASET/models, DATASET/scenes/{sim_NNNN,stageK}, DATASET/tables/frames."""
+    from threadpoolctl import threadpool_limits
+
+    from selfpose.io.files import atomic_write_bytes
     from selfpose.sim import contact_sheet
     from selfpose.sim.scene import generate_dataset, install_models
 
