@@ -3,11 +3,12 @@
 Artifacts: a progress artifact updated after every stage that ran (a stage reused from the
 cache moves it with the next one, or at the end), and at the end a markdown artifact (the
 summary) and a table artifact (seconds per stage, Table 2 style). The summary is a cached
-task too, so a fully cached run loads neither the models nor the stages' libraries for it.
+task too, so a fully cached run prepares no models for it.
 """
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +19,7 @@ from prefect.artifacts import (
     create_table_artifact,
     update_progress_artifact,
 )
+from prefect.context import TaskRunContext
 
 from selfpose.annotate.records import StageRecord
 from selfpose.config import AnnotateConfig, load_config
@@ -32,7 +34,7 @@ from tasks.annotate import (
     local_icp_task,
     select_task,
 )
-from tasks.caching import content_cache_key, run_task
+from tasks.caching import content_cache_key, run_task, scene_token
 
 
 def _slug(s: str) -> str:
@@ -44,14 +46,22 @@ def annotate_config(config_path: str | Path | None) -> AnnotateConfig:
     return load_config(config_path).annotate
 
 
-@task(name="annotate-summary", cache_key_fn=content_cache_key(["annotate", "io", "metrics.py", "geometry.py"],
-                                                             dirs={"scene_dir", "models_dir"}),
-      persist_result=True, retries=0)
+_SUMMARY_BASE_KEY = content_cache_key(["annotate", "io", "metrics.py", "geometry.py"], dirs={"models_dir"})
+
+
+def _summary_key(context: TaskRunContext, parameters: dict[str, Any]) -> str:
+    """The summary reads only the scene's JSON files (scene_gt, scene_gt_info): key the scene
+    by :func:`tasks.caching.scene_token`, not by the bytes of all its images."""
+    base = _SUMMARY_BASE_KEY(context, parameters)
+    return hashlib.sha256(f"{base};{scene_token(parameters['scene_dir'])}".encode()).hexdigest()
+
+
+@task(name="annotate-summary", cache_key_fn=_summary_key, persist_result=True, retries=0)
 def summary_task(records: list[dict], labels: dict, scene_dir: str, models_dir: str, store_root: str,
                  extra: dict, seed: int) -> dict:
     """The timings table and the summary of a run from its stage records (accuracy against
     the scene's scene_gt.json when it has one), with its Markdown. Cached like the stages:
-    a re-run whose stages all come from the cache loads no model and no mesh library."""
+    a re-run whose stages all come from the cache prepares no models for it."""
     from selfpose.annotate.modelset import prepare_models
     from selfpose.annotate.summary import build_summary, summary_markdown, write_timings
 

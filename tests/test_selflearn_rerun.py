@@ -31,6 +31,20 @@ def test_round_flow_module_does_not_load_torch() -> None:
     assert _loaded_after("import flows.self_learning_round", ("torch", "matplotlib", "mujoco")) == []
 
 
+def test_scene_token_follows_the_json_files_and_the_image_sizes(tmp_path: Path) -> None:
+    from tasks.caching import scene_token
+
+    (tmp_path / "rgb").mkdir()
+    (tmp_path / "rgb" / "000000.png").write_bytes(b"x" * 10)
+    (tmp_path / "scene_gt.json").write_text('{"0": []}')
+    t0 = scene_token(tmp_path)
+    assert scene_token(tmp_path) == t0
+    (tmp_path / "scene_gt.json").write_text('{"0": [], "1": []}')
+    t1 = scene_token(tmp_path)
+    (tmp_path / "rgb" / "000000.png").write_bytes(b"x" * 11)
+    assert len({t0, t1, scene_token(tmp_path)}) == 3
+
+
 def test_champion_checkpoint_is_copied_as_logged_and_left_alone_when_unchanged(mlflow_uri: str,
                                                                                tmp_path: Path) -> None:
     import torch
