@@ -158,9 +158,10 @@ class AnnotateConfig(Strict):
     odometry_max_width: int = Field(320, ge=32, description="odometry images are subsampled to at most this width")
     odometry_iterations: tuple[int, ...] = Field((10, 6, 4), description="per pyramid level, coarse last")
     odometry_max_depth_m: float = Field(4.0, gt=0)
-    odometry_max_motion_m: float = Field(
-        0.08, gt=0, description="a step farther than this from the constant-velocity prediction is a failed "
-        "odometry (retried against the frame before, then lost track)")
+    odometry_max_motion_m: float = Field(0.3, gt=0, description="larger frame-to-frame motion: lost track")
+    odometry_max_deviation_m: float = Field(
+        0.08, gt=0, description="a step farther than this from the constant-velocity prediction has failed "
+        "(retried against the frame before, then lost track)")
     odometry_min_fitness: float = Field(0.3, ge=0, le=1, description="lower overlap: lost track")
     loop_closure_stride: int = Field(10, ge=1, description="keyframe spacing for loop-closure candidates")
     loop_closure_min_gap: int = Field(30, ge=2, description="frames apart for a loop-closure edge")

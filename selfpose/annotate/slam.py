@@ -87,10 +87,13 @@ def prepare_odometry_frame(f: Frame, scale: int) -> OdoFrame:
 
 
 def odometry(
-    src: OdoFrame, dst: OdoFrame, init: NDArray[np.float64], cfg: AnnotateConfig, with_information: bool = True
+    src: OdoFrame, dst: OdoFrame, init: NDArray[np.float64], cfg: AnnotateConfig, with_information: bool = True,
+    predicted: bool = False,
 ) -> tuple[NDArray[np.float64] | None, float, NDArray[np.float64] | None, str]:
     """RGB-D odometry of ``src`` into ``dst``: (T_dst_src or None, fitness, (6, 6) information
-    (None when not ``with_information``: see :func:`odometry_information`), failure reason or "")."""
+    (None when not ``with_information``: see :func:`odometry_information`), failure reason or "").
+    ``predicted``: ``init`` is a constant-velocity prediction, and a result farther from it
+    than ``cfg.odometry_max_deviation_m`` has failed."""
     crit = [odo.OdometryConvergenceCriteria(n) for n in cfg.odometry_iterations]
     try:
         res = odo.rgbd_odometry_multi_scale(
@@ -107,6 +110,9 @@ def odometry(
         return None, fit, None, f"odometry overlap {fit:.2f} < {cfg.odometry_min_fitness}"
     if np.linalg.norm(T[:3, 3] - init[:3, 3]) > cfg.odometry_max_motion_m:
         return None, fit, None, f"implausible motion {np.linalg.norm(T[:3, 3]):.2f} m"
+    if predicted and np.linalg.norm(T[:3, 3] - init[:3, 3]) > cfg.odometry_max_deviation_m:
+        return None, fit, None, (f"{np.linalg.norm(T[:3, 3] - init[:3, 3]):.2f} m from the constant-velocity "
+                                 "prediction")
     return T, fit, odometry_information(src, dst, T, cfg) if with_information else None, ""
 
 
@@ -142,7 +148,8 @@ def slam_track(frames: Sequence[Frame], cfg: AnnotateConfig,
 class Chain:
     """Frame-to-frame odometry over a run of frames: ``poses`` relative to the run's first
     frame, ``fitness``, ``lost`` reasons, ``edges`` (src, dst, T_dst_src, information
-    future, uncertain), ``tracked`` frame ids in order, and the last step's ``velocity``."""
+    future, uncertain), ``tracked`` frame ids in order, and the last step's ``velocity``
+    (``moving`` once it was measured)."""
 
     poses: dict[int, NDArray[np.float64]]
     fitness: dict[int, float]
@@ -150,6 +157,7 @@ class Chain:
     edges: list
     tracked: list[int]
     velocity: NDArray[np.float64]
+    moving: bool = False  # the velocity was measured (not the identity of a chain's start)
 
 
 def odometry_chain(ids: Sequence[int], odf: dict, cfg: AnnotateConfig, pool: ThreadPoolExecutor,
@@ -157,20 +165,22 @@ def odometry_chain(ids: Sequence[int], odf: dict, cfg: AnnotateConfig, pool: Thr
     """Track ``ids`` in order from the first one (identity), constant-velocity starts (from
     ``velocity``, T_prev_cam of one step, at first); a failed step is retried against the
     tracked frame before, then the frame is lost."""
-    c = Chain({ids[0]: np.eye(4)}, {ids[0]: 1.0}, {}, [], [ids[0]], np.eye(4) if velocity is None else velocity)
+    c = Chain({ids[0]: np.eye(4)}, {ids[0]: 1.0}, {}, [], [ids[0]], np.eye(4) if velocity is None else velocity,
+              velocity is not None)
     index = {fid: k for k, fid in enumerate(ids)}
     for k, fid in enumerate(ids[1:], start=1):
         reason = ""
         for prev in c.tracked[-1:-3:-1]:  # the last tracked frame, then the one before
             steps = k - index[prev]  # constant velocity over the frames between
             init = np.linalg.matrix_power(invert_transform(c.velocity), steps)
-            T, fit, _, reason = odometry(odf[fid], odf[prev], init, cfg, with_information=False)
+            T, fit, _, reason = odometry(odf[fid], odf[prev], init, cfg, with_information=False,
+                                         predicted=c.moving)
             if T is not None:
                 c.poses[fid] = c.poses[prev] @ T
                 c.fitness[fid] = fit
                 c.edges.append((fid, prev, T, pool.submit(odometry_information, odf[fid], odf[prev], T, cfg), False))
                 if steps == 1:
-                    c.velocity = invert_transform(T)
+                    c.velocity, c.moving = invert_transform(T), True
                 c.tracked.append(fid)
                 break
         else:
@@ -186,13 +196,13 @@ def join_chains(a: Chain, b: Chain, odf: dict, cfg: AnnotateConfig, pool: Thread
     first = b.tracked[0]
     for back, prev in enumerate(a.tracked[-1:-3:-1]):
         init = np.linalg.matrix_power(invert_transform(a.velocity), back + 1)
-        T, fit, _, _ = odometry(odf[first], odf[prev], init, cfg, with_information=False)
+        T, fit, _, _ = odometry(odf[first], odf[prev], init, cfg, with_information=False, predicted=a.moving)
         if T is not None:
             T_w_b = a.poses[prev] @ T
             edge = (first, prev, T, pool.submit(odometry_information, odf[first], odf[prev], T, cfg), False)
             return Chain(a.poses | {f: T_w_b @ P for f, P in b.poses.items()},
                          a.fitness | b.fitness | {first: fit}, a.lost | b.lost, a.edges + [edge] + b.edges,
-                         a.tracked + b.tracked, b.velocity)
+                         a.tracked + b.tracked, b.velocity, b.moving)
     return None
 
 
@@ -247,10 +257,11 @@ def _slam_track(frames: Sequence[Frame], cfg: AnnotateConfig, pool: ThreadPoolEx
 def odometry_chain_from(a: Chain, ids: Sequence[int], odf: dict, cfg: AnnotateConfig,
                         pool: ThreadPoolExecutor) -> Chain:
     """``a`` continued over ``ids`` sequentially (the fall-back when two chains do not join)."""
-    b = odometry_chain([a.tracked[-1], *ids], odf, cfg, pool, velocity=a.velocity)
+    b = odometry_chain([a.tracked[-1], *ids], odf, cfg, pool, velocity=a.velocity if a.moving else None)
     T = a.poses[a.tracked[-1]]
     return Chain(a.poses | {f: T @ P for f, P in b.poses.items()}, a.fitness | {f: v for f, v in b.fitness.items()
-                 if f != a.tracked[-1]}, a.lost | b.lost, a.edges + b.edges, a.tracked + b.tracked[1:], b.velocity)
+                 if f != a.tracked[-1]}, a.lost | b.lost, a.edges + b.edges, a.tracked + b.tracked[1:], b.velocity,
+                 b.moving)
 
 
 def optimise_pose_graph(
