@@ -190,6 +190,8 @@ class AnnotateConfig(Strict):
     global_registration_iterations: int = Field(20000, gt=0, description="RANSAC hypotheses of the fallback")
     global_registration_plane_m: float = Field(0.01, gt=0, description="floor-plane distance of the fallback")
     global_registration_cluster_m: float = Field(0.03, gt=0, description="DBSCAN radius of the fallback")
+    min_instance_views: int = Field(
+        3, ge=1, description="an object instance in fewer consensus views is a false detection, rejected")
     graph_min_fitness: float = Field(0.2, ge=0, le=1, description="instances below this skip the pose graph")
     graph_rounds: int = Field(2, ge=1, description="pose-graph rounds (observations re-predicted each round)")
     graph_reregister: bool = Field(False, description="Eq. 2 again on the re-fused cloud after the graph")
@@ -199,6 +201,11 @@ class AnnotateConfig(Strict):
     graph_first_seg_distance_m: float = Field(0.05, gt=0, description="first round (unrefined cameras)")
     graph_first_icp_thresholds_m: tuple[float, ...] = Field((0.04, 0.015, 0.006))
     graph_icp_iterations: int = Field(5, ge=1)
+    graph_rescue_fitness_ratio: float = Field(
+        0.9, ge=0, le=1, description="first round: an observation below this x the median fitness so far is "
+        "redone from the frame's local ICP poses (the fittest is kept); 0 = never")
+    graph_rescue_min_gain: float = Field(
+        0.05, ge=0, le=1, description="a rescue observation replaces the first one only if its fitness is higher by this")
     graph_drift_chunk: int = Field(
         8, ge=0, description="first round: frames observed in order this many at a time, each chunk predicted "
         "from the camera correction of the chunks before (follows track drift); 0 = all from the raw track")

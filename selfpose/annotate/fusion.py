@@ -239,7 +239,9 @@ def run_fusion(
             pcd = fuse_views(views_pts, cams, cfg)
             n_pts = len(pcd.points)
             reason, T_final, fit, rmse = "", T_first, 0.0, float("nan")
-            if n_pts < cfg.icp_min_points:
+            if int(inl.sum()) < cfg.min_instance_views:
+                reason = f"seen in {int(inl.sum())} views (< {cfg.min_instance_views}): a false detection"
+            elif n_pts < cfg.icp_min_points:
                 reason = f"too few fused points ({n_pts})"
             else:
                 T_final, fit, rmse = register_model(pcd, model, T_first, cfg)
@@ -284,10 +286,14 @@ def run_fusion(
     if cfg.object_pose_graph and graph_in and len(cams) > 1:
         frames = ordered_map(lambda fid: frame_cache.get(fid) or load_frame(rows_f[fid], cfg, with_rgb=False),
                              sorted(cams), cfg.workers)
-        od = odometry_frames_of(frames, cfg)
+        od, infos = odometry_frames_of(frames, cfg), {}
+        priors: dict[int, list] = {}  # the converged local ICP poses: rescue starts independent of the track
+        for r in loc:
+            priors.setdefault(int(r["frame_id"]), []).append(transform_from_list(r["T_cam_obj"]))
         for k in range(cfg.graph_rounds):
             cams_refined, objs, obs = refine_with_objects(frames, cams_refined, graph_in, cfg, wide=k == 0,
-                                                          odometry_frames=od, motion_weight=motion_weight)
+                                                          odometry_frames=od, motion_weight=motion_weight,
+                                                          motion_information_cache=infos, priors=priors)
             graph_in = [(i, m, objs[i]) for i, m, _ in graph_in]
         n_obs = len(obs)
         for g in pose_rows:

@@ -105,17 +105,22 @@ def refine_with_objects(
     wide: bool = False,
     odometry_frames: Mapping[int, OdoFrame] | None = None,
     motion_weight: float = 1.0,
+    motion_information_cache: dict | None = None,
+    priors: Mapping[int, Sequence[NDArray[np.float64]]] | None = None,
 ) -> tuple[dict[int, NDArray[np.float64]], dict[int, NDArray[np.float64]], list[Observation]]:
     """Optimise cameras and objects jointly. ``objects``: (instance, model, T_world_obj).
     ``odometry_frames``: the frames prepared for odometry (:func:`odometry_frames_of`), reused
     across rounds; prepared here when None. ``motion_weight`` scales the camera-motion edges'
-    information (how far the track's relative motion is trusted). Returns (cameras {frame_id: T_world_cam},
+    information (how far the track's relative motion is trusted). ``motion_information_cache``:
+    a dict that keeps the motion edges' information matrices from the first call for the
+    later rounds (the cameras move millimetres between rounds). ``priors`` {frame_id:
+    [T_cam_obj]}: the first round's rescue starts (see :func:`follow_drift`). Returns (cameras {frame_id: T_world_cam},
     objects {instance: T_world_obj}, the observations used)."""
     fr = [f for f in frames if f.frame_id in cams]
     if len(fr) < 2 or not objects:
         return dict(cams), {i: T for i, _, T in objects}, []
     if wide and cfg.graph_drift_chunk > 0:
-        obs, start = observe_following_drift(fr, cams, objects, cfg)
+        obs, start = follow_drift(fr, cams, objects, cfg, priors)
     else:
         obs, start = observe_all(fr, cams, objects, cfg, wide), dict(cams)
     if not obs:
@@ -132,9 +137,13 @@ def refine_with_objects(
         pg.nodes.append(reg.PoseGraphNode(T_wo))
     pairs = list(zip(fr[:-1], fr[1:], strict=True))
     rel = [invert_transform(cams[a.frame_id]) @ cams[b.frame_id] for a, b in pairs]
-    with open3d_single_threaded():
-        infos = ordered_map(lambda k: motion_information(od[pairs[k][0].frame_id], od[pairs[k][1].frame_id],
-                                                         rel[k], cfg), range(len(pairs)), cfg.workers)
+    infos = motion_information_cache.get("infos") if motion_information_cache is not None else None
+    if infos is None or len(infos) != len(pairs):
+        with open3d_single_threaded():
+            infos = ordered_map(lambda k: motion_information(od[pairs[k][0].frame_id], od[pairs[k][1].frame_id],
+                                                             rel[k], cfg), range(len(pairs)), cfg.workers)
+        if motion_information_cache is not None:
+            motion_information_cache["infos"] = infos
     for (a, b), T_ab, info in zip(pairs, rel, infos, strict=True):
         pg.edges.append(reg.PoseGraphEdge(index[b.frame_id], index[a.frame_id], T_ab,
                                           info * motion_weight, uncertain=False))
@@ -185,38 +194,74 @@ def camera_correction(obs: Sequence[Observation], cams: Mapping[int, NDArray[np.
     return make_transform(average_rotations(Cs[:, :3, :3]), np.median(Cs[:, :3, 3], axis=0))
 
 
-def observe_following_drift(
+def moved_m(o: Observation, T_world_cam: NDArray[np.float64], objects: Mapping[int, NDArray[np.float64]]) -> float:
+    """How far (metres) observation ``o`` moved its object's centre from the prediction at ``T_world_cam``."""
+    T_pred = invert_transform(T_world_cam) @ objects[o.instance]
+    return float(np.linalg.norm(o.T_cam_obj[:3, 3] - T_pred[:3, 3]))
+
+
+def follow_drift(
     frames: Sequence[Frame],
     cams: Mapping[int, NDArray[np.float64]],
     objects: Sequence[tuple[int, PreparedModel, NDArray[np.float64]]],
     cfg: AnnotateConfig,
+    priors: Mapping[int, Sequence[NDArray[np.float64]]] | None = None,
 ) -> tuple[list[Observation], dict[int, NDArray[np.float64]]]:
-    """First-round observations that follow the drift of the camera track.
+    """First-round observations of ``frames``, in order, following the track's drift.
 
-    Frames are observed in order, ``cfg.graph_drift_chunk`` at a time (those on
-    ``cfg.workers`` threads); each chunk is predicted from its cameras corrected by the
-    correction measured on the chunks before (:func:`camera_correction`), so a track that
-    drifts centimetres from the object over the sequence stays inside the ICP's capture
-    range; each chunk's correction comes from its later half (the frames after a jump of
-    the track). Returns the
-    observations and the corrected cameras (the graph's start)."""
+    Frames are observed ``cfg.graph_drift_chunk`` at a time (those on ``cfg.workers``
+    threads); each chunk is predicted from its cameras corrected by the correction measured
+    on the chunks before (:func:`camera_correction`), so a track that drifts centimetres
+    from the object over the sequence stays inside the ICP's capture range; each chunk's
+    correction comes from its later half (the frames after a jump of the track).
+
+    An observation whose fitness falls below ``cfg.graph_rescue_fitness_ratio`` x the median
+    fitness so far has slid into a wrong minimum (and would drag the correction with it): the
+    frame is observed again from each of its ``priors`` (T_cam_obj estimates that do not
+    depend on the track, e.g. the local ICP's), and the fittest observation that keeps the
+    object within half its diameter of the prediction, and beats the first one's fitness by
+    ``cfg.graph_rescue_min_gain``, is kept. Returns the observations and
+    the corrected cameras (the graph's start)."""
     T_wo = {i: T for i, _, T in objects}
     C = np.eye(4)
     obs: list[Observation] = []
     start: dict[int, NDArray[np.float64]] = {}
+    fits: list[float] = []
+
+    def observe_frame(f: Frame, C: NDArray[np.float64], ref: float | None) -> list[Observation]:
+        T_wc = C @ cams[f.frame_id]
+        got = {o.instance: o for o in frame_observations(f, T_wc, objects, cfg, True)}
+        cands = (priors or {}).get(f.frame_id, ())
+        for i, m, _ in objects:
+            o = got.get(i)
+            if not cands or ref is None or (o is not None and o.fitness >= cfg.graph_rescue_fitness_ratio * ref):
+                continue
+            for T_co in cands:
+                r = observe(f, m, m.indexed, T_co, cfg, False)
+                if r is None or (o is not None and r[1] <= o.fitness + cfg.graph_rescue_min_gain):
+                    continue
+                new = Observation(f.frame_id, i, *r)
+                if moved_m(new, T_wc, T_wo) < 0.5 * m.model.diameter_m:
+                    o = new
+            if o is not None:
+                got[i] = o
+        return [got[i] for i, _, _ in objects if i in got]
+
     n = cfg.graph_drift_chunk
     for k in range(0, len(frames), n):
         part = frames[k:k + n]
+        ref = float(np.median(fits)) if fits else None
         with open3d_single_threaded():
-            got = ordered_map(lambda f, C=C: frame_observations(f, C @ cams[f.frame_id], objects, cfg, True),
-                              part, cfg.workers)
+            got = ordered_map(lambda f, C=C, ref=ref: observe_frame(f, C, ref), part, cfg.workers)
         for f in part:
             start[f.frame_id] = C @ cams[f.frame_id]
         latest = [o for per_frame in got[len(got) // 2:] for o in per_frame]
         C_new = camera_correction(latest or [o for per_frame in got for o in per_frame], cams, T_wo)
         if C_new is not None:
             C = C_new
-        obs += [o for per_frame in got for o in per_frame]
+        mine = [o for per_frame in got for o in per_frame]
+        fits += [o.fitness for o in mine]
+        obs += mine
     return obs, start
 
 
