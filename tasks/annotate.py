@@ -14,11 +14,11 @@ from __future__ import annotations
 
 from prefect import task
 
-from selfpose.annotate import boxes, collect, fusion, icp, initial_pose, labels, select, slam
-from selfpose.annotate.modelset import prepare_models
 from selfpose.config import AnnotateConfig
-from selfpose.io.bop import read_scene_gt
 from tasks.caching import content_cache_key
+
+# The stage modules (Open3D, SciPy, the renderer) are imported inside the tasks: a stage
+# whose result comes from the cache never loads them.
 
 CONTENT_DIRS = {"scene_dir", "models_dir"}
 CONTENT_FILES = {"boxes_file", "init_poses_file", "selection_file", "pose_checkpoint", "detector_checkpoint"}
@@ -28,10 +28,14 @@ stage_cache_key = content_cache_key(["annotate", "pose", "selflearn", "io", "ren
 
 
 def _models(models_dir: str, cfg: AnnotateConfig):
+    from selfpose.annotate.modelset import prepare_models
+
     return prepare_models(models_dir, cfg.icp_model_points, cfg.seed)
 
 
 def _init(init_poses_file: str | None):
+    from selfpose.io.bop import read_scene_gt
+
     return read_scene_gt(init_poses_file) if init_poses_file else None
 
 
@@ -50,6 +54,8 @@ STAGE = dict(cache_key_fn=stage_cache_key, persist_result=True, retries=0)
 @task(name="annotate-1-collect", **STAGE)
 def collect_task(scene_dir: str, store_root: str, cfg: AnnotateConfig) -> dict:
     """Stage 1: frames table of the scene."""
+    from selfpose.annotate import collect
+
     return collect.run_collect(scene_dir, store_root, cfg).to_json()
 
 
@@ -58,6 +64,8 @@ def boxes_task(frames: dict, store_root: str, cfg: AnnotateConfig, models_dir: s
                boxes_file: str | None = None, init_poses_file: str | None = None,
                pose_checkpoint: str | None = None, detector_checkpoint: str | None = None) -> dict:
     """Stage 2: detections from a boxes file, the trained detector or the initial poses."""
+    from selfpose.annotate import boxes
+
     learned = None if init_poses_file or boxes_file else _learned(pose_checkpoint, detector_checkpoint)
     return boxes.run_boxes(frames["path"], store_root, cfg, _models(models_dir, cfg), boxes_file=boxes_file,
                            init_poses=_init(init_poses_file), detector=learned).to_json()
@@ -68,6 +76,8 @@ def initial_pose_task(frames: dict, detections: dict, store_root: str, cfg: Anno
                       init_poses_file: str | None = None, pose_checkpoint: str | None = None,
                       detector_checkpoint: str | None = None) -> dict:
     """Stage 3: initial poses and masks (given, or from the trained 6DPoseCNN)."""
+    from selfpose.annotate import initial_pose
+
     learned = None if init_poses_file else _learned(pose_checkpoint, detector_checkpoint)
     return initial_pose.run_initial_pose(frames["path"], detections["path"], store_root, cfg,
                                          _models(models_dir, cfg), init_poses=_init(init_poses_file),
@@ -77,6 +87,8 @@ def initial_pose_task(frames: dict, detections: dict, store_root: str, cfg: Anno
 @task(name="annotate-4-select", **STAGE)
 def select_task(predictions: dict, store_root: str, cfg: AnnotateConfig, selection_file: str | None = None) -> dict:
     """Stage 4: automatic selection with the manual override."""
+    from selfpose.annotate import select
+
     return select.run_select(predictions["path"], store_root, cfg, selection_file).to_json()
 
 
@@ -84,6 +96,8 @@ def select_task(predictions: dict, store_root: str, cfg: AnnotateConfig, selecti
 def local_icp_task(frames: dict, predictions: dict, selection: dict, store_root: str, cfg: AnnotateConfig,
                    models_dir: str) -> dict:
     """Stage 5: local ICP (Eq. 1)."""
+    from selfpose.annotate import icp
+
     return icp.run_local_icp(frames["path"], predictions["path"], selection["path"], store_root, cfg,
                              _models(models_dir, cfg)).to_json()
 
@@ -91,6 +105,8 @@ def local_icp_task(frames: dict, predictions: dict, selection: dict, store_root:
 @task(name="annotate-6a-camera-poses", **STAGE)
 def camera_poses_task(frames: dict, store_root: str, cfg: AnnotateConfig, source: str) -> dict:
     """Stage 6a: camera poses (device or SLAM), refined against the scene map."""
+    from selfpose.annotate import slam
+
     return slam.run_camera_poses(frames["path"], store_root, cfg, source).to_json()
 
 
@@ -98,6 +114,8 @@ def camera_poses_task(frames: dict, store_root: str, cfg: AnnotateConfig, source
 def fusion_task(frames: dict, predictions: dict, local_icp: dict, camera_poses: dict, store_root: str,
                 out_dir: str, cfg: AnnotateConfig, models_dir: str) -> dict:
     """Stage 6b: fused cloud and global pose (Eq. 2)."""
+    from selfpose.annotate import fusion
+
     return fusion.run_fusion(frames["path"], predictions["path"], local_icp["path"], camera_poses["path"],
                              store_root, out_dir, cfg, _models(models_dir, cfg)).to_json()
 
@@ -106,5 +124,7 @@ def fusion_task(frames: dict, predictions: dict, local_icp: dict, camera_poses: 
 def labels_task(frames: dict, camera_poses: dict, global_pose: dict, local_icp: dict, store_root: str,
                 out_dir: str, cfg: AnnotateConfig, models_dir: str) -> dict:
     """Stage 7: per-view labels (Eq. 3) and the BOP label files."""
+    from selfpose.annotate import labels
+
     return labels.run_labels(frames["path"], camera_poses["path"], global_pose["path"], local_icp["path"],
                              store_root, out_dir, cfg, _models(models_dir, cfg)).to_json()

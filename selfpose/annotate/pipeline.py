@@ -8,21 +8,10 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from selfpose.annotate.boxes import run_boxes
-from selfpose.annotate.collect import run_collect
-from selfpose.annotate.fusion import run_fusion
-from selfpose.annotate.icp import run_local_icp
-from selfpose.annotate.initial_pose import run_initial_pose
-from selfpose.annotate.labels import run_labels
-from selfpose.annotate.modelset import prepare_models
 from selfpose.annotate.protocols import BoxDetector, PosePredictor
 from selfpose.annotate.records import StageRecord
-from selfpose.annotate.select import run_select
-from selfpose.annotate.slam import run_camera_poses
-from selfpose.annotate.summary import build_summary, write_timings
 from selfpose.config import AnnotateConfig
 from selfpose.errors import InputError
-from selfpose.io.bop import read_scene_gt
 from selfpose.io.files import atomic_write_json
 
 
@@ -75,6 +64,19 @@ def run_annotation(
 ) -> dict:
     """Stages 1-7 on one scene; writes labels, tables, fused cloud and summary.json into
     ``inputs.out_dir`` and returns the summary dict."""
+    # the stages' modules (Open3D, SciPy, the renderer) load here, not with AnnotateInputs
+    from selfpose.annotate.boxes import run_boxes
+    from selfpose.annotate.collect import run_collect
+    from selfpose.annotate.fusion import run_fusion
+    from selfpose.annotate.icp import run_local_icp
+    from selfpose.annotate.initial_pose import run_initial_pose
+    from selfpose.annotate.labels import run_labels
+    from selfpose.annotate.modelset import prepare_models
+    from selfpose.annotate.select import run_select
+    from selfpose.annotate.slam import run_camera_poses
+    from selfpose.annotate.summary import build_summary, write_timings
+    from selfpose.io.bop import read_scene_gt
+
     inputs.check()
     t_start = time.perf_counter()
     out, st = Path(inputs.out_dir), store_root(inputs.out_dir)

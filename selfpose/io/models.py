@@ -8,13 +8,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import open3d as o3d
 from numpy.typing import NDArray
 
 from selfpose.errors import InputError
 from selfpose.io.files import atomic_write_bytes, atomic_write_json, read_json
+
+if TYPE_CHECKING:
+    import open3d as o3d
 
 MM_PER_M = 1000.0
 # A BOP model's extent in millimetres must lie in this range; outside it the file is
@@ -52,6 +55,8 @@ class ObjectModel:
 
     def to_open3d(self) -> o3d.geometry.TriangleMesh:
         """An Open3D legacy mesh of this model (metres, object frame)."""
+        import open3d as o3d
+
         mesh = o3d.geometry.TriangleMesh(
             o3d.utility.Vector3dVector(self.vertices), o3d.utility.Vector3iVector(self.faces)
         )
@@ -88,6 +93,8 @@ def model_path(models_dir: str | Path, obj_id: int) -> Path:
 
 def mesh_diameter(vertices: NDArray[np.float64]) -> float:
     """Largest distance between two vertices (metres), exact on the convex hull."""
+    import open3d as o3d
+
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(vertices))
     try:
         hull, _ = pcd.compute_convex_hull()
@@ -105,6 +112,8 @@ def read_mesh_file(path: str | Path, units_per_m: float = MM_PER_M) -> tuple[NDA
     checked: a file whose size in millimetres is implausible is rejected with a clear
     :class:`InputError` that suggests the likely units.
     """
+    import open3d as o3d
+
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "model file not found")
@@ -134,6 +143,8 @@ def read_mesh_file(path: str | Path, units_per_m: float = MM_PER_M) -> tuple[NDA
 
 def vertex_normals(vertices: NDArray[np.float64], faces: NDArray[np.int32]) -> NDArray[np.float64]:
     """(N, 3) area-weighted unit vertex normals."""
+    import open3d as o3d
+
     mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(faces))
     mesh.compute_vertex_normals()
     return np.asarray(mesh.vertex_normals, dtype=np.float64)
@@ -218,6 +229,8 @@ def models_info_entry(model: ObjectModel) -> dict:
 def save_model(models_dir: str | Path, model: ObjectModel) -> Path:
     """Write ``obj_NNNNNN.ply`` in millimetres (binary, vertex colours and normals) and
     add/replace its entry in ``models_info.json``. Both writes are atomic."""
+    import open3d as o3d
+
     models_dir = Path(models_dir)
     models_dir.mkdir(parents=True, exist_ok=True)
     path = model_path(models_dir, model.obj_id)
