@@ -220,8 +220,10 @@ def follow_drift(
     frame is observed again from each of its ``priors`` (T_cam_obj estimates that do not
     depend on the track, e.g. the local ICP's), and the fittest observation that keeps the
     object within half its diameter of the prediction, and beats the first one's fitness by
-    ``cfg.graph_rescue_min_gain``, is kept. Returns the observations and
-    the corrected cameras (the graph's start)."""
+    ``cfg.graph_rescue_min_gain``, is kept. The first chunk is also observed from the
+    correction that the priors imply (the track may start far from the objects' first
+    estimate), and that start is kept if its median fitness is higher by that gain.
+    Returns the observations and the corrected cameras (the graph's start)."""
     T_wo = {i: T for i, _, T in objects}
     C = np.eye(4)
     obs: list[Observation] = []
@@ -247,12 +249,26 @@ def follow_drift(
                 got[i] = o
         return [got[i] for i, _, _ in objects if i in got]
 
+    def observe_chunk(part: Sequence[Frame], C: NDArray[np.float64], ref: float | None) -> list[list[Observation]]:
+        with open3d_single_threaded():
+            return ordered_map(lambda f: observe_frame(f, C, ref), part, cfg.workers)
+
+    def median_fitness(got: list[list[Observation]]) -> float:
+        return float(np.median([o.fitness for per_frame in got for o in per_frame] or [0.0]))
+
     n = cfg.graph_drift_chunk
     for k in range(0, len(frames), n):
         part = frames[k:k + n]
         ref = float(np.median(fits)) if fits else None
-        with open3d_single_threaded():
-            got = ordered_map(lambda f, C=C, ref=ref: observe_frame(f, C, ref), part, cfg.workers)
+        got = observe_chunk(part, C, ref)
+        if k == 0 and priors:  # the track may start far from the objects' estimate: try the priors' correction
+            first = objects[0][0]
+            guess = camera_correction([Observation(f.frame_id, first, T, 0.0, 0.0, np.eye(6)) for f in part
+                                       for T in priors.get(f.frame_id, ())], cams, T_wo)
+            if guess is not None:
+                other = observe_chunk(part, guess, ref)
+                if median_fitness(other) > median_fitness(got) + cfg.graph_rescue_min_gain:
+                    C, got = guess, other
         for f in part:
             start[f.frame_id] = C @ cams[f.frame_id]
         latest = [o for per_frame in got[len(got) // 2:] for o in per_frame]
