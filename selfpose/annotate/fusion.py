@@ -31,9 +31,10 @@ from selfpose.annotate.global_registration import (
 from selfpose.annotate.icp import multiscale_icp, point_to_plane_quality
 from selfpose.annotate.masks import decode_mask
 from selfpose.annotate.modelset import PreparedModel
-from selfpose.annotate.objectgraph import odometry_frames_of, refine_with_objects
+from selfpose.annotate.objectgraph import refine_with_objects
 from selfpose.annotate.records import StageRecord
 from selfpose.annotate.registration import open3d_single_threaded, ordered_map
+from selfpose.annotate.slam import prepare_odometry_frames
 from selfpose.camera import backproject_depth
 from selfpose.config import AnnotateConfig
 from selfpose.geometry import (
@@ -286,7 +287,7 @@ def run_fusion(
     if cfg.object_pose_graph and graph_in and len(cams) > 1:
         frames = ordered_map(lambda fid: frame_cache.get(fid) or load_frame(rows_f[fid], cfg, with_rgb=False),
                              sorted(cams), cfg.workers)
-        od, infos = odometry_frames_of(frames, cfg), {}
+        od, infos = prepare_odometry_frames(frames, cfg), {}
         priors: dict[int, list] = {}  # the converged local ICP poses: rescue starts independent of the track
         for r in loc:
             priors.setdefault(int(r["frame_id"]), []).append(transform_from_list(r["T_cam_obj"]))

@@ -33,12 +33,11 @@ from selfpose.annotate.registration import (
     ordered_map,
     point_to_plane_icp,
 )
-from selfpose.annotate.slam import OdoFrame, prepare_odometry_frame
+from selfpose.annotate.slam import OdoFrame, odometry_information, prepare_odometry_frames
 from selfpose.camera import backproject_depth
 from selfpose.config import AnnotateConfig
 from selfpose.geometry import average_rotations, invert_transform, make_transform
 
-odo = o3d.t.pipelines.odometry
 reg = o3d.pipelines.registration
 
 
@@ -86,17 +85,6 @@ def observe(f: Frame, model: PreparedModel, target: IndexedTarget, T_pred: NDArr
     return T_co, fit, rmse, information_matrix(src) * cfg.graph_object_weight
 
 
-def motion_information(a: OdoFrame, b: OdoFrame, T_ab: NDArray[np.float64], cfg: AnnotateConfig
-                       ) -> NDArray[np.float64]:
-    """(6, 6) information of the camera-motion edge b -> a (``T_ab`` = T_cam_a_cam_b) from the
-    two depth images (Open3D); 100 x identity where Open3D cannot compute it."""
-    try:
-        return odo.compute_odometry_information_matrix(b.depth, a.depth, b.K, o3d.core.Tensor(T_ab), 0.02, 1.0,
-                                                       cfg.odometry_max_depth_m).numpy().astype(np.float64)
-    except RuntimeError:
-        return np.eye(6) * 100.0
-
-
 def refine_with_objects(
     frames: Sequence[Frame],
     cams: Mapping[int, NDArray[np.float64]],
@@ -109,7 +97,7 @@ def refine_with_objects(
     priors: Mapping[int, Sequence[NDArray[np.float64]]] | None = None,
 ) -> tuple[dict[int, NDArray[np.float64]], dict[int, NDArray[np.float64]], list[Observation]]:
     """Optimise cameras and objects jointly. ``objects``: (instance, model, T_world_obj).
-    ``odometry_frames``: the frames prepared for odometry (:func:`odometry_frames_of`), reused
+    ``odometry_frames``: the frames prepared for odometry (:func:`~selfpose.annotate.slam.prepare_odometry_frames`), reused
     across rounds; prepared here when None. ``motion_weight`` scales the camera-motion edges'
     information (how far the track's relative motion is trusted). ``motion_information_cache``:
     a dict that keeps the motion edges' information matrices from the first call for the
@@ -125,7 +113,7 @@ def refine_with_objects(
         obs, start = observe_all(fr, cams, objects, cfg, wide), dict(cams)
     if not obs:
         return dict(cams), {i: T for i, _, T in objects}, []
-    od = odometry_frames if odometry_frames is not None else odometry_frames_of(fr, cfg)
+    od = odometry_frames if odometry_frames is not None else prepare_odometry_frames(fr, cfg)
     pg = reg.PoseGraph()
     index = {}
     for f in fr:
@@ -140,8 +128,9 @@ def refine_with_objects(
     infos = motion_information_cache.get("infos") if motion_information_cache is not None else None
     if infos is None or len(infos) != len(pairs):
         with open3d_single_threaded():
-            infos = ordered_map(lambda k: motion_information(od[pairs[k][0].frame_id], od[pairs[k][1].frame_id],
-                                                             rel[k], cfg), range(len(pairs)), cfg.workers)
+            infos = ordered_map(lambda k: odometry_information(od[pairs[k][1].frame_id], od[pairs[k][0].frame_id],
+                                                               rel[k], cfg, fallback=100.0),
+                                range(len(pairs)), cfg.workers)
         if motion_information_cache is not None:
             motion_information_cache["infos"] = infos
     for (a, b), T_ab, info in zip(pairs, rel, infos, strict=True):
@@ -271,19 +260,11 @@ def follow_drift(
                     C, got = guess, other
         for f in part:
             start[f.frame_id] = C @ cams[f.frame_id]
+        mine = [o for per_frame in got for o in per_frame]
         latest = [o for per_frame in got[len(got) // 2:] for o in per_frame]
-        C_new = camera_correction(latest or [o for per_frame in got for o in per_frame], cams, T_wo)
+        C_new = camera_correction(latest or mine, cams, T_wo)
         if C_new is not None:
             C = C_new
-        mine = [o for per_frame in got for o in per_frame]
         fits += [o.fitness for o in mine]
         obs += mine
     return obs, start
-
-
-def odometry_frames_of(frames: Sequence[Frame], cfg: AnnotateConfig) -> dict[int, OdoFrame]:
-    """{frame_id: frame prepared for odometry} at the subsampling of ``cfg.odometry_max_width``."""
-    if not frames:
-        return {}
-    scale = max(1, int(np.ceil(frames[0].depth.shape[1] / cfg.odometry_max_width)))
-    return {f.frame_id: prepare_odometry_frame(f, scale) for f in frames}

@@ -86,6 +86,22 @@ def prepare_odometry_frame(f: Frame, scale: int) -> OdoFrame:
     return OdoFrame(f.frame_id, rgbd, depth, o3d.core.Tensor(K))
 
 
+def odometry_scale(f: Frame, cfg: AnnotateConfig) -> int:
+    """The integer subsampling that brings frame ``f`` to at most ``cfg.odometry_max_width``."""
+    return max(1, int(np.ceil(f.depth.shape[1] / cfg.odometry_max_width)))
+
+
+def prepare_odometry_frames(frames: Sequence[Frame], cfg: AnnotateConfig) -> dict[int, OdoFrame]:
+    """{frame_id: frame prepared for odometry} at the first frame's :func:`odometry_scale`,
+    prepared on ``cfg.workers`` threads."""
+    if not frames:
+        return {}
+    scale = odometry_scale(frames[0], cfg)
+    with open3d_single_threaded():
+        prepared = ordered_map(lambda f: prepare_odometry_frame(f, scale), frames, cfg.workers)
+    return {f.frame_id: p for f, p in zip(frames, prepared, strict=True)}
+
+
 def odometry(
     src: OdoFrame, dst: OdoFrame, init: NDArray[np.float64], cfg: AnnotateConfig, with_information: bool = True,
     predicted: bool = False,
@@ -108,23 +124,23 @@ def odometry(
         return None, fit, None, "odometry diverged"
     if fit < cfg.odometry_min_fitness:
         return None, fit, None, f"odometry overlap {fit:.2f} < {cfg.odometry_min_fitness}"
-    if np.linalg.norm(T[:3, 3] - init[:3, 3]) > cfg.odometry_max_motion_m:
+    deviation = float(np.linalg.norm(T[:3, 3] - init[:3, 3]))
+    if deviation > cfg.odometry_max_motion_m:
         return None, fit, None, f"implausible motion {np.linalg.norm(T[:3, 3]):.2f} m"
-    if predicted and np.linalg.norm(T[:3, 3] - init[:3, 3]) > cfg.odometry_max_deviation_m:
-        return None, fit, None, (f"{np.linalg.norm(T[:3, 3] - init[:3, 3]):.2f} m from the constant-velocity "
-                                 "prediction")
+    if predicted and deviation > cfg.odometry_max_deviation_m:
+        return None, fit, None, f"{deviation:.2f} m from the constant-velocity prediction"
     return T, fit, odometry_information(src, dst, T, cfg) if with_information else None, ""
 
 
-def odometry_information(src: OdoFrame, dst: OdoFrame, T_dst_src: NDArray[np.float64], cfg: AnnotateConfig
-                         ) -> NDArray[np.float64]:
+def odometry_information(src: OdoFrame, dst: OdoFrame, T_dst_src: NDArray[np.float64], cfg: AnnotateConfig,
+                         fallback: float = 1.0) -> NDArray[np.float64]:
     """(6, 6) information of the odometry edge ``src`` -> ``dst`` at ``T_dst_src`` (Open3D,
-    from the depth images); identity where Open3D cannot compute it."""
+    from the depth images); ``fallback`` x identity where Open3D cannot compute it."""
     try:
         info = odo.compute_odometry_information_matrix(
             src.depth, dst.depth, src.K, o3d.core.Tensor(T_dst_src), 0.02, 1.0, cfg.odometry_max_depth_m).numpy()
     except RuntimeError:
-        info = np.eye(6)
+        info = np.eye(6) * fallback
     return info.astype(np.float64)
 
 
@@ -212,9 +228,7 @@ def _slam_track(frames: Sequence[Frame], cfg: AnnotateConfig, pool: ThreadPoolEx
     With ``cfg.workers`` >= 2 the two halves of the sequence are tracked concurrently, then
     joined by one odometry step; sequentially from the first half's end if that fails or if
     the second half lost most of its frames (its first frame was bad)."""
-    scale = max(1, int(np.ceil(frames[0].depth.shape[1] / cfg.odometry_max_width)))
-    odf = dict(zip([f.frame_id for f in frames],
-                   ordered_map(lambda f: prepare_odometry_frame(f, scale), frames, cfg.workers), strict=True))
+    odf = prepare_odometry_frames(frames, cfg)
     ids = [f.frame_id for f in frames]
     done = [0]
 
@@ -371,7 +385,7 @@ def frame_to_frame_track(frames: Sequence[Frame], cfg: AnnotateConfig) -> Camera
     closure, no refinement): the baseline ``track-camera`` is compared against."""
     if not frames:
         return CameraTrack({}, {}, {}, "odometry")
-    scale = max(1, int(np.ceil(frames[0].depth.shape[1] / cfg.odometry_max_width)))
+    scale = odometry_scale(frames[0], cfg)
     prev = prepare_odometry_frame(frames[0], scale)
     poses = {frames[0].frame_id: np.eye(4)}
     lost: dict[int, str] = {}
