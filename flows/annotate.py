@@ -8,18 +8,16 @@ task too, so a fully cached run prepares no models for it.
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 from typing import Any
 
-from prefect import flow, task
+from prefect import flow
 from prefect.artifacts import (
     create_markdown_artifact,
     create_progress_artifact,
     create_table_artifact,
     update_progress_artifact,
 )
-from prefect.context import TaskRunContext
 
 from selfpose.annotate.records import StageRecord
 from selfpose.config import AnnotateConfig, load_config
@@ -33,8 +31,9 @@ from tasks.annotate import (
     labels_task,
     local_icp_task,
     select_task,
+    summary_task,
 )
-from tasks.caching import content_cache_key, run_task, scene_token
+from tasks.caching import run_task
 
 
 def _slug(s: str) -> str:
@@ -44,33 +43,6 @@ def _slug(s: str) -> str:
 def annotate_config(config_path: str | Path | None) -> AnnotateConfig:
     """The annotate section of a config file (default: configs/default.yaml)."""
     return load_config(config_path).annotate
-
-
-_SUMMARY_BASE_KEY = content_cache_key(["annotate", "io", "metrics.py", "geometry.py"], dirs={"models_dir"})
-
-
-def _summary_key(context: TaskRunContext, parameters: dict[str, Any]) -> str:
-    """The summary reads only the scene's JSON files (scene_gt, scene_gt_info): key the scene
-    by :func:`tasks.caching.scene_token`, not by the bytes of all its images."""
-    base = _SUMMARY_BASE_KEY(context, parameters)
-    return hashlib.sha256(f"{base};{scene_token(parameters['scene_dir'])}".encode()).hexdigest()
-
-
-@task(name="annotate-summary", cache_key_fn=_summary_key, persist_result=True, retries=0)
-def summary_task(records: list[dict], labels: dict, scene_dir: str, models_dir: str, store_root: str,
-                 extra: dict, seed: int) -> dict:
-    """The timings table and the summary of a run from its stage records (accuracy against
-    the scene's scene_gt.json when it has one), with its Markdown. Cached like the stages:
-    a re-run whose stages all come from the cache prepares no models for it."""
-    from selfpose.annotate.modelset import prepare_models
-    from selfpose.annotate.summary import build_summary, summary_markdown, write_timings
-
-    recs = [StageRecord.from_json(r) for r in records]
-    timings = write_timings(store_root, recs)
-    tables = {k: v.to_json() for r in recs for k, v in r.tables.items()} | {"timings": timings.to_json()}
-    summary = build_summary(recs, labels["path"], scene_dir, prepare_models(models_dir, 2000, seed),
-                            {"tables": tables, **extra})
-    return {"summary": summary, "markdown": summary_markdown(summary)}
 
 
 @flow(name="annotate", validate_parameters=False)

@@ -12,10 +12,15 @@ reruns only the stages downstream of it. The run directory is part of the key, t
 
 from __future__ import annotations
 
-from prefect import task
+import hashlib
+from typing import Any
 
+from prefect import task
+from prefect.context import TaskRunContext
+
+from selfpose.annotate.records import StageRecord
 from selfpose.config import AnnotateConfig
-from tasks.caching import content_cache_key
+from tasks.caching import content_cache_key, scene_token
 
 # The stage modules (Open3D, SciPy, the renderer) are imported inside the tasks: a stage
 # whose result comes from the cache never loads them.
@@ -128,3 +133,30 @@ def labels_task(frames: dict, camera_poses: dict, global_pose: dict, local_icp: 
 
     return labels.run_labels(frames["path"], camera_poses["path"], global_pose["path"], local_icp["path"],
                              store_root, out_dir, cfg, _models(models_dir, cfg)).to_json()
+
+
+_SUMMARY_BASE_KEY = content_cache_key(["annotate", "io", "metrics.py", "geometry.py"], dirs={"models_dir"})
+
+
+def _summary_key(context: TaskRunContext, parameters: dict[str, Any]) -> str:
+    """The summary reads only the scene's JSON files (scene_gt, scene_gt_info): key the scene
+    by :func:`tasks.caching.scene_token`, not by the bytes of all its images."""
+    base = _SUMMARY_BASE_KEY(context, parameters)
+    return hashlib.sha256(f"{base};{scene_token(parameters['scene_dir'])}".encode()).hexdigest()
+
+
+@task(name="annotate-summary", cache_key_fn=_summary_key, persist_result=True, retries=0)
+def summary_task(records: list[dict], labels: dict, scene_dir: str, models_dir: str, store_root: str,
+                 extra: dict, seed: int) -> dict:
+    """The timings table and the summary of a run from its stage records (accuracy against
+    the scene's scene_gt.json when it has one), with its Markdown. Cached like the stages:
+    a re-run whose stages all come from the cache prepares no models for it."""
+    from selfpose.annotate.modelset import prepare_models
+    from selfpose.annotate.summary import build_summary, summary_markdown, write_timings
+
+    recs = [StageRecord.from_json(r) for r in records]
+    timings = write_timings(store_root, recs)
+    tables = {k: v.to_json() for r in recs for k, v in r.tables.items()} | {"timings": timings.to_json()}
+    summary = build_summary(recs, labels["path"], scene_dir, prepare_models(models_dir, 2000, seed),
+                            {"tables": tables, **extra})
+    return {"summary": summary, "markdown": summary_markdown(summary)}
