@@ -292,6 +292,9 @@ class PoseModelConfig(Strict):
     fusion_dims: tuple[int, int] = (128, 64)
     refine_iterations: int = Field(2, ge=0)
     refine_dims: tuple[int, int] = (64, 128)
+    refiner: Literal["regression", "correspondence"] = Field(
+        "correspondence", description="6DPoseCNN's refiner: DenseFusion's pose regression from pooled features, or "
+        "per-point model correspondences solved by weighted Kabsch (the baseline always regresses)")
     loss_model_points: int = Field(100, ge=8, description="model points in the ADD loss")
     confidence_w: float = Field(0.015, ge=0, description="DenseFusion confidence regulariser w")
     focal_gamma: float = Field(2.0, ge=0)
@@ -309,6 +312,10 @@ class TrainConfig(Strict):
     batch_size: int = Field(8, gt=0, description="crops per step, padded to the largest and masked")
     lr: float = Field(1e-3, gt=0)
     refine_lr: float = Field(5e-4, gt=0)
+    refine_perturb_deg: float = Field(6.0, ge=0, le=90, description="refiner training: the net's estimates "
+                                      "rotated by up to this angle (uniform; 0: the estimates as they are)")
+    refine_perturb_m: float = Field(0.008, ge=0, description="refiner training: Gaussian translation error "
+                                    "added to the net's estimates, sigma per axis, metres")
     lr_final_fraction: float = Field(0.1, gt=0, le=1, description="cosine decay of lr to this share")
     confidence_warmup_epochs: int = Field(0, ge=0, description="first epochs: plain ADD, confidence held at 1")
     val_fraction: float = Field(0.15, ge=0, lt=1)

@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from selfpose.config import DetectorConfig, PoseModelConfig
 from selfpose.geometry import quaternion_to_matrix
@@ -13,12 +15,20 @@ from selfpose.pose.densefusion import DenseFusionNet
 from selfpose.pose.detector import Detector, box_iou_xyxy, nms
 from selfpose.pose.layers import (
     PointNorm,
+    axis_angle_to_rotation,
     knn,
     masked_max,
+    perturb_poses,
     quaternion_to_rotation,
     sample_pixel_features,
 )
-from selfpose.pose.posecnn import PoseCNN6D, PoseRefiner, select_pose
+from selfpose.pose.posecnn import (
+    CorrespondenceRefiner,
+    PoseCNN6D,
+    PoseRefiner,
+    select_pose,
+    weighted_kabsch,
+)
 from selfpose.pose.randla import (
     AttentivePooling,
     DilatedResidualBlock,
@@ -153,6 +163,49 @@ def test_refiner_shapes_gradients_and_composition():
     assert torch.allclose(Ts[0], T0, atol=0.05)
     Ts[-1].sum().backward()
     _grads_ok(ref)
+
+
+def test_correspondence_refiner_starts_at_identity_and_has_gradients():
+    ref = CorrespondenceRefiner(8, (16, 32), n_objects=2)
+    b = _pose_batch()
+    T0 = torch.eye(4).repeat(2, 1, 1)
+    T0[:, 2, 3] = 1.0
+    T1, model_xyz = ref.step(b["points"], torch.randn(2, 64, 8), b["mask"], T0, b["obj_index"])
+    assert T1.shape == (2, 4, 4) and model_xyz.shape == (2, 64, 3)
+    assert torch.allclose(T1, T0, atol=0.02)  # near-zero corrections: Delta near the identity
+    Ts = ref.iterate(b["points"], torch.randn(2, 64, 8), b["mask"], T0, b["obj_index"], 2)
+    (Ts[-1][:, :3, 3].sum() + Ts[-1][:, :3, :3].sum()).backward()
+    _grads_ok(ref)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.lists(st.floats(-3, 3), min_size=3, max_size=3), st.lists(st.floats(-1, 1), min_size=3, max_size=3),
+       st.integers(0, 2**16))
+def test_weighted_kabsch_recovers_a_rigid_transform(rotvec, t, seed):
+    g = torch.Generator().manual_seed(seed)
+    R = axis_angle_to_rotation(torch.tensor([rotvec], dtype=torch.float64))[0]
+    src = torch.randn(1, 40, 3, generator=g, dtype=torch.float64)
+    dst = src @ R.T + torch.tensor(t, dtype=torch.float64)
+    w = torch.rand(1, 40, generator=g, dtype=torch.float64) + 0.1
+    outlier = dst.clone()
+    outlier[0, :5] += 5.0  # points of zero weight do not count
+    w[0, :5] = 0.0
+    T = weighted_kabsch(src, outlier, w)[0]
+    assert torch.allclose(T[:3, :3], R, atol=1e-6)
+    assert torch.allclose(T[:3, 3], torch.tensor(t, dtype=torch.float64), atol=1e-6)
+
+
+def test_perturbed_poses_stay_within_the_angle_and_are_rigid():
+    g = torch.Generator().manual_seed(0)
+    T = torch.eye(4, dtype=torch.float64).repeat(500, 1, 1)
+    T[:, 2, 3] = 1.0
+    P = perturb_poses(T, 6.0, 0.01, generator=g)
+    R = P[:, :3, :3]
+    assert torch.allclose(R @ R.transpose(1, 2), torch.eye(3, dtype=torch.float64).expand(500, 3, 3), atol=1e-9)
+    angle = torch.rad2deg(torch.arccos(((R.diagonal(dim1=1, dim2=2).sum(-1) - 1) / 2).clamp(-1, 1)))
+    assert float(angle.max()) <= 6.0 + 1e-6 and float(angle.max()) > 5.0
+    dt = P[:, :3, 3] - T[:, :3, 3]
+    assert abs(float(dt.std()) - 0.01) < 0.002 and torch.equal(P[:, 3], T[:, 3])
 
 
 def test_detector_shapes_gradients_and_nms():

@@ -143,38 +143,27 @@ def select_pose(
     return compose_pose(R, t), out.conf[b, idx[:, 0]], target
 
 
-class PoseRefiner(nn.Module):
-    """Iterative refiner: points moved into the estimated object frame, T_est^-1 p, with their
-    colour features, a shared MLP, masked max+mean pooling over target points, and a residual
-    pose T_delta; the new estimate is T_est @ T_delta (DenseFusion's composition).
+class IterativeRefiner(nn.Module):
+    """A refiner applied repeatedly, forward(points, colour, target, T_est, obj_index) -> T_new,
+    with a shared point encoder: the points moved into the estimated object frame and scaled,
+    with their colour features, through a per-point MLP and max+mean pooling over the target."""
 
-    forward(points (B,N,3), colour (B,N,C), target (B,N) bool, T_est (B,4,4), obj_index (B,))
-    -> T_new (B, 4, 4)."""
-
-    def __init__(self, colour_channels: int, dims: tuple[int, int], n_objects: int) -> None:
+    def __init__(self, colour_channels: int, dims: tuple[int, int]) -> None:
         super().__init__()
-        self.n_objects = n_objects
         self.point_mlp = PointMLP(3 + colour_channels, list(dims))
         self.global_mlp = PointMLP(2 * dims[-1], [dims[-1]])
-        self.rot = nn.Linear(dims[-1], 4 * n_objects)
-        self.trans = nn.Linear(dims[-1], 3 * n_objects)
-        with torch.no_grad():
-            self.rot.weight.mul_(0.01)
-            self.rot.bias.copy_(torch.tensor([1.0, 0, 0, 0]).repeat(n_objects))
-            self.trans.weight.mul_(0.01)
-            self.trans.bias.zero_()
 
-    def forward(self, points: Tensor, colour: Tensor, target: Tensor, T_est: Tensor, obj_index: Tensor) -> Tensor:
+    def encode(self, points: Tensor, colour: Tensor, target: Tensor, T_est: Tensor
+               ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """p_obj = T_est^-1 p (B, N, 3) m, its scale (B, 1, 1) (mean target norm), per-point
+        features (B, N, D) and pooled features (B, D)."""
         R, t = T_est[:, :3, :3], T_est[:, :3, 3]
         p_obj = torch.einsum("bji,bnj->bni", R, points - t[:, None, :])
         scale = masked_mean(p_obj.norm(dim=-1), target, dim=1).clamp_min(0.01)[:, None, None]
         f = self.point_mlp(torch.cat([p_obj / scale, colour], dim=-1))
         m = target[..., None]
         g = self.global_mlp(torch.cat([masked_max(f, m, 1), masked_mean(f, m, 1)], dim=-1))
-        b = torch.arange(len(obj_index))
-        q = self.rot(g).reshape(len(g), -1, 4)[b, obj_index]
-        dt = self.trans(g).reshape(len(g), -1, 3)[b, obj_index] * scale[:, 0]
-        return T_est @ compose_pose(quaternion_to_rotation(q), dt)
+        return p_obj, scale, f, g
 
     def iterate(
         self, points: Tensor, colour: Tensor, target: Tensor, T_init: Tensor, obj_index: Tensor, n: int
@@ -185,3 +174,84 @@ class PoseRefiner(nn.Module):
             T = self(points, colour, target, T.detach(), obj_index)
             out.append(T)
         return out
+
+
+class PoseRefiner(IterativeRefiner):
+    """Iterative refiner: points moved into the estimated object frame, T_est^-1 p, with their
+    colour features, a shared MLP, masked max+mean pooling over target points, and a residual
+    pose T_delta; the new estimate is T_est @ T_delta (DenseFusion's composition).
+
+    forward(points (B,N,3), colour (B,N,C), target (B,N) bool, T_est (B,4,4), obj_index (B,))
+    -> T_new (B, 4, 4)."""
+
+    def __init__(self, colour_channels: int, dims: tuple[int, int], n_objects: int) -> None:
+        super().__init__(colour_channels, dims)
+        self.n_objects = n_objects
+        self.rot = nn.Linear(dims[-1], 4 * n_objects)
+        self.trans = nn.Linear(dims[-1], 3 * n_objects)
+        with torch.no_grad():
+            self.rot.weight.mul_(0.01)
+            self.rot.bias.copy_(torch.tensor([1.0, 0, 0, 0]).repeat(n_objects))
+            self.trans.weight.mul_(0.01)
+            self.trans.bias.zero_()
+
+    def forward(self, points: Tensor, colour: Tensor, target: Tensor, T_est: Tensor, obj_index: Tensor) -> Tensor:
+        _, scale, _, g = self.encode(points, colour, target, T_est)
+        b = torch.arange(len(obj_index))
+        q = self.rot(g).reshape(len(g), -1, 4)[b, obj_index]
+        dt = self.trans(g).reshape(len(g), -1, 3)[b, obj_index] * scale[:, 0]
+        return T_est @ compose_pose(quaternion_to_rotation(q), dt)
+
+
+def weighted_kabsch(src: Tensor, dst: Tensor, w: Tensor) -> Tensor:
+    """The rigid transform T (B, 4, 4) minimising sum_i w_i |R src_i + t - dst_i|^2 (Umeyama
+    without scale, SVD). src, dst (B, N, 3); w (B, N) >= 0 (0 for points to ignore)."""
+    wn = w / w.sum(1, keepdim=True).clamp_min(1e-12)
+    cs = (wn[..., None] * src).sum(1)
+    cd = (wn[..., None] * dst).sum(1)
+    H = torch.einsum("bn,bni,bnj->bij", wn, src - cs[:, None], dst - cd[:, None])
+    U, _, Vh = torch.linalg.svd(H)
+    V = Vh.transpose(1, 2)
+    d = torch.linalg.det(V @ U.transpose(1, 2))
+    D = torch.diag_embed(torch.stack([torch.ones_like(d), torch.ones_like(d), d], dim=-1))
+    R = V @ D @ U.transpose(1, 2)
+    return compose_pose(R, cd - torch.einsum("bij,bj->bi", R, cs))
+
+
+class CorrespondenceRefiner(IterativeRefiner):
+    """Iterative refiner by dense correspondences, on the points transformed by the current estimate.
+
+    Each step moves the points into the estimated object frame, p_obj = T_est^-1 p; a shared
+    MLP on each point's position and colour features, with the max+mean pooled features of
+    the target points beside it, predicts where on the model the point really lies,
+    m = p_obj + c, and a weight; the rigid Delta with Delta m ~ p_obj (weighted Kabsch) gives
+    T_new = T_est @ Delta. The solve averages the corrections of all target points, so each
+    point needs only a rough one. With zero corrections Delta is the identity (the start).
+
+    forward(points (B,N,3) m camera frame, colour (B,N,C), target (B,N) bool, T_est (B,4,4),
+    obj_index (B,)) -> T_new (B, 4, 4); :meth:`step` also returns m (B, N, 3) (object frame, m)."""
+
+    def __init__(self, colour_channels: int, dims: tuple[int, int], n_objects: int) -> None:
+        super().__init__(colour_channels, dims)
+        self.n_objects = n_objects
+        self.head_mlp = PointMLP(2 * dims[-1], [dims[0]])
+        self.corr = nn.Linear(dims[0], 3 * n_objects)
+        self.weight = nn.Linear(dims[0], n_objects)
+        with torch.no_grad():
+            self.corr.weight.mul_(0.01)
+            self.corr.bias.zero_()
+            self.weight.weight.mul_(0.01)
+            self.weight.bias.zero_()
+
+    def step(self, points: Tensor, colour: Tensor, target: Tensor, T_est: Tensor, obj_index: Tensor
+             ) -> tuple[Tensor, Tensor]:
+        p_obj, scale, f, g = self.encode(points, colour, target, T_est)
+        h = self.head_mlp(torch.cat([f, g[:, None, :].expand_as(f)], dim=-1))
+        c = _select(self.corr(h), obj_index, 3) * scale
+        w = torch.sigmoid(_select(self.weight(h), obj_index, 1)[..., 0]) * target
+        model_xyz = p_obj + c
+        delta = weighted_kabsch(model_xyz, p_obj, w + 1e-6 * target)
+        return T_est @ delta, model_xyz
+
+    def forward(self, points: Tensor, colour: Tensor, target: Tensor, T_est: Tensor, obj_index: Tensor) -> Tensor:
+        return self.step(points, colour, target, T_est, obj_index)[0]

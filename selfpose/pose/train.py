@@ -42,8 +42,9 @@ from selfpose.pose.detector import (
     detector_loss,
     prepare_images,
 )
+from selfpose.pose.layers import masked_mean, perturb_poses
 from selfpose.pose.losses import pose_distance, pose_loss
-from selfpose.pose.posecnn import PoseCNN6D, PoseRefiner, select_pose
+from selfpose.pose.posecnn import CorrespondenceRefiner, PoseCNN6D, PoseRefiner, select_pose
 
 POSE_FORMAT = "selfpose-pose-v1"
 DETECTOR_FORMAT = "selfpose-detector-v1"
@@ -87,7 +88,8 @@ class PoseSystem(nn.Module):
         self.kind, self.mcfg, self.obj_ids = kind, mcfg, list(obj_ids)
         cls = PoseCNN6D if kind == "posecnn" else DenseFusionNet
         self.net = cls(mcfg, len(obj_ids))
-        self.refiner = PoseRefiner(mcfg.rgb_channels, mcfg.refine_dims, len(obj_ids))
+        refiner = CorrespondenceRefiner if kind == "posecnn" and mcfg.refiner == "correspondence" else PoseRefiner
+        self.refiner = refiner(mcfg.rgb_channels, mcfg.refine_dims, len(obj_ids))
 
     @torch.no_grad()
     def estimate(self, batch: dict[str, torch.Tensor], refine: bool = True) -> dict[str, torch.Tensor]:
@@ -124,7 +126,9 @@ def load_checkpoint(path: str | Path, expected_format: str) -> dict[str, Any]:
 
 def pose_system_from_checkpoint(ck: dict[str, Any]) -> PoseSystem:
     """Rebuild a :class:`PoseSystem` from a loaded pose checkpoint dict."""
-    sys_ = PoseSystem(ck["kind"], PoseModelConfig.model_validate(ck["model_config"]), ck["obj_ids"])
+    # checkpoints written before the correspondence refiner have a regression refiner
+    mc = {"refiner": "regression", **ck["model_config"]}
+    sys_ = PoseSystem(ck["kind"], PoseModelConfig.model_validate(mc), ck["obj_ids"])
     sys_.net.load_state_dict(ck["net"])
     sys_.refiner.load_state_dict(ck["refiner"])
     return sys_.eval()
@@ -186,6 +190,9 @@ def train_pose(
         ck0 = load_checkpoint(init_checkpoint, POSE_FORMAT)
         if ck0["kind"] != kind or ck0["obj_ids"] != obj_ids:
             raise InputError(init_checkpoint, f"checkpoint is {ck0['kind']} for {ck0['obj_ids']}, need {kind} for {obj_ids}")
+        ref0 = ck0["model_config"].get("refiner", "regression")
+        if kind == "posecnn" and ref0 != mcfg.refiner:
+            raise InputError(init_checkpoint, f"checkpoint has a {ref0} refiner, the config a {mcfg.refiner} one")
         system.net.load_state_dict(ck0["net"])
         system.refiner.load_state_dict(ck0["refiner"])
     hashes = dict(data_hashes or {})
@@ -235,7 +242,7 @@ def train_pose(
             system.train()
             total, n_seen = 0.0, 0
             for batch in loader:
-                loss = _refine_step(system, batch) if refine else _predict_step(system, batch, mcfg, warm)
+                loss = _refine_step(system, batch, tcfg.refine_perturb_deg, tcfg.refine_perturb_m) if refine else _predict_step(system, batch, mcfg, warm)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
@@ -279,11 +286,29 @@ def _predict_step(
     return parts.total
 
 
-def _refine_step(system: PoseSystem, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+def _refine_step(system: PoseSystem, batch: dict[str, torch.Tensor], perturb_deg: float = 0.0,
+                 perturb_m: float = 0.0) -> torch.Tensor:
+    """Mean ADD(-S) over the refiner's iterations from the frozen net's estimates; with
+    ``perturb_deg`` / ``perturb_m`` the estimates get random extra errors first, so the
+    refiner sees a wider spread of errors than the net's own on its training crops."""
     mcfg = system.mcfg
     with torch.no_grad():
         out = system.net(batch["rgb"], batch["points"], batch["pix"], batch["mask"], batch["obj_index"])
         T0, _, target = select_pose(out, batch["mask"], mcfg.seg_threshold, mcfg.pose_top_k)
+        if perturb_deg > 0 or perturb_m > 0:
+            T0 = perturb_poses(T0, perturb_deg, perturb_m)
+    if isinstance(system.refiner, CorrespondenceRefiner):
+        # ADD of every step, plus the correspondences' own error on the target points: each
+        # point's model coordinates under the true pose, T_gt^-1 p (dense supervision)
+        T_gt = batch["T_gt"]
+        truth = torch.einsum("bji,bnj->bni", T_gt[:, :3, :3], batch["points"] - T_gt[:, None, :3, 3])
+        on = target & batch["labels"].bool() & ~batch["symmetric"][:, None]
+        losses, T = [], T0
+        for _ in range(mcfg.refine_iterations):
+            T, model_xyz = system.refiner.step(batch["points"], out.colour, target, T.detach(), batch["obj_index"])
+            corr = masked_mean((model_xyz - truth).norm(dim=-1), on, dim=(0, 1))
+            losses.append(pose_distance(T, batch["model_points"], T_gt, batch["symmetric"]).mean() + corr)
+        return torch.stack(losses).mean()
     Ts = system.refiner.iterate(batch["points"], out.colour, target, T0, batch["obj_index"], mcfg.refine_iterations)
     losses = [pose_distance(T, batch["model_points"], batch["T_gt"], batch["symmetric"]).mean() for T in Ts]
     return torch.stack(losses).mean()
