@@ -294,8 +294,11 @@ class PoseModelConfig(Strict):
     refine_dims: tuple[int, int] = (64, 128)
     refiner: Literal["regression", "correspondence"] = Field(
         "correspondence", description="6DPoseCNN's refiner: DenseFusion's pose regression from pooled features, or "
-        "per-point model correspondences solved by weighted Kabsch (the baseline always regresses)")
+        "per-point model correspondences (nearest model surface point + a learned correction and weight) "
+        "solved by weighted Kabsch (the baseline always regresses)")
     loss_model_points: int = Field(100, ge=8, description="model points in the ADD loss")
+    refine_model_points: int = Field(6144, ge=16, description="surface points (with normals) the "
+                                     "correspondence refiner matches against")
     confidence_w: float = Field(0.015, ge=0, description="DenseFusion confidence regulariser w")
     focal_gamma: float = Field(2.0, ge=0)
     w_pose: float = Field(1.0, ge=0, description="w1 on L_ct")

@@ -165,17 +165,41 @@ def test_refiner_shapes_gradients_and_composition():
     _grads_ok(ref)
 
 
-def test_correspondence_refiner_starts_at_identity_and_has_gradients():
-    ref = CorrespondenceRefiner(8, (16, 32), n_objects=2)
-    b = _pose_batch()
-    T0 = torch.eye(4).repeat(2, 1, 1)
-    T0[:, 2, 3] = 1.0
-    T1, model_xyz = ref.step(b["points"], torch.randn(2, 64, 8), b["mask"], T0, b["obj_index"])
-    assert T1.shape == (2, 4, 4) and model_xyz.shape == (2, 64, 3)
-    assert torch.allclose(T1, T0, atol=0.02)  # near-zero corrections: Delta near the identity
-    Ts = ref.iterate(b["points"], torch.randn(2, 64, 8), b["mask"], T0, b["obj_index"], 2)
+def _box_surface(n: int, size=(0.3, 0.2, 0.1), seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """(n, 3) points on a cuboid's faces (object frame, m) and their (n, 3) unit normals."""
+    g = torch.Generator().manual_seed(seed)
+    half = torch.tensor(size) / 2
+    axis = torch.randint(0, 3, (n,), generator=g)
+    sign = torch.randint(0, 2, (n,), generator=g) * 2.0 - 1
+    pts = (torch.rand(n, 3, generator=g) * 2 - 1) * half
+    pts[torch.arange(n), axis] = sign * half[axis]
+    nrm = torch.zeros(n, 3)
+    nrm[torch.arange(n), axis] = sign
+    return pts, nrm
+
+
+def test_correspondence_refiner_starts_as_an_icp_step_and_has_gradients():
+    ref = CorrespondenceRefiner(8, (16, 32), n_objects=1, n_model_points=4000)
+    q, n = _box_surface(4000)
+    ref.set_model(0, q, n)
+    T_true = torch.eye(4)[None].clone()
+    T_true[0, :3, 3] = torch.tensor([0.05, -0.02, 1.2])
+    obs, _ = _box_surface(300, seed=1)
+    obs = obs[obs[:, 2] < 0.0499]  # the faces a camera at -z sees ... and the side faces
+    points = (obs + T_true[0, :3, 3])[None]
+    target = torch.ones(1, len(obs), dtype=torch.bool)
+    colour = torch.zeros(1, len(obs), 8)
+    T0 = T_true.clone()
+    T0[0, :3, 3] += torch.tensor([0.004, -0.003, 0.006])  # 7.8 mm off
+    T1, model_xyz = ref.step(points, colour, target, T0, torch.tensor([0]))
+    assert model_xyz.shape == (1, len(obs), 3)
+    err = lambda T: float((T[0, :3, 3] - T_true[0, :3, 3]).detach().norm())  # noqa: E731
+    assert err(T1) < 0.8 * err(T0)  # untrained (c = 0, equal weights): one point-to-plane ICP step
+    Ts = ref.iterate(points, colour, target, T0, torch.tensor([0]), 2)
+    assert err(Ts[-1]) < err(T1)
     (Ts[-1][:, :3, 3].sum() + Ts[-1][:, :3, :3].sum()).backward()
     _grads_ok(ref)
+    assert "model_xyz" in ref.state_dict()  # the surface travels with the checkpoint
 
 
 @settings(max_examples=25, deadline=None)

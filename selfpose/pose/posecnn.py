@@ -19,6 +19,7 @@ from selfpose.pose.cnn import RGBFeatureNet
 from selfpose.pose.layers import (
     PointMLP,
     compose_pose,
+    gather_points,
     masked_max,
     masked_mean,
     quaternion_to_rotation,
@@ -146,24 +147,24 @@ def select_pose(
 class IterativeRefiner(nn.Module):
     """A refiner applied repeatedly, forward(points, colour, target, T_est, obj_index) -> T_new,
     with a shared point encoder: the points moved into the estimated object frame and scaled,
-    with their colour features, through a per-point MLP and max+mean pooling over the target."""
+    with their colour features (and ``extra_channels`` more per point), through a per-point
+    MLP and max+mean pooling over the target."""
 
-    def __init__(self, colour_channels: int, dims: tuple[int, int]) -> None:
+    def __init__(self, colour_channels: int, dims: tuple[int, int], extra_channels: int = 0) -> None:
         super().__init__()
-        self.point_mlp = PointMLP(3 + colour_channels, list(dims))
+        self.point_mlp = PointMLP(3 + extra_channels + colour_channels, list(dims))
         self.global_mlp = PointMLP(2 * dims[-1], [dims[-1]])
 
-    def encode(self, points: Tensor, colour: Tensor, target: Tensor, T_est: Tensor
-               ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """p_obj = T_est^-1 p (B, N, 3) m, its scale (B, 1, 1) (mean target norm), per-point
+    def encode(self, p_obj: Tensor, colour: Tensor, target: Tensor, extra: Tensor | None = None
+               ) -> tuple[Tensor, Tensor, Tensor]:
+        """p_obj (B, N, 3) m object frame -> its scale (B, 1, 1) (mean target norm), per-point
         features (B, N, D) and pooled features (B, D)."""
-        R, t = T_est[:, :3, :3], T_est[:, :3, 3]
-        p_obj = torch.einsum("bji,bnj->bni", R, points - t[:, None, :])
         scale = masked_mean(p_obj.norm(dim=-1), target, dim=1).clamp_min(0.01)[:, None, None]
-        f = self.point_mlp(torch.cat([p_obj / scale, colour], dim=-1))
+        x = [p_obj / scale] + ([extra] if extra is not None else []) + [colour]
+        f = self.point_mlp(torch.cat(x, dim=-1))
         m = target[..., None]
         g = self.global_mlp(torch.cat([masked_max(f, m, 1), masked_mean(f, m, 1)], dim=-1))
-        return p_obj, scale, f, g
+        return scale, f, g
 
     def iterate(
         self, points: Tensor, colour: Tensor, target: Tensor, T_init: Tensor, obj_index: Tensor, n: int
@@ -174,6 +175,11 @@ class IterativeRefiner(nn.Module):
             T = self(points, colour, target, T.detach(), obj_index)
             out.append(T)
         return out
+
+
+def to_object_frame(points: Tensor, T: Tensor) -> Tensor:
+    """T^-1 p: points (B, N, 3) camera frame, T (B, 4, 4) T_cam_obj -> (B, N, 3) object frame."""
+    return torch.einsum("bji,bnj->bni", T[:, :3, :3], points - T[:, None, :3, 3])
 
 
 class PoseRefiner(IterativeRefiner):
@@ -196,7 +202,7 @@ class PoseRefiner(IterativeRefiner):
             self.trans.bias.zero_()
 
     def forward(self, points: Tensor, colour: Tensor, target: Tensor, T_est: Tensor, obj_index: Tensor) -> Tensor:
-        _, scale, _, g = self.encode(points, colour, target, T_est)
+        scale, _, g = self.encode(to_object_frame(points, T_est), colour, target)
         b = torch.arange(len(obj_index))
         q = self.rot(g).reshape(len(g), -1, 4)[b, obj_index]
         dt = self.trans(g).reshape(len(g), -1, 3)[b, obj_index] * scale[:, 0]
@@ -219,37 +225,65 @@ def weighted_kabsch(src: Tensor, dst: Tensor, w: Tensor) -> Tensor:
 
 
 class CorrespondenceRefiner(IterativeRefiner):
-    """Iterative refiner by dense correspondences, on the points transformed by the current estimate.
+    """Iterative refiner by dense model correspondences, on the points transformed by the current estimate.
 
-    Each step moves the points into the estimated object frame, p_obj = T_est^-1 p; a shared
-    MLP on each point's position and colour features, with the max+mean pooled features of
-    the target points beside it, predicts where on the model the point really lies,
-    m = p_obj + c, and a weight; the rigid Delta with Delta m ~ p_obj (weighted Kabsch) gives
-    T_new = T_est @ Delta. The solve averages the corrections of all target points, so each
-    point needs only a rough one. With zero corrections Delta is the identity (the start).
+    Each step moves the points into the estimated object frame, p_obj = T_est^-1 p, and finds
+    each point's nearest model surface point q (of ``n_model_points`` sampled on the mesh,
+    with normal n): the point-to-plane offset o = ((q - p_obj) . n) n, with n and |q - p_obj|,
+    is the geometric evidence of where the point lies on the model. A shared MLP on each
+    point's position, that evidence and its colour features, with the max+mean pooled
+    features of the target points beside it, predicts a correction c and a weight: the
+    point's model coordinates are m = p_obj + o + c. The rigid Delta with Delta m ~ p_obj
+    (weighted Kabsch) gives T_new = T_est @ Delta. With c = 0 and equal weights a step is one
+    point-to-plane ICP step on the target points (the start); training teaches the weights
+    (background, occlusion edges) and the corrections (sliding along the surface, noise).
 
+    The model points are buffers (saved in the state_dict); :meth:`set_model` fills them.
     forward(points (B,N,3) m camera frame, colour (B,N,C), target (B,N) bool, T_est (B,4,4),
     obj_index (B,)) -> T_new (B, 4, 4); :meth:`step` also returns m (B, N, 3) (object frame, m)."""
 
-    def __init__(self, colour_channels: int, dims: tuple[int, int], n_objects: int) -> None:
-        super().__init__(colour_channels, dims)
+    OFFSET_UNIT_M = 0.02  # offsets enter the MLP in units of 2 cm, clamped to +-5 units
+
+    def __init__(self, colour_channels: int, dims: tuple[int, int], n_objects: int, n_model_points: int = 2048) -> None:
+        super().__init__(colour_channels, dims, extra_channels=7)
         self.n_objects = n_objects
+        self.register_buffer("model_xyz", torch.zeros(n_objects, n_model_points, 3))
+        self.register_buffer("model_normals", torch.zeros(n_objects, n_model_points, 3))
         self.head_mlp = PointMLP(2 * dims[-1], [dims[0]])
         self.corr = nn.Linear(dims[0], 3 * n_objects)
         self.weight = nn.Linear(dims[0], n_objects)
-        with torch.no_grad():
-            self.corr.weight.mul_(0.01)
-            self.corr.bias.zero_()
-            self.weight.weight.mul_(0.01)
-            self.weight.bias.zero_()
+        with torch.no_grad():  # start as plain ICP steps: no correction, equal weights
+            for lin in (self.corr, self.weight):
+                lin.weight.zero_()
+                lin.bias.zero_()
+
+    @torch.no_grad()
+    def set_model(self, index: int, points: Tensor, normals: Tensor) -> None:
+        """Object ``index``'s surface: points (M, 3) m object frame and unit normals (M, 3)."""
+        self.model_xyz[index] = torch.as_tensor(points, dtype=self.model_xyz.dtype)
+        self.model_normals[index] = torch.as_tensor(normals, dtype=self.model_normals.dtype)
+
+    def model_evidence(self, p_obj: Tensor, obj_index: Tensor) -> tuple[Tensor, Tensor]:
+        """Point-to-plane offsets o (B, N, 3) m to the nearest model points, and the MLP's
+        evidence features (B, N, 7): o and the distance in 2 cm units (clamped), the normal."""
+        q, n = self.model_xyz[obj_index], self.model_normals[obj_index]
+        nearest = torch.cdist(p_obj, q).argmin(dim=-1)
+        qn, nn_ = gather_points(q, nearest), gather_points(n, nearest)
+        d = qn - p_obj
+        o = (d * nn_).sum(-1, keepdim=True) * nn_
+        u = self.OFFSET_UNIT_M
+        feats = torch.cat([(o / u).clamp(-5, 5), (d.norm(dim=-1, keepdim=True) / u).clamp(max=5), nn_], dim=-1)
+        return o, feats
 
     def step(self, points: Tensor, colour: Tensor, target: Tensor, T_est: Tensor, obj_index: Tensor
              ) -> tuple[Tensor, Tensor]:
-        p_obj, scale, f, g = self.encode(points, colour, target, T_est)
+        p_obj = to_object_frame(points, T_est)
+        o, evidence = self.model_evidence(p_obj, obj_index)
+        scale, f, g = self.encode(p_obj, colour, target, evidence)
         h = self.head_mlp(torch.cat([f, g[:, None, :].expand_as(f)], dim=-1))
         c = _select(self.corr(h), obj_index, 3) * scale
         w = torch.sigmoid(_select(self.weight(h), obj_index, 1)[..., 0]) * target
-        model_xyz = p_obj + c
+        model_xyz = p_obj + o + c
         delta = weighted_kabsch(model_xyz, p_obj, w + 1e-6 * target)
         return T_est @ delta, model_xyz
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 import io
 import random
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -31,7 +31,7 @@ from torch.utils.data import DataLoader
 from selfpose.config import DetectorConfig, PoseModelConfig, TrainConfig
 from selfpose.errors import InputError
 from selfpose.io.files import atomic_write_bytes
-from selfpose.io.models import ObjectModel
+from selfpose.io.models import ObjectModel, surface_points
 from selfpose.pose.data import CropItem, DetectionItem, PoseCropDataset, collate_pose
 from selfpose.pose.densefusion import DenseFusionNet
 from selfpose.pose.detector import (
@@ -88,8 +88,18 @@ class PoseSystem(nn.Module):
         self.kind, self.mcfg, self.obj_ids = kind, mcfg, list(obj_ids)
         cls = PoseCNN6D if kind == "posecnn" else DenseFusionNet
         self.net = cls(mcfg, len(obj_ids))
-        refiner = CorrespondenceRefiner if kind == "posecnn" and mcfg.refiner == "correspondence" else PoseRefiner
-        self.refiner = refiner(mcfg.rgb_channels, mcfg.refine_dims, len(obj_ids))
+        if kind == "posecnn" and mcfg.refiner == "correspondence":
+            self.refiner = CorrespondenceRefiner(mcfg.rgb_channels, mcfg.refine_dims, len(obj_ids),
+                                                 mcfg.refine_model_points)
+        else:
+            self.refiner = PoseRefiner(mcfg.rgb_channels, mcfg.refine_dims, len(obj_ids))
+
+    def set_models(self, models: Mapping[int, ObjectModel]) -> None:
+        """Give a correspondence refiner its objects' surfaces (seeded samples with normals)."""
+        if isinstance(self.refiner, CorrespondenceRefiner):
+            for k, o in enumerate(self.obj_ids):
+                pts, nrm = surface_points(models[o], self.mcfg.refine_model_points, seed=o)
+                self.refiner.set_model(k, torch.from_numpy(pts), torch.from_numpy(nrm))
 
     @torch.no_grad()
     def estimate(self, batch: dict[str, torch.Tensor], refine: bool = True) -> dict[str, torch.Tensor]:
@@ -195,6 +205,7 @@ def train_pose(
             raise InputError(init_checkpoint, f"checkpoint has a {ref0} refiner, the config a {mcfg.refiner} one")
         system.net.load_state_dict(ck0["net"])
         system.refiner.load_state_dict(ck0["refiner"])
+    system.set_models(models)
     hashes = dict(data_hashes or {})
     meta = {"format": POSE_FORMAT, "kind": kind, "obj_ids": obj_ids, "model_config": mcfg.model_dump(mode="json"),
             "train_config": tcfg.model_dump(mode="json"), "data_hashes": hashes,
