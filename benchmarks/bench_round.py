@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -148,8 +149,10 @@ def _run(cfg, cfg_path: Path, work: Path, env: dict[str, str], env_temporary_ser
                          "--config", str(cfg_path), "--out", str(out1), *cam_args], env_temporary_server, work)
     rerun_temp = json.loads((out1 / "summary.json").read_text())
 
-    # Kill a round in its fine-tune step (a fresh round folder, same annotation inputs), resume it.
+    # Kill a round in its fine-tune step (a fresh round folder, round 1's champion and scene), resume it.
     out_k = wd / "rounds" / "killed"
+    shutil.rmtree(out_k, ignore_errors=True)  # a checkpoint left by an earlier benchmark would end it at once
+    reset_champion()
     args = ["round", str(dataset / "scenes" / stages[0]), "--models", str(dataset / "models"),
             "--config", str(cfg_path), "--out", str(out_k), *cam_args]
     killed = _kill_in_finetune(args, env, work, out_k / "finetune")
