@@ -9,8 +9,12 @@
 - Inference latency, detector + pose + refiner, one object, 320x288 (median ms).
 - Training throughput (samples/s) and pad-and-mask batches vs batch-1 gradient accumulation.
 
-``python -m benchmarks.bench_pose [--dataset DIR] [--config FILE] [--max-frames N] [--epochs E R]``;
-without ``--dataset`` the dataset is simulated with the config first. Writes
+``python -m benchmarks.bench_pose [--dataset DIR] [--config FILE] [--max-frames N] [--epochs E R]``.
+Without ``--dataset`` the protocol's dataset is simulated first: the config's training
+scenes, and the captured stages of DESIGN.md §7 that ``bench_annotate`` uses
+(``SimConfig().stages``: 389 / 415 / 429 frames), 986 train / 247 test frames. Without
+``--config`` and ``--epochs`` the refiner trains 40 epochs (``default.yaml`` has 12, for
+the main job's minutes). Writes
 ``results/pose.{json,md}`` and the accuracy/loss plots under ``results/pose/``.
 """
 
@@ -53,6 +57,8 @@ from selfpose.pose.train import (
     train_detector,
     train_pose,
 )
+
+PROTOCOL_REFINE_EPOCHS = 40
 
 
 def _train_models(name, train_frames, val_frames, models, pc, out: Path, baseline: bool, detector: bool):
@@ -126,6 +132,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--keep", type=Path, default=None, help="keep the trained checkpoints in this folder")
     args = ap.parse_args([] if argv is None else argv)  # run_all calls main(): its own argv is not ours
     cfg = load_config(args.config)
+    if args.epochs is None and args.config is None:
+        args.epochs = [cfg.pose.train.epochs_predict, PROTOCOL_REFINE_EPOCHS]
     if args.epochs:
         cfg = cfg.model_copy(update={"pose": cfg.pose.model_copy(update={"train": cfg.pose.train.model_copy(
             update={"epochs_predict": args.epochs[0], "epochs_refine": args.epochs[1]})})})
@@ -135,10 +143,12 @@ def main(argv: list[str] | None = None) -> None:
     work = Path(tmp.name)
     ds = args.dataset
     if ds is None:
+        from selfpose.config import SimConfig
         from selfpose.sim.scene import generate_dataset
 
         ds = work / "dataset"
-        generate_dataset(cfg, ds, ds / "models", train=True, stages=True, show_progress=False)
+        protocol = cfg.model_copy(update={"sim": cfg.sim.model_copy(update={"stages": SimConfig().stages})})
+        generate_dataset(protocol, ds, None, train=True, stages=True, show_progress=False)
     scenes = list_scenes(ds)
     stages = [s for s in scenes if not s.startswith("sim_")]
     sims = [s for s in scenes if s.startswith("sim_")]
