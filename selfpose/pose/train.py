@@ -44,7 +44,13 @@ from selfpose.pose.detector import (
 )
 from selfpose.pose.layers import masked_mean, perturb_poses
 from selfpose.pose.losses import pose_distance, pose_loss
-from selfpose.pose.posecnn import CorrespondenceRefiner, PoseCNN6D, PoseRefiner, select_pose
+from selfpose.pose.posecnn import (
+    CorrespondenceRefiner,
+    PoseCNN6D,
+    PoseRefiner,
+    select_pose,
+    to_object_frame,
+)
 
 POSE_FORMAT = "selfpose-pose-v1"
 DETECTOR_FORMAT = "selfpose-detector-v1"
@@ -253,7 +259,10 @@ def train_pose(
             system.train()
             total, n_seen = 0.0, 0
             for batch in loader:
-                loss = _refine_step(system, batch, tcfg.refine_perturb_deg, tcfg.refine_perturb_m) if refine else _predict_step(system, batch, mcfg, warm)
+                if refine:
+                    loss = _refine_step(system, batch, tcfg.refine_perturb_deg, tcfg.refine_perturb_m)
+                else:
+                    loss = _predict_step(system, batch, mcfg, warm)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
@@ -312,7 +321,7 @@ def _refine_step(system: PoseSystem, batch: dict[str, torch.Tensor], perturb_deg
         # ADD of every step, plus the correspondences' own error on the target points: each
         # point's model coordinates under the true pose, T_gt^-1 p (dense supervision)
         T_gt = batch["T_gt"]
-        truth = torch.einsum("bji,bnj->bni", T_gt[:, :3, :3], batch["points"] - T_gt[:, None, :3, 3])
+        truth = to_object_frame(batch["points"], T_gt)
         on = target & batch["labels"].bool() & ~batch["symmetric"][:, None]
         losses, T = [], T0
         for _ in range(mcfg.refine_iterations):
