@@ -9,13 +9,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from selfpose.config import DetectorConfig, PoseModelConfig
-from selfpose.geometry import quaternion_to_matrix
+from selfpose.geometry import axis_angle_to_matrix, quaternion_to_matrix
 from selfpose.pose.cnn import RGBFeatureNet
 from selfpose.pose.densefusion import DenseFusionNet
 from selfpose.pose.detector import Detector, box_iou_xyxy, nms
 from selfpose.pose.layers import (
     PointNorm,
-    axis_angle_to_rotation,
     knn,
     masked_max,
     perturb_poses,
@@ -207,7 +206,7 @@ def test_correspondence_refiner_starts_as_an_icp_step_and_has_gradients():
        st.integers(0, 2**16))
 def test_weighted_kabsch_recovers_a_rigid_transform(rotvec, t, seed):
     g = torch.Generator().manual_seed(seed)
-    R = axis_angle_to_rotation(torch.tensor([rotvec], dtype=torch.float64))[0]
+    R = torch.as_tensor(axis_angle_to_matrix(rotvec), dtype=torch.float64)
     src = torch.randn(1, 40, 3, generator=g, dtype=torch.float64)
     dst = src @ R.T + torch.tensor(t, dtype=torch.float64)
     w = torch.rand(1, 40, generator=g, dtype=torch.float64) + 0.1

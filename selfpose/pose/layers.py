@@ -121,18 +121,6 @@ def quaternion_to_rotation(q: Tensor) -> Tensor:
     ).reshape(*q.shape[:-1], 3, 3)
 
 
-def axis_angle_to_rotation(axis_angle: Tensor) -> Tensor:
-    """Rodrigues: rotation vectors (..., 3) (radians, axis times angle) -> (..., 3, 3)."""
-    angle = axis_angle.norm(dim=-1, keepdim=True)
-    k = axis_angle / angle.clamp_min(1e-12)
-    x, y, z = k.unbind(-1)
-    zero = torch.zeros_like(x)
-    K = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=-1).reshape(*k.shape[:-1], 3, 3)
-    s, c = angle.sin()[..., None], angle.cos()[..., None]
-    eye = torch.eye(3, dtype=axis_angle.dtype, device=axis_angle.device).expand_as(K)
-    return eye + s * K + (1 - c) * (K @ K)
-
-
 def perturb_poses(T: Tensor, max_angle_deg: float, sigma_m: float, generator: torch.Generator | None = None) -> Tensor:
     """Random pose errors around T (B, 4, 4): a rotation about the object's origin by an angle
     uniform in [0, max_angle_deg] about a uniform random axis (camera frame), and a Gaussian
@@ -141,7 +129,7 @@ def perturb_poses(T: Tensor, max_angle_deg: float, sigma_m: float, generator: to
     axis = torch.randn(B, 3, generator=generator, dtype=T.dtype)
     axis = axis / axis.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     angle = torch.rand(B, 1, generator=generator, dtype=T.dtype) * torch.pi * max_angle_deg / 180.0
-    dR = axis_angle_to_rotation(axis * angle)
+    dR = quaternion_to_rotation(torch.cat([(angle / 2).cos(), (angle / 2).sin() * axis], dim=-1))
     dt = torch.randn(B, 3, generator=generator, dtype=T.dtype) * sigma_m
     return compose_pose(dR @ T[:, :3, :3], T[:, :3, 3] + dt)
 

@@ -108,6 +108,15 @@ class PoseCNN6D(nn.Module):
         return PointPoseOutput(R, t, conf, seg, colour)
 
 
+def nearest_rotation(M: Tensor) -> Tensor:
+    """The rotation nearest to each (B, 3, 3) matrix M in the Frobenius norm (SVD, with the
+    determinant sign fixed so that no reflection comes out): (B, 3, 3)."""
+    U, _, Vh = torch.linalg.svd(M)
+    d = torch.linalg.det(U @ Vh)
+    D = torch.diag_embed(torch.stack([torch.ones_like(d), torch.ones_like(d), d], dim=-1))
+    return U @ D @ Vh
+
+
 def select_pose(
     out: PointPoseOutput, mask: Tensor, seg_threshold: float = 0.5, top_k: int = 1
 ) -> tuple[Tensor, Tensor, Tensor]:
@@ -135,11 +144,7 @@ def select_pose(
     w = torch.where(w.sum(1, keepdim=True) > 0, w, (top > -1).to(w.dtype))
     w = w / w.sum(1, keepdim=True).clamp_min(1e-12)
     R_k, t_k = out.R[b[:, None], idx], out.t[b[:, None], idx]
-    M = (w[..., None, None] * R_k).sum(1)
-    U, _, Vh = torch.linalg.svd(M)
-    d = torch.linalg.det(U @ Vh)
-    D = torch.diag_embed(torch.stack([torch.ones_like(d), torch.ones_like(d), d], dim=-1))
-    R = U @ D @ Vh
+    R = nearest_rotation((w[..., None, None] * R_k).sum(1))
     t = (w[..., None] * t_k).sum(1)
     return compose_pose(R, t), out.conf[b, idx[:, 0]], target
 
@@ -148,7 +153,16 @@ class IterativeRefiner(nn.Module):
     """A refiner applied repeatedly, forward(points, colour, target, T_est, obj_index) -> T_new,
     with a shared point encoder: the points moved into the estimated object frame and scaled,
     with their colour features (and ``extra_channels`` more per point), through a per-point
-    MLP and max+mean pooling over the target."""
+    MLP and max+mean pooling over the target. Subclasses implement :meth:`step`, which also
+    returns the points' predicted model coordinates (B, N, 3) where the refiner makes them
+    (None otherwise), for the training loss."""
+
+    def step(self, points: Tensor, colour: Tensor, target: Tensor, T_est: Tensor, obj_index: Tensor
+             ) -> tuple[Tensor, Tensor | None]:
+        raise NotImplementedError
+
+    def forward(self, points: Tensor, colour: Tensor, target: Tensor, T_est: Tensor, obj_index: Tensor) -> Tensor:
+        return self.step(points, colour, target, T_est, obj_index)[0]
 
     def __init__(self, colour_channels: int, dims: tuple[int, int], extra_channels: int = 0) -> None:
         super().__init__()
@@ -201,12 +215,13 @@ class PoseRefiner(IterativeRefiner):
             self.trans.weight.mul_(0.01)
             self.trans.bias.zero_()
 
-    def forward(self, points: Tensor, colour: Tensor, target: Tensor, T_est: Tensor, obj_index: Tensor) -> Tensor:
+    def step(self, points: Tensor, colour: Tensor, target: Tensor, T_est: Tensor, obj_index: Tensor
+             ) -> tuple[Tensor, None]:
         scale, _, g = self.encode(to_object_frame(points, T_est), colour, target)
         b = torch.arange(len(obj_index))
         q = self.rot(g).reshape(len(g), -1, 4)[b, obj_index]
         dt = self.trans(g).reshape(len(g), -1, 3)[b, obj_index] * scale[:, 0]
-        return T_est @ compose_pose(quaternion_to_rotation(q), dt)
+        return T_est @ compose_pose(quaternion_to_rotation(q), dt), None
 
 
 def weighted_kabsch(src: Tensor, dst: Tensor, w: Tensor) -> Tensor:
@@ -215,12 +230,8 @@ def weighted_kabsch(src: Tensor, dst: Tensor, w: Tensor) -> Tensor:
     wn = w / w.sum(1, keepdim=True).clamp_min(1e-12)
     cs = (wn[..., None] * src).sum(1)
     cd = (wn[..., None] * dst).sum(1)
-    H = torch.einsum("bn,bni,bnj->bij", wn, src - cs[:, None], dst - cd[:, None])
-    U, _, Vh = torch.linalg.svd(H)
-    V = Vh.transpose(1, 2)
-    d = torch.linalg.det(V @ U.transpose(1, 2))
-    D = torch.diag_embed(torch.stack([torch.ones_like(d), torch.ones_like(d), d], dim=-1))
-    R = V @ D @ U.transpose(1, 2)
+    # R maximises trace(R^T sum w (dst - cd)(src - cs)^T): the rotation nearest to that matrix
+    R = nearest_rotation(torch.einsum("bn,bni,bnj->bij", wn, dst - cd[:, None], src - cs[:, None]))
     return compose_pose(R, cd - torch.einsum("bij,bj->bi", R, cs))
 
 
@@ -244,7 +255,7 @@ class CorrespondenceRefiner(IterativeRefiner):
 
     OFFSET_UNIT_M = 0.02  # offsets enter the MLP in units of 2 cm, clamped to +-5 units
 
-    def __init__(self, colour_channels: int, dims: tuple[int, int], n_objects: int, n_model_points: int = 2048) -> None:
+    def __init__(self, colour_channels: int, dims: tuple[int, int], n_objects: int, n_model_points: int) -> None:
         super().__init__(colour_channels, dims, extra_channels=7)
         self.n_objects = n_objects
         self.register_buffer("model_xyz", torch.zeros(n_objects, n_model_points, 3))
@@ -286,6 +297,3 @@ class CorrespondenceRefiner(IterativeRefiner):
         model_xyz = p_obj + o + c
         delta = weighted_kabsch(model_xyz, p_obj, w + 1e-6 * target)
         return T_est @ delta, model_xyz
-
-    def forward(self, points: Tensor, colour: Tensor, target: Tensor, T_est: Tensor, obj_index: Tensor) -> Tensor:
-        return self.step(points, colour, target, T_est, obj_index)[0]

@@ -317,20 +317,18 @@ def _refine_step(system: PoseSystem, batch: dict[str, torch.Tensor], perturb_deg
         T0, _, target = select_pose(out, batch["mask"], mcfg.seg_threshold, mcfg.pose_top_k)
         if perturb_deg > 0 or perturb_m > 0:
             T0 = perturb_poses(T0, perturb_deg, perturb_m)
-    if isinstance(system.refiner, CorrespondenceRefiner):
-        # ADD of every step, plus the correspondences' own error on the target points: each
-        # point's model coordinates under the true pose, T_gt^-1 p (dense supervision)
-        T_gt = batch["T_gt"]
-        truth = to_object_frame(batch["points"], T_gt)
-        on = target & batch["labels"].bool() & ~batch["symmetric"][:, None]
-        losses, T = [], T0
-        for _ in range(mcfg.refine_iterations):
-            T, model_xyz = system.refiner.step(batch["points"], out.colour, target, T.detach(), batch["obj_index"])
-            corr = masked_mean((model_xyz - truth).norm(dim=-1), on, dim=(0, 1))
-            losses.append(pose_distance(T, batch["model_points"], T_gt, batch["symmetric"]).mean() + corr)
-        return torch.stack(losses).mean()
-    Ts = system.refiner.iterate(batch["points"], out.colour, target, T0, batch["obj_index"], mcfg.refine_iterations)
-    losses = [pose_distance(T, batch["model_points"], batch["T_gt"], batch["symmetric"]).mean() for T in Ts]
+    # ADD of every step; a refiner that predicts the points' model coordinates also pays their
+    # error on the target points against T_gt^-1 p (dense supervision)
+    T_gt = batch["T_gt"]
+    truth = to_object_frame(batch["points"], T_gt)
+    on = target & batch["labels"].bool() & ~batch["symmetric"][:, None]
+    losses, T = [], T0
+    for _ in range(mcfg.refine_iterations):
+        T, model_xyz = system.refiner.step(batch["points"], out.colour, target, T.detach(), batch["obj_index"])
+        loss = pose_distance(T, batch["model_points"], T_gt, batch["symmetric"]).mean()
+        if model_xyz is not None:
+            loss = loss + masked_mean((model_xyz - truth).norm(dim=-1), on, dim=(0, 1))
+        losses.append(loss)
     return torch.stack(losses).mean()
 
 
