@@ -178,7 +178,7 @@ class AnnotateConfig(Strict):
     outlier_rotation_deg: float = Field(10.0, gt=0, description="views farther from the consensus are outliers")
     outlier_translation_m: float = Field(0.03, gt=0)
     global_icp_thresholds_m: tuple[float, ...] = Field((0.02, 0.008, 0.004))
-    global_icp_iterations: tuple[int, ...] = Field((20, 20, 20))
+    global_icp_iterations: tuple[int, ...] = Field((8, 8, 8))
     global_icp_scale_voxels_m: tuple[float | None, ...] | None = Field(
         None, description="per global-ICP scale, the fused cloud is voxel-downsampled by this (None: as fused)")
     global_min_fitness: float = Field(0.3, ge=0, le=1)
@@ -197,7 +197,14 @@ class AnnotateConfig(Strict):
     graph_reregister: bool = Field(False, description="Eq. 2 again on the re-fused cloud after the graph")
     object_pose_graph: bool = Field(True, description="refine cameras and objects jointly (objects as landmarks)")
     graph_seg_distance_m: float = Field(0.02, gt=0, description="points this close to the predicted model are observed")
-    graph_icp_thresholds_m: tuple[float, ...] = Field((0.015, 0.006))
+    graph_icp_thresholds_m: tuple[float, ...] = Field((0.015, 0.006), description="nearest-point association")
+    graph_association: Literal["projective", "nearest"] = Field(
+        "projective", description="object observations' ICP partners: where each pixel's ray hits the ray-cast model "
+        "(unbiased under depth noise along the ray) or the nearest model sample")
+    graph_projective_thresholds_m: tuple[float, ...] = Field(
+        (0.04, 0.015), description="Tukey k per scale of the projective observation ICP (later rounds)")
+    graph_first_projective_thresholds_m: tuple[float, ...] = Field(
+        (0.05, 0.03, 0.015), description="the same, first round (unrefined cameras)")
     graph_first_seg_distance_m: float = Field(0.05, gt=0, description="first round (unrefined cameras)")
     graph_first_icp_thresholds_m: tuple[float, ...] = Field((0.04, 0.015, 0.006))
     graph_icp_iterations: int = Field(5, ge=1)

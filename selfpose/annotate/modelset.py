@@ -42,6 +42,13 @@ class PreparedModel:
 
         return IndexedTarget(self.points, self.normals, self.kdtree)
 
+    @cached_property
+    def raycaster(self):
+        """The mesh as a :class:`~selfpose.annotate.registration.ModelRaycaster` (object frame)."""
+        from selfpose.annotate.registration import ModelRaycaster
+
+        return ModelRaycaster(self.model.vertices, self.model.faces)
+
     @property
     def eval_points(self) -> NDArray[np.float64]:
         """Up to 2000 model points for ADD evaluation (a fixed subset of the samples)."""

@@ -32,6 +32,7 @@ from selfpose.annotate.registration import (
     open3d_single_threaded,
     ordered_map,
     point_to_plane_icp,
+    projective_icp,
 )
 from selfpose.annotate.slam import OdoFrame, odometry_information, prepare_odometry_frames
 from selfpose.camera import backproject_depth
@@ -64,6 +65,9 @@ def observe(f: Frame, model: PreparedModel, target: IndexedTarget, T_pred: NDArr
             cfg: AnnotateConfig, wide: bool = False
             ) -> tuple[NDArray[np.float64], float, float, NDArray[np.float64]] | None:
     """ICP of the model to the frame's depth from ``T_pred`` (T_cam_obj); None if it fails.
+    ``cfg.graph_association``: projective (every segmented pixel, partners ray-cast on the
+    mesh, :func:`~selfpose.annotate.registration.projective_icp`) or nearest (voxelised,
+    subsampled points, nearest model samples).
     ``wide``: the first round's larger segmentation distance and ICP scales (predictions from
     unrefined cameras may be centimetres off). The ICP uses at most ``graph_icp_max_points``
     of the voxelised points; the edge's information uses all of them."""
@@ -77,8 +81,13 @@ def observe(f: Frame, model: PreparedModel, target: IndexedTarget, T_pred: NDArr
         return None
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(cfg.graph_voxel_m)
     src = np.asarray(pcd.points)
-    T_oc, fit, rmse = point_to_plane_icp(icp_subsample(src, cfg.graph_icp_max_points), target,
-                                         invert_transform(T_pred), thresholds, cfg.graph_icp_iterations)
+    if cfg.graph_association == "projective":
+        thresholds = cfg.graph_first_projective_thresholds_m if wide else cfg.graph_projective_thresholds_m
+        T_oc, fit, rmse = projective_icp(pts, model.raycaster, invert_transform(T_pred), thresholds,
+                                         cfg.graph_icp_iterations)
+    else:
+        T_oc, fit, rmse = point_to_plane_icp(icp_subsample(src, cfg.graph_icp_max_points), target,
+                                             invert_transform(T_pred), thresholds, cfg.graph_icp_iterations)
     if fit < cfg.icp_min_fitness or not np.all(np.isfinite(T_oc)):
         return None
     T_co = invert_transform(T_oc)
@@ -105,6 +114,8 @@ def refine_with_objects(
     [T_cam_obj]}: the first round's rescue starts (see :func:`follow_drift`). Returns (cameras {frame_id: T_world_cam},
     objects {instance: T_world_obj}, the observations used)."""
     fr = [f for f in frames if f.frame_id in cams]
+    for _, m, _ in objects:  # built before the worker threads share it
+        _ = m.raycaster
     if len(fr) < 2 or not objects:
         return dict(cams), {i: T for i, _, T in objects}, []
     if wide and cfg.graph_drift_chunk > 0:

@@ -1,4 +1,5 @@
-"""Point-to-plane ICP against a target with a prebuilt KD-tree (numpy + scipy).
+"""Point-to-plane ICP against a target with a prebuilt KD-tree (numpy + scipy), and with
+projective data association against a ray-cast model (:func:`projective_icp`).
 
 Open3D's ``registration_icp`` rebuilds the target's KD-tree on every call; registering
 hundreds of frames to one scene map that way costs ~50 ms a call. Here the tree is built
@@ -128,6 +129,77 @@ def point_to_plane_icp(
     inl = r < thresholds[-1]
     rmse = float(np.sqrt(np.mean(r[inl] ** 2))) if inl.any() else float("nan")
     return T, float(inl.mean()), rmse
+
+
+class ModelRaycaster:
+    """Ray-casts one object model's mesh (object frame, metres) with Open3D's
+    RaycastingScene: the data association of :func:`projective_icp`. Built (and committed,
+    so that threads may cast at once) on construction."""
+
+    def __init__(self, vertices: NDArray, faces: NDArray) -> None:
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)),
+                                 o3d.core.Tensor(np.asarray(faces, np.uint32)))
+        self.cast(np.zeros((1, 3)), np.array([[0.0, 0.0, 1.0]]))
+
+    def cast(self, origins: NDArray, directions: NDArray) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """First hits of (N, 3) rays (object frame): (N,) ray parameter t (inf = no hit, in
+        units of the direction's length) and (N, 3) unit face normals of the hits."""
+        rays = np.concatenate([np.broadcast_to(origins, directions.shape), directions], axis=1)
+        ans = self.scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)), nthreads=1)
+        return ans["t_hit"].numpy().astype(np.float64), ans["primitive_normals"].numpy().astype(np.float64)
+
+
+def projective_icp(
+    points_cam: NDArray[np.float64],
+    caster: ModelRaycaster,
+    T_obj_cam: NDArray[np.float64],
+    thresholds: Sequence[float],
+    iterations: int = 5,
+    min_step: float = 2e-5,
+) -> tuple[NDArray[np.float64], float, float]:
+    """Point-to-plane ICP of a depth image's (N, 3) camera-frame points to a model with
+    projective data association: each point's partner is where its own camera ray hits the
+    model at the current pose (ray-cast, not the nearest model point). The sensor's noise
+    lies along that ray, so the partner is on the surface the pixel sees and the estimate
+    is unbiased; nearest-point association lets noisy points near edges pick other faces,
+    which shifts a single view's pose by millimetres at 2-3 m (noise ~1 cm).
+
+    Per scale, Tukey weights (k = threshold) on the point-to-plane residual. Returns
+    (T_obj_cam (4, 4), fitness = share of points hitting the model within the last
+    threshold, inlier RMSE m)."""
+    P = np.asarray(points_cam, dtype=np.float64)
+    T = np.asarray(T_obj_cam, dtype=np.float64).copy()
+    if len(P) == 0:
+        return T, 0.0, float("nan")
+    rays = P / P[:, 2:3]
+
+    def residuals(T: NDArray) -> tuple[NDArray, NDArray, NDArray]:
+        d = rays @ T[:3, :3].T
+        t, n = caster.cast(T[:3, 3], d)
+        ok = np.isfinite(t)
+        p = P[ok] @ T[:3, :3].T + T[:3, 3]
+        q = T[:3, 3] + d[ok] * t[ok, None]
+        return p, n[ok], np.einsum("nd,nd->n", p - q, n[ok])
+
+    for thr in thresholds:
+        for _ in range(iterations):
+            p, n, r = residuals(T)
+            w = np.where(np.abs(r) < thr, (1 - (r / thr) ** 2) ** 2, 0.0)
+            if (w > 0).sum() < 6:
+                break
+            J = np.concatenate([np.cross(p, n), n], axis=1)
+            try:
+                x = -np.linalg.solve((J * w[:, None]).T @ J + 1e-9 * np.eye(6), (J * w[:, None]).T @ r)
+            except np.linalg.LinAlgError:
+                break
+            T = make_transform(axis_angle_to_matrix(x[:3]), x[3:]) @ T
+            if np.linalg.norm(x) < min_step:
+                break
+    _, _, r = residuals(T)
+    inl = np.abs(r) < thresholds[-1]
+    rmse = float(np.sqrt(np.mean(r[inl] ** 2))) if inl.any() else float("nan")
+    return T, float(inl.sum() / len(P)), rmse
 
 
 def information_matrix(points: NDArray[np.float64]) -> NDArray[np.float64]:
