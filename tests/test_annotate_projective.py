@@ -8,7 +8,12 @@ import open3d as o3d
 import pytest
 
 from selfpose.annotate.objectgraph import icp_subsample
-from selfpose.annotate.registration import IndexedTarget, ModelRaycaster, point_to_plane_icp, projective_icp
+from selfpose.annotate.registration import (
+    IndexedTarget,
+    ModelRaycaster,
+    point_to_plane_icp,
+    projective_icp,
+)
 from selfpose.camera import backproject_depth, camera_rays
 from selfpose.geometry import axis_angle_to_matrix, invert_transform, make_transform
 from selfpose.metrics import add

@@ -84,6 +84,22 @@ class IndexedTarget:
         return IndexedTarget(p, np.asarray(normals, dtype=np.float64), cKDTree(p))
 
 
+def tukey_point_to_plane_step(
+    p: NDArray[np.float64], n: NDArray[np.float64], r: NDArray[np.float64], k: float
+) -> NDArray[np.float64] | None:
+    """One Gauss-Newton step of point-to-plane ICP: (6,) [rotation vector, translation] that
+    moves the (N, 3) points ``p`` onto the planes (unit normals ``n``) they are ``r`` (N,)
+    in front of, Tukey-weighted with k = ``k`` metres; None with fewer than 6 inliers."""
+    w = np.where(np.abs(r) < k, (1 - (r / k) ** 2) ** 2, 0.0)
+    if (w > 0).sum() < 6:
+        return None
+    J = np.concatenate([np.cross(p, n), n], axis=1)
+    try:
+        return -np.linalg.solve((J * w[:, None]).T @ J + 1e-9 * np.eye(6), (J * w[:, None]).T @ r)
+    except np.linalg.LinAlgError:
+        return None
+
+
 def point_to_plane_icp(
     source: NDArray[np.float64],
     target: IndexedTarget,
@@ -109,14 +125,8 @@ def point_to_plane_icp(
             if ok.sum() < 6:
                 break
             p, q, n = p[ok], target.points[idx[ok]], target.normals[idx[ok]]
-            r = np.einsum("nd,nd->n", p - q, n)
-            w = np.where(np.abs(r) < thr, (1 - (r / thr) ** 2) ** 2, 0.0)
-            J = np.concatenate([np.cross(p, n), n], axis=1)
-            H = (J * w[:, None]).T @ J
-            g = (J * w[:, None]).T @ r
-            try:
-                x = -np.linalg.solve(H + 1e-9 * np.eye(6), g)
-            except np.linalg.LinAlgError:
+            x = tukey_point_to_plane_step(p, n, np.einsum("nd,nd->n", p - q, n), thr)
+            if x is None:
                 break
             T = make_transform(axis_angle_to_matrix(x[:3]), x[3:]) @ T
             if np.linalg.norm(x) < min_step:
@@ -185,13 +195,8 @@ def projective_icp(
     for thr in thresholds:
         for _ in range(iterations):
             p, n, r = residuals(T)
-            w = np.where(np.abs(r) < thr, (1 - (r / thr) ** 2) ** 2, 0.0)
-            if (w > 0).sum() < 6:
-                break
-            J = np.concatenate([np.cross(p, n), n], axis=1)
-            try:
-                x = -np.linalg.solve((J * w[:, None]).T @ J + 1e-9 * np.eye(6), (J * w[:, None]).T @ r)
-            except np.linalg.LinAlgError:
+            x = tukey_point_to_plane_step(p, n, r, thr)
+            if x is None:
                 break
             T = make_transform(axis_angle_to_matrix(x[:3]), x[3:]) @ T
             if np.linalg.norm(x) < min_step:
