@@ -85,7 +85,9 @@ def bench_kitchen(work: Path) -> list[dict]:
         return []
     recs = []
     for method in ("point_to_plane", "hybrid"):
-        cfg = load_config().annotate.model_copy(update={"odometry_method": method})
+        # 7-Scenes is a VGA (640 x 480) Kinect: tracked at 320 wide, both methods alike (the default
+        # odometry_max_width, 160, is sized for the 320 x 288 helmet sensor of the stages)
+        cfg = load_config().annotate.model_copy(update={"odometry_method": method, "odometry_max_width": 320})
         r1 = run_collect(KITCHEN, work / "kitchen" / "tables", cfg)
         frames = [load_frame(r, cfg) for r in frame_rows(r1.ref("frames").path)]
         ref = read_reference_trajectory(KITCHEN)

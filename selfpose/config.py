@@ -155,7 +155,10 @@ class AnnotateConfig(Strict):
     # 6 camera poses, fusion, global ICP (Eq. 2)
     camera_poses: Literal["slam", "device"] = "slam"
     odometry_method: Literal["point_to_plane", "hybrid", "intensity"] = "hybrid"
-    odometry_max_width: int = Field(320, ge=32, description="odometry images are subsampled to at most this width")
+    odometry_max_width: int = Field(
+        160, ge=32, description="odometry images are subsampled to at most this width: 160 suits the 320 x 288 "
+        "helmet sensor (the object pose graph removes the drift; at 320 the 389-frame stage's labels were worse, "
+        "97.4 % < 1 cm, and SLAM took 2.4x as long); VGA captures such as 7-Scenes track better at 320")
     odometry_iterations: tuple[int, ...] = Field((10, 6, 4), description="per pyramid level, coarse last")
     odometry_max_depth_m: float = Field(4.0, gt=0)
     odometry_max_motion_m: float = Field(0.3, gt=0, description="larger frame-to-frame motion: lost track")
@@ -193,7 +196,9 @@ class AnnotateConfig(Strict):
     min_instance_views: int = Field(
         3, ge=1, description="an object instance in fewer consensus views is a false detection, rejected")
     graph_min_fitness: float = Field(0.2, ge=0, le=1, description="instances below this skip the pose graph")
-    graph_rounds: int = Field(2, ge=1, description="pose-graph rounds (observations re-predicted each round)")
+    graph_rounds: int = Field(
+        1, ge=1, description="pose-graph rounds (observations re-predicted each round); with projective "
+        "observations a second round gained 0.1 label AUC for 6 s per 400 frames")
     graph_reregister: bool = Field(False, description="Eq. 2 again on the re-fused cloud after the graph")
     object_pose_graph: bool = Field(True, description="refine cameras and objects jointly (objects as landmarks)")
     graph_seg_distance_m: float = Field(0.02, gt=0, description="points this close to the predicted model are observed")
@@ -204,10 +209,10 @@ class AnnotateConfig(Strict):
     graph_projective_thresholds_m: tuple[float, ...] = Field(
         (0.04, 0.015), description="Tukey k per scale of the projective observation ICP (later rounds)")
     graph_first_projective_thresholds_m: tuple[float, ...] = Field(
-        (0.05, 0.03, 0.015), description="the same, first round (unrefined cameras)")
+        (0.05, 0.015), description="the same, first round (unrefined cameras)")
     graph_first_seg_distance_m: float = Field(0.05, gt=0, description="first round (unrefined cameras)")
     graph_first_icp_thresholds_m: tuple[float, ...] = Field((0.04, 0.015, 0.006))
-    graph_icp_iterations: int = Field(5, ge=1)
+    graph_icp_iterations: int = Field(3, ge=1, description="per scale")
     graph_rescue_fitness_ratio: float = Field(
         0.9, ge=0, le=1, description="first round: an observation below this x the median fitness so far is "
         "redone from the frame's local ICP poses (the fittest is kept); 0 = never")

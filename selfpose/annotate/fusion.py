@@ -101,7 +101,7 @@ def robust_pose(
 
 def fuse_views(views_pts: list[tuple[int, NDArray, NDArray]], cams: Mapping[int, NDArray],
                cfg: AnnotateConfig) -> o3d.geometry.PointCloud:
-    """World-frame voxel cloud (colours, normals) of per-view (frame_id, camera-frame points
+    """World-frame voxel cloud (colours; normals: :func:`estimate_cloud_normals`) of per-view (frame_id, camera-frame points
     (N, 3), colours (N, 3) in [0, 1]) at the camera poses ``cams``."""
     pcd = o3d.geometry.PointCloud()
     pts = [transform_points(cams[fid], P) for fid, P, _ in views_pts if fid in cams]
@@ -109,8 +109,13 @@ def fuse_views(views_pts: list[tuple[int, NDArray, NDArray]], cams: Mapping[int,
         pcd.points = o3d.utility.Vector3dVector(np.concatenate(pts))
         pcd.colors = o3d.utility.Vector3dVector(np.concatenate([c for fid, _, c in views_pts if fid in cams]))
         pcd = pcd.voxel_down_sample(cfg.fusion_voxel_m)
-        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=4 * cfg.fusion_voxel_m, max_nn=30))
     return pcd
+
+
+def estimate_cloud_normals(pcd: o3d.geometry.PointCloud, cfg: AnnotateConfig) -> NDArray[np.float64]:
+    """(N, 3) unit normals of a fused cloud (radius 4 voxels, at most 30 neighbours)."""
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=4 * cfg.fusion_voxel_m, max_nn=30))
+    return np.asarray(pcd.normals)
 
 
 def register_model(pcd: o3d.geometry.PointCloud, model: PreparedModel, T_world_obj: NDArray,
@@ -224,19 +229,22 @@ def run_fusion(
         for g in sorted(set(groups)):
             idx = [i for i, gi in enumerate(groups) if gi == g]
             T_first, inl = robust_pose([Tw[i] for i in idx], cfg.outlier_rotation_deg, cfg.outlier_translation_m)
-            views_pts = []
-            for i, ok in zip(idx, inl, strict=True):
-                if not ok:
-                    continue
-                r = views[i]
+            def view_points(r: dict, model: PreparedModel = model) -> tuple[int, NDArray, NDArray, object]:
+                """(frame_id, the view's depth points near the model at its local pose, their colours, frame)."""
                 fid = int(r["frame_id"])
-                f = frame_cache.get(fid) or frame_cache.setdefault(fid, load_frame(rows_f[fid], cfg))
+                f = frame_cache.get(fid) or load_frame(rows_f[fid], cfg)
                 P, pix = backproject_depth(f.depth, f.K, decode_mask(masks[(fid, int(r["inst_id"]))]))
                 d, _ = model.kdtree.query(transform_points(invert_transform(transform_from_list(r["T_cam_obj"])), P),
                                           distance_upper_bound=cfg.fusion_distance_m)
                 near = np.isfinite(d)
-                views_pts.append((fid, P[near], f.rgb[pix[near, 0], pix[near, 1]] / 255.0 if f.rgb is not None
-                                  else np.full((near.sum(), 3), 0.5)))
+                return fid, P[near], (f.rgb[pix[near, 0], pix[near, 1]] / 255.0 if f.rgb is not None
+                                      else np.full((near.sum(), 3), 0.5)), f
+
+            views_pts = []  # the inlier views' points, on cfg.workers threads, in view order
+            for fid, P, C, f in ordered_map(view_points, [views[i] for i, ok in zip(idx, inl, strict=True) if ok],
+                                            cfg.workers):
+                frame_cache.setdefault(fid, f)
+                views_pts.append((fid, P, C))
             pcd = fuse_views(views_pts, cams, cfg)
             n_pts = len(pcd.points)
             reason, T_final, fit, rmse = "", T_first, 0.0, float("nan")
@@ -315,7 +323,7 @@ def run_fusion(
             g["reject_reason"] = f"global ICP failed: fitness {g['fitness']:.2f} < {cfg.global_min_fitness}"
         model, views_pts, pcd = per_instance[g["instance"]]
         if len(pcd.points):
-            pn = np.asarray(pcd.normals)
+            pn = estimate_cloud_normals(pcd, cfg)
             cams_c = np.mean([cams_refined[fid][:3, 3] for fid, _, _ in views_pts], axis=0)
             pn[np.einsum("nd,nd->n", pn, cams_c - np.asarray(pcd.points)) < 0] *= -1
             cloud_p.append(np.asarray(pcd.points))

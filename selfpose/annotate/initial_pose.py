@@ -22,6 +22,7 @@ from selfpose.annotate.masks import encode_mask
 from selfpose.annotate.modelset import PreparedModel
 from selfpose.annotate.protocols import Detection, PosePredictor
 from selfpose.annotate.records import StageRecord
+from selfpose.annotate.registration import ordered_map
 from selfpose.camera import backproject_depth
 from selfpose.config import AnnotateConfig
 from selfpose.errors import InputError
@@ -87,8 +88,8 @@ def run_initial_pose(
         by_frame.setdefault(int(d["frame_id"]), []).append(d)
     if init_poses is None and predictor is None:
         raise InputError("--init-poses", "stage 3 needs initial poses or a trained pose model")
-    out: list[dict] = []
-    for r in rows_f:
+
+    def frame_predictions(r: dict) -> list[dict]:
         fid = int(r["frame_id"])
         f = load_frame(r, cfg, with_rgb=predictor is not None)
         dets = by_frame.get(fid, [])
@@ -99,6 +100,7 @@ def run_initial_pose(
             dd = [Detection(int(d["obj_id"]), list(d["bbox"]), float(d["score"])) for d in dets]
             preds = [(p.obj_id, np.asarray(p.T_cam_obj, float), float(p.confidence), p.mask, p.bbox)
                      for p in predictor.predict(rgb, f.depth, f.K, dd) if p.obj_id in models]
+        out = []
         for k, (oid, T, conf, mask, box) in enumerate(preds):
             model = models[oid]
             if box is None:
@@ -115,6 +117,13 @@ def run_initial_pose(
                 "mask_valid_depth_px": int((mask & (f.depth > 0)).sum()),
                 "source": "init_poses" if init_poses is not None else "model",
             })
+        return out
+
+    for m in models.values():  # built here, not lazily inside the worker threads
+        _ = m.kdtree
+    # per frame on cfg.workers threads (a learned predictor runs its own torch threads: one at a time)
+    per_frame = ordered_map(frame_predictions, rows_f, cfg.workers if predictor is None else 1)
+    out = [p for preds in per_frame for p in preds]
     ref = write_table(store_root, "predictions", to_table(out, PREDICTIONS))
     return StageRecord("initial_pose", {"predictions": ref}, time.perf_counter() - t0, len(rows_f),
                        {"n_predictions": len(out)})

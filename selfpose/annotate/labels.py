@@ -26,6 +26,7 @@ from selfpose.annotate.boxes import projected_box
 from selfpose.annotate.collect import frame_rows, load_frame
 from selfpose.annotate.modelset import PreparedModel
 from selfpose.annotate.records import StageRecord
+from selfpose.annotate.registration import ordered_map
 from selfpose.camera import camera_rays
 from selfpose.config import AnnotateConfig
 from selfpose.geometry import (
@@ -136,14 +137,14 @@ def run_labels(
                 transform_points(transform_from_list(g["T_world_obj"]), m.vertices), m.faces)
     for sub in ("mask", "mask_visib"):
         shutil.rmtree(out_dir / sub, ignore_errors=True)
-    rows, scene_gt, scene_info, cams_out = [], {}, {}, {}
-    for r in rows_f:
+    def frame_labels(r: dict) -> tuple[int, bop.FrameCamera, list[dict], list, list]:
+        rows: list[dict] = []
         fid = int(r["frame_id"])
         c = cam_rows.get(fid)
         K = np.asarray(r["cam_K"], dtype=np.float64).reshape(3, 3)
         tracked = c is not None and c["tracked"]
         T_wc = transform_from_list(c["T_world_cam"]) if tracked else None
-        cams_out[fid] = bop.FrameCamera(K, float(r["depth_scale_m"]), T_wc)
+        cam = bop.FrameCamera(K, float(r["depth_scale_m"]), T_wc)
         f = load_frame(r, cfg, with_rgb=False) if tracked and renderers else None
         gts, infos = [], []
         for g in insts:
@@ -190,7 +191,13 @@ def run_labels(
                 bop.write_mask(out_dir, fid, gt_id, chk["mask"], visib=False)
                 bop.write_mask(out_dir, fid, gt_id, chk["mask_visib"], visib=True)
             rows.append(row)
-        scene_gt[fid], scene_info[fid] = gts, infos
+        return fid, cam, rows, gts, infos
+
+    # per frame on cfg.workers threads (ray casts, depth checks and mask PNGs of distinct frames)
+    rows, scene_gt, scene_info, cams_out = [], {}, {}, {}
+    for fid, cam, frame_rows_, gts, infos in ordered_map(frame_labels, rows_f, cfg.workers):
+        cams_out[fid], scene_gt[fid], scene_info[fid] = cam, gts, infos
+        rows += frame_rows_
     bop.write_scene_gt(out_dir / "scene_gt.json", scene_gt)
     bop.write_scene_gt_info(out_dir / "scene_gt_info.json", scene_info)
     bop.write_scene_camera(out_dir, cams_out)

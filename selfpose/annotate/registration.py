@@ -160,6 +160,20 @@ class ModelRaycaster:
         return ans["t_hit"].numpy().astype(np.float64), ans["primitive_normals"].numpy().astype(np.float64)
 
 
+def projective_residuals(
+    points_cam: NDArray[np.float64], caster: ModelRaycaster, T_obj_cam: NDArray[np.float64]
+) -> tuple[NDArray[np.bool_], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Projective data association of (N, 3) camera-frame depth points at ``T_obj_cam``:
+    (hit (N,) bool: the pixel's ray meets the model, p (M, 3) the hitting points and n (M, 3)
+    the hit faces' normals, both object frame, r (M,) signed point-to-plane residuals, m)."""
+    d = (points_cam / points_cam[:, 2:3]) @ T_obj_cam[:3, :3].T
+    t, n = caster.cast(T_obj_cam[:3, 3], d)
+    hit = np.isfinite(t)
+    p = points_cam[hit] @ T_obj_cam[:3, :3].T + T_obj_cam[:3, 3]
+    q = T_obj_cam[:3, 3] + d[hit] * t[hit, None]
+    return hit, p, n[hit], np.einsum("nd,nd->n", p - q, n[hit])
+
+
 def projective_icp(
     points_cam: NDArray[np.float64],
     caster: ModelRaycaster,
@@ -182,26 +196,16 @@ def projective_icp(
     T = np.asarray(T_obj_cam, dtype=np.float64).copy()
     if len(P) == 0:
         return T, 0.0, float("nan")
-    rays = P / P[:, 2:3]
-
-    def residuals(T: NDArray) -> tuple[NDArray, NDArray, NDArray]:
-        d = rays @ T[:3, :3].T
-        t, n = caster.cast(T[:3, 3], d)
-        ok = np.isfinite(t)
-        p = P[ok] @ T[:3, :3].T + T[:3, 3]
-        q = T[:3, 3] + d[ok] * t[ok, None]
-        return p, n[ok], np.einsum("nd,nd->n", p - q, n[ok])
-
     for thr in thresholds:
         for _ in range(iterations):
-            p, n, r = residuals(T)
+            _, p, n, r = projective_residuals(P, caster, T)
             x = tukey_point_to_plane_step(p, n, r, thr)
             if x is None:
                 break
             T = make_transform(axis_angle_to_matrix(x[:3]), x[3:]) @ T
             if np.linalg.norm(x) < min_step:
                 break
-    _, _, r = residuals(T)
+    _, _, _, r = projective_residuals(P, caster, T)
     inl = np.abs(r) < thresholds[-1]
     rmse = float(np.sqrt(np.mean(r[inl] ** 2))) if inl.any() else float("nan")
     return T, float(inl.sum() / len(P)), rmse
