@@ -7,6 +7,7 @@ version, folders and files by the digest of their bytes, anything else by ``repr
 
 from __future__ import annotations
 
+import functools
 import hashlib
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -20,8 +21,10 @@ from selfpose.io.files import file_digest, tree_digest
 LIBRARY_DIR = Path(__file__).resolve().parent.parent / "selfpose"
 
 
+@functools.cache
 def code_digest(*packages: str) -> str:
-    """sha256 over the ``*.py`` sources of the named ``selfpose`` sub-packages (or modules)."""
+    """sha256 over the ``*.py`` sources of the named ``selfpose`` sub-packages (or modules),
+    read once per process: the code a process runs is the code it imported at its start."""
     h = hashlib.sha256()
     for name in packages:
         p = LIBRARY_DIR / name

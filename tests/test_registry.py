@@ -37,10 +37,11 @@ def test_checkpoint_register_and_alias_round_trip(mlflow_uri: str) -> None:
     uri = registry.log_checkpoint(run.info.run_id, ckpt, "checkpoint")
     name = registry.model_name("pose", [1])
     assert name == "selfpose-pose-obj000001"
+    before = registry.get_alias(name)  # the session's store may hold this model from other tests
     v1 = registry.register_version(name, uri, run.info.run_id)
     v2 = registry.register_version(name, uri, run.info.run_id)
     assert v2.version == v1.version + 1
-    assert registry.get_alias(name) is None or registry.get_alias(name).version in (v1.version, v2.version)
+    assert registry.get_alias(name) == before  # registering a version does not move the alias
     registry.set_alias(name, v1.version)
     champ = registry.get_alias(name)
     assert champ is not None and champ.version == v1.version

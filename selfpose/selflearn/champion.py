@@ -3,10 +3,12 @@ detector and 6DPoseCNN of a set of objects from the MLflow registry."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 from selfpose import registry
 from selfpose.errors import InputError
+from selfpose.io.files import atomic_write_json, file_digest
 
 
 def fetch_models(obj_ids: list[int], alias: str, download_dir: Path) -> dict:
@@ -28,11 +30,29 @@ def fetch_models(obj_ids: list[int], alias: str, download_dir: Path) -> dict:
                 registry.tracking_uri(),
                 f"no '{alias}' version of registered model {name}: run `selfpose bootstrap` for these objects first",
             )
-        path = registry.download_checkpoint(ref.source, download_dir / f"{kind}.pt")
+        path = download_version(ref, download_dir / f"{kind}.pt")
         out[f"{kind}_checkpoint"] = str(path)
         out[f"{kind}_version"] = ref.version
         out[f"{kind}_name"] = name
     return out
+
+
+def download_version(ref: registry.ModelVersionRef, dst: Path) -> Path:
+    """The checkpoint of registered version ``ref`` at ``dst``, downloaded only when ``dst``
+    does not hold it yet: a registered version is immutable, so ``dst`` plus a note of the
+    version and the file's digest (``dst.version.json``) is a cache of it."""
+    note = dst.with_suffix(".version.json")
+    key = {"name": ref.name, "version": ref.version, "source": ref.source}
+    if dst.is_file() and note.is_file():
+        try:
+            kept = json.loads(note.read_text())
+        except ValueError:
+            kept = {}
+        if kept.get("version_of") == key and kept.get("digest") == file_digest(dst):
+            return dst
+    path = registry.download_checkpoint(ref.source, dst)
+    atomic_write_json(note, {"version_of": key, "digest": file_digest(path)})
+    return path
 
 
 class LearnedAnnotator:

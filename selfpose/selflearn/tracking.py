@@ -16,17 +16,23 @@ import time
 from pathlib import Path
 from typing import Any
 
-from selfpose.registry import client
+from selfpose.registry import client, tracking_uri
 
 PARENT_TAG = "mlflow.parentRunId"
 RUN_NAME_TAG = "mlflow.runName"
 
 
+_experiment_ids: dict[tuple[str, str], str] = {}
+
+
 def experiment_id(name: str) -> str:
-    """Id of experiment ``name``, created if missing."""
-    c = client()
-    exp = c.get_experiment_by_name(name)
-    return exp.experiment_id if exp is not None else c.create_experiment(name)
+    """Id of experiment ``name``, created if missing (looked up once per process and tracking URI)."""
+    key = (tracking_uri(), name)
+    if key not in _experiment_ids:
+        c = client()
+        exp = c.get_experiment_by_name(name)
+        _experiment_ids[key] = exp.experiment_id if exp is not None else c.create_experiment(name)
+    return _experiment_ids[key]
 
 
 def start_run(experiment: str, name: str, parent_run_id: str | None = None, tags: dict[str, str] | None = None) -> str:
@@ -54,13 +60,17 @@ def flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def log_params(run_id: str, params: dict[str, Any]) -> None:
-    """Log (flattened) params; values are JSON-encoded and cut to MLflow's 6000 characters."""
+def param_items(params: dict[str, Any]) -> list:
+    """MLflow ``Param`` entities of (flattened) params; values JSON-encoded, cut to 6000 characters."""
     from mlflow.entities import Param
 
-    items = [
-        Param(k, (v if isinstance(v, str) else json.dumps(v, default=str))[:6000]) for k, v in flatten(params).items()
-    ]
+    return [Param(k, (v if isinstance(v, str) else json.dumps(v, default=str))[:6000])
+            for k, v in flatten(params).items()]
+
+
+def log_params(run_id: str, params: dict[str, Any]) -> None:
+    """Log (flattened) params, 100 per batch (MLflow's limit)."""
+    items = param_items(params)
     c = client()
     for i in range(0, len(items), 100):
         c.log_batch(run_id, params=items[i : i + 100])
@@ -74,18 +84,23 @@ def log_metrics(run_id: str, metrics: dict[str, Any], step: int = 0) -> None:
 def log_metric_steps(run_id: str, steps: list[tuple[int, dict[str, Any]]]) -> None:
     """Log ``(step, metrics)`` pairs (each flattened, finite numbers only) in as few batches
     as MLflow takes (1000 values each): a training history is one or two calls, not one per epoch."""
+    items = metric_items(steps)
+    c = client()
+    for i in range(0, len(items), 1000):
+        c.log_batch(run_id, metrics=items[i : i + 1000])
+
+
+def metric_items(steps: list[tuple[int, dict[str, Any]]]) -> list:
+    """MLflow ``Metric`` entities of ``(step, metrics)`` pairs (flattened, finite numbers only)."""
     from mlflow.entities import Metric
 
     ts = int(time.time() * 1000)
-    items = [
+    return [
         Metric(metric_name(k), float(v), ts, step)
         for step, metrics in steps
         for k, v in flatten(metrics).items()
         if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(float(v))
     ]
-    c = client()
-    for i in range(0, len(items), 1000):
-        c.log_batch(run_id, metrics=items[i : i + 1000])
 
 
 def metric_name(key: str) -> str:
@@ -171,17 +186,25 @@ def log_run(run_id: str, params: dict | None = None, metrics: dict | None = None
     ``artifacts`` are uploaded every time. ``step_artifacts`` are the files the step's task
     made: when its result came from the cache (``cached``) and an earlier run logged exactly
     these files, the run links to that run's artifacts instead (:func:`log_step_artifacts`)."""
-    if params:
-        log_params(run_id, params)
+    from mlflow.entities import RunTag
+
     steps = [(0, metrics)] if metrics else []
     for model, epochs in (history or {}).items():
         for e in epochs:
             step = int(e.get("epoch", 0)) + (1000 if e.get("stage") == "refine" else 0)
             steps.append((step, {f"{model}.{k}": v for k, v in e.items() if k not in ("epoch",)}))
-    if steps:
-        log_metric_steps(run_id, steps)
-    if tags:
-        set_tags(run_id, tags)
+    ps, ms = param_items(params or {}), metric_items(steps)
+    ts = [RunTag(k, str(v)) for k, v in (tags or {}).items()]
+    if len(ps) <= 100 and len(ts) <= 100 and len(ps) + len(ms) + len(ts) <= 1000:
+        if ps or ms or ts:  # one batch (one database transaction) within MLflow's limits
+            client().log_batch(run_id, metrics=ms, params=ps, tags=ts)
+    else:
+        if params:
+            log_params(run_id, params)
+        if steps:
+            log_metric_steps(run_id, steps)
+        if tags:
+            set_tags(run_id, tags)
     for d in datasets or []:
         log_dataset(run_id, d["name"], d["table"]["path"], d["table"]["version"], d["context"])
     for a in artifacts or []:
