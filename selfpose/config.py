@@ -337,6 +337,11 @@ class TrainConfig(Strict):
     box_jitter: float = Field(0.08, ge=0, description="training box jitter, share of box size")
     crops_per_instance: int = Field(1, gt=0, description="jittered crops made per instance")
     color_jitter: float = Field(0.15, ge=0, description="brightness/contrast jitter amplitude")
+    hue_jitter_deg: float = Field(
+        15.0, ge=0, le=180, description="training images' hue rotated by up to this (about the grey axis): the "
+        "simulation renders one object colour, captures differ")
+    saturation_jitter: float = Field(0.3, ge=0, le=1, description="saturation scaled by 1 +- up to this")
+    temperature_jitter: float = Field(0.08, ge=0, le=0.5, description="red gain 1 + t, blue 1 - t, |t| up to this")
     depth_noise_m: float = Field(0.002, ge=0, description="extra Gaussian noise on points")
     num_threads: int = Field(2, gt=0, description="torch CPU threads")
     max_train_frames: int | None = Field(None, gt=0, description="cap on frames read (None: all)")

@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from hypothesis import given
+from hypothesis import strategies as st
 
 from selfpose.config import named_config
 from selfpose.errors import InputError
@@ -84,3 +86,32 @@ def test_bop_round_trip_and_errors(tmp_path):
         list(read_bop_frames(tmp_path / "ds", ["stage1"]))
     with pytest.raises(InputError, match="no BOP scenes"):
         list_scenes(tmp_path / "nothing")
+
+
+@given(st.floats(-np.pi, np.pi))
+def test_hue_rotation_keeps_grey_and_brightness(angle: float) -> None:
+    from selfpose.pose.data import hue_rotation
+
+    M = hue_rotation(angle)
+    np.testing.assert_allclose(M @ M.T, np.eye(3), atol=1e-12)  # a rotation
+    np.testing.assert_allclose(M @ np.ones(3), np.ones(3), atol=1e-12)  # greys stay grey
+    np.testing.assert_allclose(M.sum(axis=0), np.ones(3), atol=1e-12)  # the channel mean is kept
+
+
+def test_hue_rotation_by_a_third_turn_cycles_the_channels() -> None:
+    from selfpose.pose.data import hue_rotation
+
+    np.testing.assert_allclose(hue_rotation(2 * np.pi / 3) @ np.array([1.0, 0, 0]), [0, 1, 0], atol=1e-12)
+
+
+def test_color_augment_stays_in_range_and_is_seeded() -> None:
+    from selfpose.config import TrainConfig
+    from selfpose.pose.data import color_augment
+
+    img = np.random.default_rng(0).random((8, 8, 3)).astype(np.float32)
+    a = color_augment(img, np.random.default_rng(5), TrainConfig())
+    b = color_augment(img, np.random.default_rng(5), TrainConfig())
+    assert a.dtype == np.float32 and a.min() >= 0 and a.max() <= 1
+    np.testing.assert_array_equal(a, b)
+    off = TrainConfig(hue_jitter_deg=0, saturation_jitter=0, temperature_jitter=0)
+    np.testing.assert_array_equal(color_augment(img, np.random.default_rng(5), off), img)

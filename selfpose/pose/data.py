@@ -169,6 +169,30 @@ def make_crop(
     return Crop(crop_rgb, pts, pix, np.stack([vv, uu], 1).astype(np.int64), labels, (x0, y0, side))
 
 
+def hue_rotation(angle_rad: float) -> NDArray[np.float64]:
+    """(3, 3) rotation of RGB colours about the grey axis (1, 1, 1) / sqrt(3) by ``angle_rad``:
+    a hue shift that keeps each colour's grey level."""
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    k, q = (1 - c) / 3, s / np.sqrt(3)
+    return np.array([[c + k, k - q, k + q], [k + q, c + k, k - q], [k - q, k + q, c + k]])
+
+
+def color_augment(rgb: NDArray, rng: np.random.Generator, tcfg: TrainConfig) -> NDArray[np.float32]:
+    """Random hue rotation, saturation and colour temperature (``tcfg.hue_jitter_deg``,
+    ``saturation_jitter``, ``temperature_jitter``) of an (..., 3) RGB image in [0, 1]; the
+    simulation renders one object appearance, the captured stages do not."""
+    out = np.asarray(rgb, dtype=np.float32)
+    if tcfg.hue_jitter_deg > 0:
+        out = out @ hue_rotation(np.deg2rad(rng.uniform(-tcfg.hue_jitter_deg, tcfg.hue_jitter_deg))).T.astype(np.float32)
+    if tcfg.saturation_jitter > 0:
+        grey = out.mean(axis=-1, keepdims=True)
+        out = grey + (out - grey) * np.float32(1 + rng.uniform(-tcfg.saturation_jitter, tcfg.saturation_jitter))
+    if tcfg.temperature_jitter > 0:
+        t = rng.uniform(-tcfg.temperature_jitter, tcfg.temperature_jitter)
+        out = out * np.array([1 + t, 1.0, 1 - t], dtype=np.float32)
+    return np.clip(out, 0, 1).astype(np.float32)
+
+
 def jitter_box(box: list[int], amount: float, rng: np.random.Generator) -> list[float]:
     """Box [x, y, w, h] shifted and scaled by up to ``amount`` of its size (detector-like error)."""
     x, y, w, h = (float(v) for v in box)
@@ -267,7 +291,7 @@ class PoseCropDataset(Dataset):
             cj = self.tcfg.color_jitter
             gain = 1 + rng.uniform(-cj, cj) + rng.uniform(-cj / 3, cj / 3, 3)
             rgb = np.clip((rgb - 0.5) * (1 + rng.uniform(-cj, cj)) + 0.5, 0, 1) * gain
-            rgb = np.clip(rgb, 0, 1)
+            rgb = color_augment(np.clip(rgb, 0, 1), rng, self.tcfg)
             pts = pts + rng.normal(0, self.tcfg.depth_noise_m, pts.shape).astype(np.float32)
         return {
             "rgb": torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1))).float(),
