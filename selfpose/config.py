@@ -317,6 +317,9 @@ class PoseModelConfig(Strict):
     w_seg: float = Field(1.0, ge=0, description="w2 on L_s")
     seg_threshold: float = Field(0.5, gt=0, lt=1)
     pose_top_k: int = Field(1, ge=1, description="most confident target points whose poses are averaged (1: DenseFusion's argmax)")
+    recrop_iterations: int = Field(
+        1, ge=0, description="6DPoseCNN inference: crop again around the model projected at the estimate and refine "
+        "from it, this many times (detector boxes are looser than the labelled boxes the net trains on; 0: off)")
 
 
 class TrainConfig(Strict):
@@ -393,8 +396,8 @@ class RoundConfig(Strict):
 
     train_fraction: float = Field(2 / 3, gt=0, lt=1, description="share of pseudo-labelled frames to fine-tune on")
     split_seed: int = 0
-    finetune_epochs_predict: int = Field(8, ge=0, description="prediction-stage epochs when fine-tuning")
-    finetune_epochs_refine: int = Field(3, ge=0, description="refinement-stage epochs when fine-tuning")
+    finetune_epochs_predict: int = Field(24, ge=0, description="prediction-stage epochs when fine-tuning")
+    finetune_epochs_refine: int = Field(10, ge=0, description="refinement-stage epochs when fine-tuning")
     finetune_lr: float = Field(5e-4, gt=0)
     finetune_confidence_warmup_epochs: int = Field(
         0, ge=0, description="plain-ADD epochs before the confidence term when fine-tuning (the champion's "

@@ -64,6 +64,17 @@ def test_save_reload_predicts_the_same_and_resume_matches(toy, tmp_path):
     assert np.allclose(R @ R.T, np.eye(3), atol=1e-5)
     r = est2.refine(f.rgb, f.depth_m, f.K, 1, p1[0].T_cam_obj)
     assert r is not None and r.T_cam_obj.shape == (4, 4)
+    # re-crop: the refiner runs again from the estimate, on a crop around the model projected there
+    est2.use_refiner = True
+    est2.mcfg = est2.mcfg.model_copy(update={"recrop_iterations": 0})
+    first = est2.predict(f.rgb, f.depth_m, f.K, boxes=box)[0]
+    est2.mcfg = est2.mcfg.model_copy(update={"recrop_iterations": 1})
+    again = est2.predict(f.rgb, f.depth_m, f.K, boxes=box)[0]
+    tight = est2.box_from_pose(1, first.T_cam_obj, f.K, f.depth_m.shape)
+    expected = est2.refine(f.rgb, f.depth_m, f.K, 1, first.T_cam_obj, box=tight)
+    assert np.allclose(again.T_cam_obj, expected.T_cam_obj) and not np.allclose(again.T_cam_obj, first.T_cam_obj)
+    assert again.box == first.box == list(map(float, box[0][1])) and again.score == 1.0
+    assert np.array_equal(again.mask, expected.mask)
     with pytest.raises(InputError, match="one mask per given box"):
         est2.predict(f.rgb, f.depth_m, f.K, masks=[f.instances[0].mask_visib])
     with pytest.raises(InputError, match="rgb"):

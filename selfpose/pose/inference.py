@@ -213,7 +213,26 @@ class PoseEstimator:
             target = est["target"][i, :n].cpu().numpy()
             preds.append(Prediction(o, est["T"][i].double().cpu().numpy(), float(est["conf"][i]),
                                     self._mask_image(crops[i], target, depth), b, s))
+        if self.system.kind == "posecnn" and refine and self.use_refiner:
+            preds = [self._recrop(rgb, depth, K, p) for p in preds]
         return preds
+
+    def _recrop(self, rgb: NDArray, depth: NDArray, K: NDArray, pred: Prediction) -> Prediction:
+        """``mcfg.recrop_iterations`` times: crop around the model projected at the current
+        estimate (a box as tight as the labelled boxes the net trained on) and run the
+        segmentation and the refiner from that estimate. The prediction keeps its box and
+        score (the detection); a crop without depth points keeps the estimate."""
+        for _ in range(self.mcfg.recrop_iterations):
+            if pred.obj_id not in self.model_points:
+                break
+            box = self.box_from_pose(pred.obj_id, pred.T_cam_obj, K, depth.shape)
+            if box[2] < 2 or box[3] < 2:
+                break
+            q = self.refine(rgb, depth, K, pred.obj_id, pred.T_cam_obj, box=box)
+            if q is None:
+                break
+            pred = Prediction(pred.obj_id, q.T_cam_obj, q.confidence, q.mask, pred.box, pred.score)
+        return pred
 
     def box_from_pose(self, obj_id: int, T_cam_obj: ArrayLike, K: ArrayLike, shape: tuple[int, int]) -> list[float]:
         """Box [x, y, w, h] of the stored model points projected with ``T_cam_obj``, clipped to the image."""
