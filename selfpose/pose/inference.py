@@ -222,9 +222,9 @@ class PoseEstimator:
         estimate (a box as tight as the labelled boxes the net trained on) and run the
         segmentation and the refiner from that estimate. The prediction keeps its box and
         score (the detection); a crop without depth points keeps the estimate."""
+        if pred.obj_id not in self.model_points:  # a checkpoint without stored model points
+            return pred
         for _ in range(self.mcfg.recrop_iterations):
-            if pred.obj_id not in self.model_points:
-                break
             box = self.box_from_pose(pred.obj_id, pred.T_cam_obj, K, depth.shape)
             if box[2] < 2 or box[3] < 2:
                 break
