@@ -234,7 +234,20 @@ class AnnotateConfig(Strict):
     # 7 labels (Eq. 3) and their checks against observed depth
     visib_delta_m: float = Field(0.015, gt=0, description="BOP depth test tolerance for mask_visib")
     agree_tolerance_m: float = Field(0.02, gt=0, description="|observed - rendered| within this agrees")
-    min_depth_inlier_fraction: float = Field(0.6, ge=0, le=1, description="fewer agreeing visible px: rejected")
+    min_depth_inlier_fraction: float = Field(
+        0.9, ge=0, le=1, description="fewer agreeing visible px: rejected (labels within 1 cm: 0.97-0.99 at the 5th "
+        "percentile; 1-1.5 cm off: 0.91-0.97, kept, as the label AUC counts a rejected label as a miss; labels "
+        "2-6 cm off from a drifted camera: 0.66-0.87)")
+    max_view_disagreement_m: float = Field(
+        0.01, gt=0, description="a label farther (ADD) than this from its view's own confident local ICP pose: "
+        "rejected (the camera track drifted along the surface, where the depth check cannot see it)")
+    view_check_min_fitness: float = Field(
+        0.85, ge=0, le=1, description="local ICP poses at least this fit are confident enough to veto a label")
+    min_confirmed_view_share: float = Field(
+        0.75, ge=0, le=1, description="a global pose that fewer of its confident views confirm (after the pose "
+        "graph) gets the global-registration fall-back; confirmed labels: 0.92-0.98, a drifted track: 0.49")
+    view_check_min_views: int = Field(
+        10, ge=1, description="the confirmed-view check needs at least this many confident views")
     max_see_through_fraction: float = Field(0.25, ge=0, le=1, description="more px seen behind the model: rejected")
     min_visib_fract: float = Field(0.05, ge=0, le=1, description="less visible: object out of view, rejected")
     min_visib_px: int = Field(50, ge=1)

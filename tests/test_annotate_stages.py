@@ -11,12 +11,18 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from selfpose.annotate import boxes, collect, icp, initial_pose, labels, select, slam
-from selfpose.annotate.fusion import group_instances, robust_pose
+from selfpose.annotate.fusion import confirmed_view_share, group_instances, robust_pose
 from selfpose.annotate.modelset import prepare_models
 from selfpose.annotate.registration import IndexedTarget, point_to_plane_icp
 from selfpose.config import AnnotateConfig
 from selfpose.errors import InputError
-from selfpose.geometry import axis_angle_to_matrix, invert_transform, make_transform, perturb_pose
+from selfpose.geometry import (
+    axis_angle_to_matrix,
+    invert_transform,
+    make_transform,
+    perturb_pose,
+    transform_to_list,
+)
 from selfpose.io import bop
 from selfpose.io.files import atomic_write_json
 from selfpose.io.schemas import LOCAL_ICP, PREDICTIONS
@@ -170,6 +176,26 @@ def test_robust_pose_rejects_outlier_views():
     assert group_instances(good + [make_transform(np.eye(3), [5, 5, 5])], 0.5) == [0] * 20 + [1]
 
 
+def test_confirmed_view_share_counts_the_confident_views_whose_local_pose_agrees(models):
+    """Views 0-5 see the object where the global pose puts it, views 6-9 through a drifted
+    camera (3 cm); view 10's local ICP is not confident and does not count."""
+    model = next(iter(models.values()))
+    T_wo = make_transform(axis_angle_to_matrix([0.2, -0.1, 0.3]), [0.1, 0.0, 1.2])
+    cams, loc = {}, []
+    for fid in range(11):
+        T_wc = make_transform(axis_angle_to_matrix([0.0, 0.05 * fid, 0.0]), [0.02 * fid, 0.0, 0.0])
+        T_co = invert_transform(T_wc) @ T_wo
+        if 6 <= fid <= 9:
+            T_wc = T_wc @ make_transform(np.eye(3), [0.03, 0.0, 0.0])  # the track drifted
+        cams[fid] = T_wc
+        loc.append({"frame_id": fid, "obj_id": model.model.obj_id, "T_cam_obj": transform_to_list(T_co),
+                    "fitness": 0.5 if fid == 10 else 0.95})
+    g = {"obj_id": model.model.obj_id, "T_world_obj": transform_to_list(T_wo)}
+    share, n = confirmed_view_share(g, loc, cams, model, CFG)
+    assert n == 10 and share == pytest.approx(0.6)
+    assert confirmed_view_share(g, [], cams, model, CFG)[1] == 0
+
+
 def test_depth_check_rejects_a_label_that_disagrees_with_depth():
     d_model = np.zeros((40, 40), np.float32)
     d_model[10:30, 10:30] = 1.0
@@ -180,6 +206,29 @@ def test_depth_check_rejects_a_label_that_disagrees_with_depth():
     assert labels.reject_reason(labels.depth_check(np.zeros_like(d_model), d_model, CFG), CFG) == "object out of view"
     occluded = labels.depth_check(d_model, np.full_like(d_model, 0.5), CFG)  # something in front: not visible
     assert occluded["px_count_visib"] == 0 and "barely visible" in labels.reject_reason(occluded, CFG)
+
+
+def test_a_label_far_from_its_views_confident_local_pose_is_rejected():
+    """A camera that drifted along the surface passes the depth test; the view's own local ICP
+    pose, when it fits the depth well, vetoes the label."""
+    d_model = np.zeros((40, 40), np.float32)
+    d_model[10:30, 10:30] = 1.0
+    ok = labels.depth_check(d_model, d_model + 0.002, CFG)
+    far, near = CFG.max_view_disagreement_m * 2, CFG.max_view_disagreement_m / 2
+    assert "local ICP pose" in labels.reject_reason(ok, CFG, CFG.view_check_min_fitness, far)
+    assert labels.reject_reason(ok, CFG, CFG.view_check_min_fitness, near) == ""
+    assert labels.reject_reason(ok, CFG, CFG.view_check_min_fitness - 0.1, far) == ""  # local ICP not confident
+    assert labels.reject_reason(ok, CFG) == ""  # no local ICP pose for this view
+
+
+def test_a_label_with_a_fifth_of_its_pixels_off_the_depth_is_rejected():
+    d_model = np.zeros((40, 40), np.float32)
+    d_model[10:30, 10:30] = 1.0
+    d_obs = d_model + 0.002
+    d_obs[10:14, 10:30] += 3 * CFG.agree_tolerance_m  # 20 % of the visible pixels lie behind the label's surface
+    chk = labels.depth_check(d_model, d_obs, CFG)
+    assert chk["depth_inlier_fraction"] < CFG.min_depth_inlier_fraction
+    assert "disagrees with observed depth" in labels.reject_reason(chk, CFG)
 
 
 def _frames(scene_dir, tmp):

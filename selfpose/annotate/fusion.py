@@ -10,6 +10,9 @@
    model at the view's local pose) are fused in the world frame (voxel grid) with colours.
 4. The model is registered to the fused cloud (multi-scale point-to-plane ICP, Tukey kernel,
    Open3D), from the first estimate: ``T_world_obj`` (Eq. 2).
+5. Cameras and objects are refined jointly (the objects as landmarks). An instance whose
+   labels too few of its views' own confident local ICP poses confirm (a drifted track) gets
+   the global-registration fall-back; the better-confirmed of the two is kept.
 """
 
 from __future__ import annotations
@@ -48,6 +51,7 @@ from selfpose.geometry import (
 from selfpose.io.files import atomic_write_bytes
 from selfpose.io.schemas import CAMERA_POSES, FUSED_CLOUD, GLOBAL_POSE, LOCAL_ICP, PREDICTIONS
 from selfpose.io.store import read_table, to_table, write_table
+from selfpose.metrics import add
 
 
 def group_instances(T_world: list[NDArray[np.float64]], diameter_m: float) -> list[int]:
@@ -179,6 +183,29 @@ def register_from_scratch(preds: list[dict], masks: Mapping, cams: Mapping[int, 
     return T_first, T_final, fit, rmse, views_pts, pcd
 
 
+def confirmed_view_share(g: Mapping, loc: list[dict], cams: Mapping[int, NDArray], model: PreparedModel,
+                         cfg: AnnotateConfig) -> tuple[float, int]:
+    """How many of an instance's views confirm its global pose: (share, n). The views are those
+    with a converged local ICP pose of the object at least ``cfg.view_check_min_fitness`` fit,
+    within half the object's diameter of the instance in the world frame (n of them); a view
+    confirms when its local pose is within ``cfg.max_view_disagreement_m`` (ADD) of the label
+    ``inv(T_world_cam) @ T_world_obj`` that stage 7 would write. NaN share when n is 0."""
+    T_wo = transform_from_list(g["T_world_obj"])
+    per_view: dict[int, list[NDArray]] = {}
+    for r in loc:
+        fid = int(r["frame_id"])
+        if int(r["obj_id"]) != int(g["obj_id"]) or fid not in cams or r["fitness"] < cfg.view_check_min_fitness:
+            continue
+        T_co = transform_from_list(r["T_cam_obj"])
+        if np.linalg.norm((cams[fid] @ T_co)[:3, 3] - T_wo[:3, 3]) < 0.5 * model.model.diameter_m:
+            per_view.setdefault(fid, []).append(T_co)
+    if not per_view:
+        return float("nan"), 0
+    ok = [min(add(T, invert_transform(cams[fid]) @ T_wo, model.eval_points) for T in Ts) <= cfg.max_view_disagreement_m
+          for fid, Ts in per_view.items()]
+    return float(np.mean(ok)), len(ok)
+
+
 def write_ply(path: str | Path, points: NDArray, colors: NDArray, normals: NDArray) -> Path:
     """Write a coloured point cloud with normals (metres) as a binary PLY, atomically."""
     n = len(points)
@@ -262,7 +289,10 @@ def run_fusion(
             })
             per_instance[instance] = (model, views_pts, pcd)
             instance += 1
-    if cfg.global_registration_fallback:
+    def fall_back(force: set[int]) -> None:
+        """Global registration for each object whose per-view consensus is weak (or in ``force``):
+        it replaces the object's accepted instances (pose_rows and per_instance updated)."""
+        nonlocal instance
         for oid in sorted({int(p["obj_id"]) for p in preds} & set(models)):
             best: dict[int, dict] = {}  # the most confident prediction of the object per tracked view
             for p in preds:
@@ -270,16 +300,18 @@ def run_fusion(
                 if int(p["obj_id"]) == oid and fid in cams and p["confidence"] > best.get(fid, {}).get("confidence", -1):
                     best[fid] = p
             mine = [best[f] for f in sorted(best)]
-            if not mine or any(g["obj_id"] == oid and g["accepted"] and g["fitness"] >= cfg.global_min_fitness
-                               and g["n_views"] >= cfg.global_fallback_view_share * len(mine) for g in pose_rows):
+            if not mine or (oid not in force and any(
+                    g["obj_id"] == oid and g["accepted"] and g["fitness"] >= cfg.global_min_fitness
+                    and g["n_views"] >= cfg.global_fallback_view_share * len(mine) for g in pose_rows)):
                 continue
             got = register_from_scratch(mine, masks, cams, rows_f, frame_cache, models[oid], cfg)
             if got is None:
                 continue
             T_first, T_final, fit, rmse, views_pts, pcd = got
-            for g in pose_rows:  # the weak per-view consensus gives way to the global registration
+            why = "labels confirmed by too few views" if oid in force else "weak view consensus"
+            for g in pose_rows:  # the per-view consensus gives way to the global registration
                 if g["obj_id"] == oid and g["accepted"]:
-                    g.update(accepted=False, reject_reason="replaced by global registration (weak view consensus)")
+                    g.update(accepted=False, reject_reason=f"replaced by global registration ({why})")
             pose_rows.append({
                 "scene_id": scene_id, "instance": instance, "obj_id": oid,
                 "T_world_obj_first": transform_to_list(T_first), "T_world_obj": transform_to_list(T_final),
@@ -288,11 +320,16 @@ def run_fusion(
             })
             per_instance[instance] = (models[oid], views_pts, pcd)
             instance += 1
-    # joint refinement of cameras and objects, then the final fusion and Eq. 2 with the refined cameras
-    cams_refined, n_obs = dict(cams), 0
-    graph_in = [(g["instance"], models[g["obj_id"]], transform_from_list(g["T_world_obj"]))
-                for g in pose_rows if g["accepted"] and g["fitness"] >= cfg.graph_min_fitness]
-    if cfg.object_pose_graph and graph_in and len(cams) > 1:
+
+    def refine_jointly() -> tuple[dict[int, NDArray], int]:
+        """Joint refinement of cameras and objects from the tracked cameras, then the final
+        fusion and Eq. 2 with the refined cameras (pose_rows and per_instance updated):
+        (refined T_world_cam per frame, number of object observations)."""
+        cams_refined, n_obs = dict(cams), 0
+        graph_in = [(g["instance"], models[g["obj_id"]], transform_from_list(g["T_world_obj"]))
+                    for g in pose_rows if g["accepted"] and g["fitness"] >= cfg.graph_min_fitness]
+        if not (cfg.object_pose_graph and graph_in and len(cams) > 1):
+            return cams_refined, n_obs
         frames = ordered_map(lambda fid: frame_cache.get(fid) or load_frame(rows_f[fid], cfg, with_rgb=False),
                              sorted(cams), cfg.workers)
         od, infos = prepare_odometry_frames(frames, cfg), {}
@@ -304,7 +341,6 @@ def run_fusion(
                                                           odometry_frames=od, motion_weight=motion_weight,
                                                           motion_information_cache=infos, priors=priors)
             graph_in = [(i, m, objs[i]) for i, m, _ in graph_in]
-        n_obs = len(obs)
         for g in pose_rows:
             if g["instance"] in objs:
                 model, views_pts, _ = per_instance[g["instance"]]
@@ -317,6 +353,38 @@ def run_fusion(
                                                        cfg.global_icp_thresholds_m[-1], model.kdtree)
                 per_instance[g["instance"]] = (model, views_pts, pcd)
                 g.update(T_world_obj=transform_to_list(T), fitness=fit, inlier_rmse=rmse, n_fused_points=len(pcd.points))
+        return cams_refined, len(obs)
+
+    if cfg.global_registration_fallback:
+        fall_back(set())
+    cams_refined, n_obs = refine_jointly()
+    # A global pose that too few of its views' own confident local ICP poses confirm (the
+    # track drifted): the global registration gets a chance; the better-confirmed one is kept.
+    shares = {g["instance"]: confirmed_view_share(g, loc, cams_refined, models[g["obj_id"]], cfg)
+              for g in pose_rows if g["accepted"]}
+    weak = {g["obj_id"] for g in pose_rows if g["accepted"] and shares[g["instance"]][1] >= cfg.view_check_min_views
+            and shares[g["instance"]][0] < cfg.min_confirmed_view_share}
+    if cfg.global_registration_fallback and weak:
+        saved = ([dict(g) for g in pose_rows], dict(per_instance), instance, cams_refined, n_obs)
+        fall_back(weak)
+        cams_refined, n_obs = refine_jointly()
+        new = {g["instance"]: confirmed_view_share(g, loc, cams_refined, models[g["obj_id"]], cfg)
+               for g in pose_rows if g["accepted"] and g["instance"] not in shares}
+        old_best = {oid: max(shares[g["instance"]][0] for g in saved[0] if g["accepted"] and g["obj_id"] == oid)
+                    for oid in weak}
+        new_best = {oid: max((new[g["instance"]][0] for g in pose_rows if g["instance"] in new and g["obj_id"] == oid),
+                             default=-1.0) for oid in weak}
+        if all(new_best[oid] > old_best[oid] for oid in weak):
+            shares |= new
+        else:  # the global registration is confirmed no better: the consensus stays
+            rows_before, inst_before, instance, cams_refined, n_obs = saved
+            pose_rows[:] = rows_before
+            per_instance.clear()
+            per_instance.update(inst_before)
+    for g in pose_rows:
+        if g["instance"] in shares:
+            share, n_conf = shares[g["instance"]]
+            g.update(confirmed_view_share=share, n_confident_views=n_conf)
     for g in pose_rows:
         if g["accepted"] and g["fitness"] < cfg.global_min_fitness:
             g["accepted"] = False

@@ -8,7 +8,9 @@ or no observed depth). Each label is checked against the observed depth and reje
 the reason, when the object is out of view, when too few visible pixels agree with the
 sensor, or when the sensor sees through the labelled object. Quality fields: global ICP
 fitness/RMSE, this view's local ICP fitness/RMSE, multi-view agreement (ADD between the
-label and this view's local ICP pose).
+label and this view's local ICP pose). A label is also rejected when the view's own confident
+local ICP pose (fitness >= ``view_check_min_fitness``) is more than ``max_view_disagreement_m``
+from it: a camera that drifted along the object's surface passes the depth check.
 """
 
 from __future__ import annotations
@@ -94,8 +96,11 @@ def depth_check(
     }
 
 
-def reject_reason(chk: dict, cfg: AnnotateConfig) -> str:
-    """Why a rendered label must not be written ("" when it passes)."""
+def reject_reason(chk: dict, cfg: AnnotateConfig, view_fitness: float = NAN, view_disagreement_m: float = NAN
+                  ) -> str:
+    """Why a rendered label must not be written ("" when it passes). ``view_fitness`` and
+    ``view_disagreement_m`` (metres, ADD): the view's own converged local ICP pose nearest the
+    label, its fitness and its distance to the label (NaN without one)."""
     if chk["px_count_all"] == 0:
         return "object out of view"
     if chk["px_count_visib"] < cfg.min_visib_px or chk["visib_fract"] < cfg.min_visib_fract:
@@ -106,6 +111,9 @@ def reject_reason(chk: dict, cfg: AnnotateConfig) -> str:
     if chk["depth_see_through_fraction"] > cfg.max_see_through_fraction:
         return (f"label disagrees with observed depth: sensor sees behind the object on "
                 f"{chk['depth_see_through_fraction']:.2f} of its px")
+    if view_fitness >= cfg.view_check_min_fitness and view_disagreement_m > cfg.max_view_disagreement_m:
+        return (f"label disagrees with the view's own local ICP pose: {1000 * view_disagreement_m:.1f} mm apart "
+                f"(> {1000 * cfg.max_view_disagreement_m:.0f} mm, local ICP fitness {view_fitness:.2f})")
     return ""
 
 
@@ -179,7 +187,7 @@ def run_labels(
             row.update({k: v for k, v in chk.items() if k in LABELS.names})
             row["bbox_obj"] = [float(v) for v in mask_bbox(chk["mask"])]
             row["bbox_visib"] = [float(v) for v in mask_bbox(chk["mask_visib"])]
-            reason = reject_reason(chk, cfg)
+            reason = reject_reason(chk, cfg, row["local_icp_fitness"], row["multiview_agreement_m"])
             row["reject_reason"] = reason
             if not reason:
                 gt_id = len(gts)

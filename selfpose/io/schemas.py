@@ -133,6 +133,8 @@ GLOBAL_POSE = pa.schema(
         ("fitness", pa.float64()),
         ("inlier_rmse", pa.float64()),
         ("n_fused_points", pa.int64()),
+        ("confirmed_view_share", pa.float64()),  # of the confident local ICP views, those agreeing with the label
+        ("n_confident_views", pa.int64()),
         ("accepted", pa.bool_()),
         ("reject_reason", pa.string()),
     ]
