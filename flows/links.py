@@ -5,19 +5,31 @@ from __future__ import annotations
 from prefect.artifacts import create_link_artifact
 from prefect.client.orchestration import get_client
 from prefect.runtime import flow_run
+from prefect.utilities.urls import url_for
 
 from selfpose.selflearn.tracking import run_url, set_tags
+
+
+def flow_run_ui_url(flow_run_id: str, api_url: str) -> str:
+    """The Prefect UI page of a flow run: Prefect's own URL helper (its "View at" log line) when
+    the API or UI URL is configured, else the UI of the server the client talks to (the
+    temporary server; ``prefect.runtime.flow_run.ui_url`` gives "None/..." there)."""
+    url = url_for("flow-run", obj_id=flow_run_id)
+    if url:
+        return url
+    base = api_url.rstrip("/").removesuffix("/api")
+    return f"{base}/runs/flow-run/{flow_run_id}"
 
 
 def link_runs(mlflow_run_id: str, key: str) -> dict[str, str]:
     """Tag the MLflow run with the current Prefect flow run (id, name, UI URL) and publish
     a Prefect link artifact pointing at the MLflow run. Returns the ids and URLs."""
     prefect_id = str(flow_run.id)
-    prefect_url = flow_run.ui_url or ""
     url = run_url(mlflow_run_id)
-    set_tags(mlflow_run_id, {"prefect.flow_run_id": prefect_id, "prefect.flow_run_name": flow_run.name,
-                             "prefect.flow_run_url": prefect_url})
     with get_client(sync_client=True) as client:
+        prefect_url = flow_run_ui_url(prefect_id, str(client.api_url))
+        set_tags(mlflow_run_id, {"prefect.flow_run_id": prefect_id, "prefect.flow_run_name": flow_run.name,
+                                 "prefect.flow_run_url": prefect_url})
         run = client.read_flow_run(flow_run.id)
         client.update_flow_run(flow_run.id, tags=sorted({*run.tags, f"mlflow-run:{mlflow_run_id}"}))
     create_link_artifact(link=url, link_text=f"MLflow run {mlflow_run_id}", key=f"mlflow-{key}",

@@ -126,6 +126,8 @@ def test_round_end_to_end(bootstrapped: dict, tiny_yaml: Path, tmp_path: Path) -
     assert tags["promotion"] in ("promoted", "refused") and tags["promotion_reason"] == s["decision"]["reason"]
     parent = c.get_run(s["mlflow_parent_run_id"])
     assert parent.data.tags["prefect.flow_run_id"] == s["prefect_flow_run_id"]
+    assert parent.data.tags["prefect.flow_run_url"].startswith("http")  # the UI link, not "None/..."
+    assert parent.data.tags["prefect.flow_run_url"].endswith(s["prefect_flow_run_id"])
     children = c.search_runs([parent.info.experiment_id], f"tags.`mlflow.parentRunId` = '{parent.info.run_id}'")
     assert {ch.data.tags["mlflow.runName"] for ch in children} >= {
         "annotate stage1", "split", "evaluate-before", "fine-tune", "evaluate-after", "register"}
