@@ -272,3 +272,23 @@ def test_top_k_vote_averages_the_most_confident_target_points():
     assert float(err(Tk).mean()) < float(err(T1).mean())
     rot_err = lambda T: (T[:, :3, :3] - R0).norm(dim=(1, 2))  # noqa: E731
     assert bool((rot_err(Tk) < 0.05).all())
+
+
+def test_nearest_model_point_is_the_brute_force_nearest_and_follows_the_model_buffer():
+    """The k-d tree search gives exactly the brute-force nearest model point, per object,
+    also after the model buffer changes (set_model, load_state_dict); NaN is searched at the origin."""
+    g = torch.Generator().manual_seed(0)
+    ref = CorrespondenceRefiner(8, (16, 32), n_objects=2, n_model_points=500)
+    for i in range(2):
+        ref.set_model(i, torch.randn(500, 3, generator=g) * 0.2, torch.nn.functional.normalize(torch.randn(500, 3), dim=1))
+    p = torch.randn(3, 64, 3, generator=g) * 0.25
+    oi = torch.tensor([0, 1, 0])
+    assert torch.equal(ref.nearest_model_point(p, oi), torch.cdist(p, ref.model_xyz[oi]).argmin(-1))
+    ref.set_model(0, torch.randn(500, 3, generator=g), torch.nn.functional.normalize(torch.randn(500, 3), dim=1))
+    assert torch.equal(ref.nearest_model_point(p, oi), torch.cdist(p, ref.model_xyz[oi]).argmin(-1))
+    other = CorrespondenceRefiner(8, (16, 32), n_objects=2, n_model_points=500)
+    other.nearest_model_point(p, oi)  # trees built for the zero buffers, then the weights are loaded
+    other.load_state_dict(ref.state_dict())
+    assert torch.equal(other.nearest_model_point(p, oi), torch.cdist(p, ref.model_xyz[oi]).argmin(-1))
+    p[1, 5] = float("nan")  # searched at the origin: a valid index
+    assert int(ref.nearest_model_point(p, oi)[1, 5]) == int(ref.model_xyz[1].norm(dim=-1).argmin())
