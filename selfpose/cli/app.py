@@ -8,11 +8,17 @@ from __future__ import annotations
 
 import gc
 import importlib
+import os
 import sys
 
 import typer
 
 from selfpose.errors import InputError
+
+# Prefect's temporary server would start its telemetry service, which sends anonymous usage
+# data (this machine has no internet) and, racing the flow's first writes to the SQLite
+# database, printed a "database is locked" traceback on some runs. Set it to true to keep it.
+os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 
 app = typer.Typer(
     name="selfpose",
