@@ -5,20 +5,23 @@ from __future__ import annotations
 from prefect.artifacts import create_link_artifact
 from prefect.client.orchestration import get_client
 from prefect.runtime import flow_run
+from prefect.settings import get_current_settings
 from prefect.utilities.urls import url_for
 
 from selfpose.selflearn.tracking import run_url, set_tags
 
 
-def flow_run_ui_url(flow_run_id: str, api_url: str) -> str:
-    """The Prefect UI page of a flow run: Prefect's own URL helper (its "View at" log line) when
-    the API or UI URL is configured, else the UI of the server the client talks to (the
-    temporary server; ``prefect.runtime.flow_run.ui_url`` gives "None/..." there)."""
+def flow_run_ui_url(flow_run_id: str) -> str:
+    """The Prefect UI page of a flow run: Prefect's own URL helper (its "View at" log line)
+    when an API or UI URL is configured. Without one the run went to a temporary server,
+    gone when the command ends (``prefect.runtime.flow_run.ui_url`` gives "None/..." there);
+    its history stays in PREFECT_HOME's database, which ``prefect server start`` serves at
+    the configured host and port (127.0.0.1:4200 by default): the link points there."""
     url = url_for("flow-run", obj_id=flow_run_id)
     if url:
         return url
-    base = api_url.rstrip("/").removesuffix("/api")
-    return f"{base}/runs/flow-run/{flow_run_id}"
+    api = get_current_settings().server.api
+    return f"http://{api.host}:{api.port}/runs/flow-run/{flow_run_id}"
 
 
 def link_runs(mlflow_run_id: str, key: str) -> dict[str, str]:
@@ -27,7 +30,7 @@ def link_runs(mlflow_run_id: str, key: str) -> dict[str, str]:
     prefect_id = str(flow_run.id)
     url = run_url(mlflow_run_id)
     with get_client(sync_client=True) as client:
-        prefect_url = flow_run_ui_url(prefect_id, str(client.api_url))
+        prefect_url = flow_run_ui_url(prefect_id)
         set_tags(mlflow_run_id, {"prefect.flow_run_id": prefect_id, "prefect.flow_run_name": flow_run.name,
                                  "prefect.flow_run_url": prefect_url})
         run = client.read_flow_run(flow_run.id)
