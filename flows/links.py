@@ -28,11 +28,11 @@ def link_runs(mlflow_run_id: str, key: str) -> dict[str, str]:
     """Tag the MLflow run with the current Prefect flow run (id, name, UI URL) and publish
     a Prefect link artifact pointing at the MLflow run. Returns the ids and URLs."""
     prefect_id = str(flow_run.id)
+    prefect_url = flow_run_ui_url(prefect_id)
     url = run_url(mlflow_run_id)
+    set_tags(mlflow_run_id, {"prefect.flow_run_id": prefect_id, "prefect.flow_run_name": flow_run.name,
+                             "prefect.flow_run_url": prefect_url})
     with get_client(sync_client=True) as client:
-        prefect_url = flow_run_ui_url(prefect_id)
-        set_tags(mlflow_run_id, {"prefect.flow_run_id": prefect_id, "prefect.flow_run_name": flow_run.name,
-                                 "prefect.flow_run_url": prefect_url})
         run = client.read_flow_run(flow_run.id)
         client.update_flow_run(flow_run.id, tags=sorted({*run.tags, f"mlflow-run:{mlflow_run_id}"}))
     create_link_artifact(link=url, link_text=f"MLflow run {mlflow_run_id}", key=f"mlflow-{key}",

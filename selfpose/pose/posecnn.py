@@ -264,8 +264,8 @@ class CorrespondenceRefiner(IterativeRefiner):
         self.register_buffer("model_normals", torch.zeros(n_objects, n_model_points, 3))
         self.head_mlp = PointMLP(2 * dims[-1], [dims[0]])
         self.corr = nn.Linear(dims[0], 3 * n_objects)
-        self._trees: dict[int, tuple[tuple[int, int], cKDTree]] = {}  # per object: (buffer version, k-d tree)
         self.weight = nn.Linear(dims[0], n_objects)
+        self._trees: dict[int, tuple[tuple[int, int], cKDTree]] = {}  # per object: (buffer version, k-d tree)
         with torch.no_grad():  # start as plain ICP steps: no correction, equal weights
             for lin in (self.corr, self.weight):
                 lin.weight.zero_()
