@@ -29,7 +29,7 @@ pose:
   detector: {input_scale: 0.5, widths: [16, 32, 48, 64], epochs: 8, batch_size: 8}
   # pose_top_k: the 64 most confident target points vote (rotation chordal mean, translation mean)
   model: {crop_size: 64, max_points: 256, baseline_points: 256, randla_dims: [16, 32, 64], knn: 12, refine_iterations: 2, pose_top_k: 64}
-  # The refiner (model correspondences + weighted Kabsch) trains with the net frozen, on the
+  # The refiner (model correspondences + a point-to-plane solve) trains with the net frozen, on the
   # net's estimates given extra random errors (up to 6 deg, 8 mm): 12 epochs here, for the main
   # job's minutes; the paper-protocol benchmark (bench_pose --epochs 36 40) trains it 40.
   # Plain ADD (confidence held at 1) for the first 24 epochs: with the confidence term from

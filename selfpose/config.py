@@ -320,10 +320,14 @@ class PoseModelConfig(Strict):
     refiner: Literal["regression", "correspondence"] = Field(
         "correspondence", description="6DPoseCNN's refiner: DenseFusion's pose regression from pooled features, or "
         "per-point model correspondences (nearest model surface point + a learned correction and weight) "
-        "solved by weighted Kabsch (the baseline always regresses)")
+        "solved for the pose by ``refine_solver`` (the baseline always regresses)")
+    refine_solver: Literal["point_to_plane", "point_to_point"] = Field(
+        "point_to_plane", description="the correspondence refiner's pose solve: a weighted point-to-plane "
+        "Gauss-Newton step, or weighted Kabsch on the corrected correspondences (checkpoints before 2026-12-16)")
     loss_model_points: int = Field(100, ge=8, description="model points in the ADD loss")
-    refine_model_points: int = Field(6144, ge=16, description="surface points (with normals) the "
-                                     "correspondence refiner matches against")
+    refine_model_points: int = Field(100000, ge=16, description="surface points (with normals) the "
+                                     "correspondence refiner matches against; dense enough that their tangent planes "
+                                     "follow the curved surface (6144 on the default 0.8 m object left 8 mm of error)")
     confidence_w: float = Field(0.015, ge=0, description="DenseFusion confidence regulariser w")
     focal_gamma: float = Field(2.0, ge=0)
     w_pose: float = Field(1.0, ge=0, description="w1 on L_ct")

@@ -15,6 +15,9 @@ from selfpose.pose.densefusion import DenseFusionNet
 from selfpose.pose.detector import Detector, box_iou_xyxy, nms
 from selfpose.pose.layers import (
     PointNorm,
+    axis_angle_to_rotation,
+    compose_pose,
+    invert_pose,
     knn,
     masked_max,
     perturb_poses,
@@ -27,6 +30,7 @@ from selfpose.pose.posecnn import (
     PoseRefiner,
     select_pose,
     weighted_kabsch,
+    weighted_point_to_plane,
 )
 from selfpose.pose.randla import (
     AttentivePooling,
@@ -177,8 +181,9 @@ def _box_surface(n: int, size=(0.3, 0.2, 0.1), seed: int = 0) -> tuple[torch.Ten
     return pts, nrm
 
 
-def test_correspondence_refiner_starts_as_an_icp_step_and_has_gradients():
-    ref = CorrespondenceRefiner(8, (16, 32), n_objects=1, n_model_points=4000)
+@pytest.mark.parametrize("solver", ["point_to_plane", "point_to_point"])
+def test_correspondence_refiner_starts_as_an_icp_step_and_has_gradients(solver):
+    ref = CorrespondenceRefiner(8, (16, 32), n_objects=1, n_model_points=4000, solver=solver)
     q, n = _box_surface(4000)
     ref.set_model(0, q, n)
     T_true = torch.eye(4)[None].clone()
@@ -216,6 +221,61 @@ def test_weighted_kabsch_recovers_a_rigid_transform(rotvec, t, seed):
     T = weighted_kabsch(src, outlier, w)[0]
     assert torch.allclose(T[:3, :3], R, atol=1e-6)
     assert torch.allclose(T[:3, 3], torch.tensor(t, dtype=torch.float64), atol=1e-6)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.lists(st.floats(-3, 3), min_size=3, max_size=3))
+def test_axis_angle_to_rotation_matches_rodrigues_and_inverts(rotvec):
+    w = torch.tensor([rotvec], dtype=torch.float64)
+    R = axis_angle_to_rotation(w)[0]
+    assert torch.allclose(R, torch.as_tensor(axis_angle_to_matrix(rotvec), dtype=torch.float64), atol=1e-9)
+    T = compose_pose(R[None], torch.tensor([[0.1, -0.2, 0.3]], dtype=torch.float64))
+    assert torch.allclose(invert_pose(T) @ T, torch.eye(4, dtype=torch.float64)[None], atol=1e-12)
+
+
+def test_axis_angle_to_rotation_is_smooth_through_zero():
+    w = torch.zeros(1, 3, dtype=torch.float64, requires_grad=True)
+    R = axis_angle_to_rotation(w)
+    assert torch.equal(R[0].detach(), torch.eye(3, dtype=torch.float64))
+    R[0, 0, 1].backward()  # dR/dw at 0 is the skew matrix: d R01 / d w_z = -1
+    assert torch.allclose(w.grad, torch.tensor([[0.0, 0.0, -1.0]], dtype=torch.float64))
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.lists(st.floats(-0.3, 0.3), min_size=3, max_size=3), st.lists(st.floats(-0.05, 0.05), min_size=3, max_size=3),
+       st.integers(0, 2**16))
+def test_point_to_plane_steps_converge_to_the_rigid_transform(rotvec, t, seed):
+    """Gauss-Newton point-to-plane on points of a box surface (planes that fix all 6 degrees of
+    freedom): a few steps recover the motion; zero-weight outliers do not count."""
+    q, n = _box_surface(400, seed=seed % 1000)
+    q, n = q.double()[None], n.double()[None]
+    R = torch.as_tensor(axis_angle_to_matrix(rotvec), dtype=torch.float64)
+    T_true = compose_pose(R[None], torch.tensor([t], dtype=torch.float64))
+    src = (q[0] - T_true[0, :3, 3]) @ R  # src = T_true^-1 q: the box surface moved away
+    src = src[None].clone()
+    w = torch.ones(1, 400, dtype=torch.float64)
+    dst = q.clone()
+    dst[0, :20] += 0.5  # outliers, weight 0
+    w[0, :20] = 0.0
+    T = torch.eye(4, dtype=torch.float64)[None]
+    for _ in range(6):  # correspondences known (same index), as when the nearest points are right
+        p = src @ T[0, :3, :3].T + T[0, :3, 3]
+        T = weighted_point_to_plane(p, dst, n, w) @ T
+    assert torch.allclose(T, T_true, atol=1e-6)
+
+
+def test_point_to_plane_leaves_unconstrained_motion_at_zero():
+    """Points on one plane fix only 3 degrees of freedom: sliding along it and turning about its
+    normal stay (damped) zero, the gap along the normal is closed in one step."""
+    g = torch.Generator().manual_seed(0)
+    src = torch.cat([torch.rand(1, 100, 2, generator=g, dtype=torch.float64) - 0.5,
+                     torch.zeros(1, 100, 1, dtype=torch.float64)], dim=-1)
+    n = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).expand(1, 100, 3)
+    dst = src.clone()
+    dst[..., 2] += 0.01
+    T = weighted_point_to_plane(src, dst, n, torch.ones(1, 100, dtype=torch.float64))[0]
+    assert torch.allclose(T[:3, :3], torch.eye(3, dtype=torch.float64), atol=1e-9)
+    assert torch.allclose(T[:3, 3], torch.tensor([0.0, 0.0, 0.01], dtype=torch.float64), atol=1e-9)
 
 
 def test_perturbed_poses_stay_within_the_angle_and_are_rigid():

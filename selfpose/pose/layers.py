@@ -121,6 +121,27 @@ def quaternion_to_rotation(q: Tensor) -> Tensor:
     ).reshape(*q.shape[:-1], 3, 3)
 
 
+def axis_angle_to_rotation(w: Tensor) -> Tensor:
+    """Rotation vectors (..., 3) (axis times angle, radians) -> rotation matrices (..., 3, 3)
+    (Rodrigues' formula; smooth through the zero rotation)."""
+    th2 = (w * w).sum(-1, keepdim=True)[..., None]
+    th = (th2 + 1e-20).sqrt()
+    x, y, z = w.unbind(-1)
+    zero = torch.zeros_like(x)
+    K = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=-1).reshape(*w.shape[:-1], 3, 3)
+    small = th2 < 1e-8  # Taylor series of sin(th)/th and (1 - cos(th))/th^2 near zero
+    a = torch.where(small, 1 - th2 / 6, torch.sin(th) / th)
+    b = torch.where(small, 0.5 - th2 / 24, (1 - torch.cos(th)) / th2.clamp_min(1e-20))
+    eye = torch.eye(3, dtype=w.dtype, device=w.device).expand_as(K)
+    return eye + a * K + b * (K @ K)
+
+
+def invert_pose(T: Tensor) -> Tensor:
+    """Inverse of rigid transforms T (..., 4, 4): [R^T | -R^T t]."""
+    Rt = T[..., :3, :3].transpose(-1, -2)
+    return compose_pose(Rt, -(Rt @ T[..., :3, 3:4])[..., 0])
+
+
 def perturb_poses(T: Tensor, max_angle_deg: float, sigma_m: float, generator: torch.Generator | None = None) -> Tensor:
     """Random pose errors around T (B, 4, 4): a rotation about the object's origin by an angle
     uniform in [0, max_angle_deg] about a uniform random axis (camera frame), and a Gaussian

@@ -10,6 +10,7 @@ RMS radius (scale equivariance); offsets are scaled back to metres.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import torch
@@ -20,8 +21,10 @@ from selfpose.config import PoseModelConfig
 from selfpose.pose.cnn import RGBFeatureNet
 from selfpose.pose.layers import (
     PointMLP,
+    axis_angle_to_rotation,
     compose_pose,
     gather_points,
+    invert_pose,
     masked_max,
     masked_mean,
     quaternion_to_rotation,
@@ -237,6 +240,30 @@ def weighted_kabsch(src: Tensor, dst: Tensor, w: Tensor) -> Tensor:
     return compose_pose(R, cd - torch.einsum("bij,bj->bi", R, cs))
 
 
+def weighted_point_to_plane(src: Tensor, dst: Tensor, normals: Tensor, w: Tensor, damping: float = 1e-6) -> Tensor:
+    """One Gauss-Newton step of weighted point-to-plane alignment (Chen & Medioni 1992; Low
+    2004's linearisation): the rigid transform T (B, 4, 4) minimising
+    sum_i w_i (n_i . (R src_i + t - dst_i))^2 with R linearised about the identity, the
+    rotation taken about the weighted centroid of src (for conditioning) and then made exact
+    (Rodrigues). src, dst, normals (B, N, 3) (unit normals at dst); w (B, N) >= 0. The 6 x 6
+    normal equations get ``damping`` x their mean diagonal (+1e-12) added, so motions the
+    planes do not constrain (sliding along a flat patch) stay near zero. Differentiable."""
+    wn = w / w.sum(1, keepdim=True).clamp_min(1e-12)
+    c = (wn[..., None] * src).sum(1, keepdim=True)
+    s = (src - c).double()
+    n, wd = normals.double(), wn.double()
+    A = torch.cat([torch.cross(s, n, dim=-1), n], dim=-1)  # (B, N, 6): d residual / d (omega, v)
+    b = ((dst.double() - c.double() - s) * n).sum(-1)  # (B, N): the signed point-to-plane gaps
+    H = torch.einsum("bn,bni,bnj->bij", wd, A, A)
+    g = torch.einsum("bn,bni,bn->bi", wd, A, b)
+    eye = torch.eye(6, dtype=H.dtype, device=H.device)
+    H = H + (damping * H.diagonal(dim1=1, dim2=2).mean(-1)[:, None, None] + 1e-12) * eye
+    x = torch.linalg.solve(H, g).to(src.dtype)
+    R = axis_angle_to_rotation(x[:, :3])
+    # src -> c + R (src - c) + v
+    return compose_pose(R, c[:, 0] + x[:, 3:] - torch.einsum("bij,bj->bi", R, c[:, 0]))
+
+
 class CorrespondenceRefiner(IterativeRefiner):
     """Iterative refiner by dense model correspondences, on the points transformed by the current estimate.
 
@@ -257,9 +284,10 @@ class CorrespondenceRefiner(IterativeRefiner):
 
     OFFSET_UNIT_M = 0.02  # offsets enter the MLP in units of 2 cm, clamped to +-5 units
 
-    def __init__(self, colour_channels: int, dims: tuple[int, int], n_objects: int, n_model_points: int) -> None:
+    def __init__(self, colour_channels: int, dims: tuple[int, int], n_objects: int, n_model_points: int,
+                 solver: Literal["point_to_plane", "point_to_point"] = "point_to_plane") -> None:
         super().__init__(colour_channels, dims, extra_channels=7)
-        self.n_objects = n_objects
+        self.n_objects, self.solver = n_objects, solver
         self.register_buffer("model_xyz", torch.zeros(n_objects, n_model_points, 3))
         self.register_buffer("model_normals", torch.zeros(n_objects, n_model_points, 3))
         self.head_mlp = PointMLP(2 * dims[-1], [dims[0]])
@@ -281,10 +309,11 @@ class CorrespondenceRefiner(IterativeRefiner):
     def nearest_model_point(self, p_obj: Tensor, obj_index: Tensor) -> Tensor:
         """Index (B, N) long of each point's nearest model point (p_obj (B, N, 3) m, object
         frame). Exact: on the CPU a k-d tree per object (SciPy; kept until the model buffer
-        changes), 0.2 ms for 384 points where the brute-force distances took 6 ms; on a GPU
-        the brute-force distances. A non-finite point is searched at the origin."""
-        if p_obj.is_cuda:
-            return torch.cdist(p_obj, self.model_xyz[obj_index]).argmin(dim=-1)
+        changes), 0.2 ms for 384 points where the brute-force distances to 6144 samples took
+        6 ms; on a GPU the brute-force distances, one sample at a time. A non-finite point is searched at the origin."""
+        if p_obj.is_cuda:  # one sample at a time: N x M distances
+            return torch.stack([torch.cdist(p[None], self.model_xyz[o][None])[0].argmin(dim=-1)
+                                for p, o in zip(p_obj, obj_index, strict=True)])
         key = (self.model_xyz._version, self.model_xyz.data_ptr())
         P = np.nan_to_num(p_obj.detach().numpy().astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0)
         out = np.empty(P.shape[:2], dtype=np.int64)
@@ -296,9 +325,10 @@ class CorrespondenceRefiner(IterativeRefiner):
             out[b] = cached[1].query(P[b])[1]
         return torch.from_numpy(out)
 
-    def model_evidence(self, p_obj: Tensor, obj_index: Tensor) -> tuple[Tensor, Tensor]:
-        """Point-to-plane offsets o (B, N, 3) m to the nearest model points, and the MLP's
-        evidence features (B, N, 7): o and the distance in 2 cm units (clamped), the normal."""
+    def model_evidence(self, p_obj: Tensor, obj_index: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Point-to-plane offsets o (B, N, 3) m to the nearest model points, their unit normals
+        (B, N, 3), and the MLP's evidence features (B, N, 7): o and the distance in 2 cm units
+        (clamped), the normal."""
         q, n = self.model_xyz[obj_index], self.model_normals[obj_index]
         nearest = self.nearest_model_point(p_obj, obj_index)
         qn, nn_ = gather_points(q, nearest), gather_points(n, nearest)
@@ -306,16 +336,19 @@ class CorrespondenceRefiner(IterativeRefiner):
         o = (d * nn_).sum(-1, keepdim=True) * nn_
         u = self.OFFSET_UNIT_M
         feats = torch.cat([(o / u).clamp(-5, 5), (d.norm(dim=-1, keepdim=True) / u).clamp(max=5), nn_], dim=-1)
-        return o, feats
+        return o, nn_, feats
 
     def step(self, points: Tensor, colour: Tensor, target: Tensor, T_est: Tensor, obj_index: Tensor
              ) -> tuple[Tensor, Tensor]:
         p_obj = to_object_frame(points, T_est)
-        o, evidence = self.model_evidence(p_obj, obj_index)
+        o, normals, evidence = self.model_evidence(p_obj, obj_index)
         scale, f, g = self.encode(p_obj, colour, target, evidence)
         h = self.head_mlp(torch.cat([f, g[:, None, :].expand_as(f)], dim=-1))
         c = _select(self.corr(h), obj_index, 3) * scale
         w = torch.sigmoid(_select(self.weight(h), obj_index, 1)[..., 0]) * target
         model_xyz = p_obj + o + c
-        delta = weighted_kabsch(model_xyz, p_obj, w + 1e-6 * target)
+        if self.solver == "point_to_plane":
+            delta = invert_pose(weighted_point_to_plane(p_obj, model_xyz, normals, w + 1e-6 * target))
+        else:
+            delta = weighted_kabsch(model_xyz, p_obj, w + 1e-6 * target)
         return T_est @ delta, model_xyz

@@ -96,7 +96,7 @@ class PoseSystem(nn.Module):
         self.net = cls(mcfg, len(obj_ids))
         if kind == "posecnn" and mcfg.refiner == "correspondence":
             self.refiner = CorrespondenceRefiner(mcfg.rgb_channels, mcfg.refine_dims, len(obj_ids),
-                                                 mcfg.refine_model_points)
+                                                 mcfg.refine_model_points, mcfg.refine_solver)
         else:
             self.refiner = PoseRefiner(mcfg.rgb_channels, mcfg.refine_dims, len(obj_ids))
 
@@ -142,8 +142,9 @@ def load_checkpoint(path: str | Path, expected_format: str) -> dict[str, Any]:
 
 def pose_system_from_checkpoint(ck: dict[str, Any]) -> PoseSystem:
     """Rebuild a :class:`PoseSystem` from a loaded pose checkpoint dict."""
-    # checkpoints written before the correspondence refiner have a regression refiner
-    mc = {"refiner": "regression", **ck["model_config"]}
+    # checkpoints written before the correspondence refiner have a regression refiner, and
+    # those before the point-to-plane solve a Kabsch one
+    mc = {"refiner": "regression", "refine_solver": "point_to_point", **ck["model_config"]}
     sys_ = PoseSystem(ck["kind"], PoseModelConfig.model_validate(mc), ck["obj_ids"])
     sys_.net.load_state_dict(ck["net"])
     sys_.refiner.load_state_dict(ck["refiner"])
@@ -210,7 +211,12 @@ def train_pose(
         if kind == "posecnn" and ref0 != mcfg.refiner:
             raise InputError(init_checkpoint, f"checkpoint has a {ref0} refiner, the config a {mcfg.refiner} one")
         system.net.load_state_dict(ck0["net"])
-        system.refiner.load_state_dict(ck0["refiner"])
+        # the surface samples are refilled from the models below, at this config's density
+        learned = {k: v for k, v in ck0["refiner"].items() if k not in ("model_xyz", "model_normals")}
+        missing, unexpected = system.refiner.load_state_dict(learned, strict=False)
+        if unexpected or set(missing) - {"model_xyz", "model_normals"}:
+            raise InputError(init_checkpoint, f"refiner weights do not fit this config: missing {missing}, "
+                             f"unexpected {unexpected}")
     system.set_models(models)
     hashes = dict(data_hashes or {})
     meta = {"format": POSE_FORMAT, "kind": kind, "obj_ids": obj_ids, "model_config": mcfg.model_dump(mode="json"),
