@@ -7,6 +7,7 @@ or MLflow are imported, so tests never touch the user's state.
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -22,6 +23,13 @@ os.environ["MLFLOW_TRACKING_URI"] = f"sqlite:///{_SESSION_DIR / 'mlflow.db'}"
 os.environ.setdefault("GIT_PYTHON_REFRESH", "quiet")
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    """Remove the session temp dir (after the session fixtures' teardown) unless
+    SELFPOSE_KEEP_TEST_DIR is set, so repeated test runs leave nothing in /tmp."""
+    if not os.environ.get("SELFPOSE_KEEP_TEST_DIR"):
+        shutil.rmtree(_SESSION_DIR, ignore_errors=True)
 SHARED_DATA = REPO_ROOT.parent / "shared" / "data"
 
 
