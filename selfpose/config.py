@@ -323,7 +323,7 @@ class PoseModelConfig(Strict):
         "solved for the pose by ``refine_solver`` (the baseline always regresses)")
     refine_solver: Literal["point_to_plane", "point_to_point"] = Field(
         "point_to_plane", description="the correspondence refiner's pose solve: a weighted point-to-plane "
-        "Gauss-Newton step, or weighted Kabsch on the corrected correspondences (checkpoints before 2026-12-16)")
+        "Gauss-Newton step, or weighted Kabsch on the corrected correspondences (the older checkpoints' solve)")
     loss_model_points: int = Field(100, ge=8, description="model points in the ADD loss")
     refine_model_points: int = Field(100000, ge=16, description="surface points (with normals) the "
                                      "correspondence refiner matches against; dense enough that their tangent planes "
