@@ -429,16 +429,54 @@ class RoundConfig(Strict):
     experiment: str = Field("selfpose", min_length=1, description="MLflow experiment name")
 
 
-class SelfposeConfig(Strict):
-    """The whole configuration of one selfpose run."""
+# the seeds that draw a run's random numbers, which the top-level ``seed`` offsets
+RUN_SEEDS: tuple[tuple[str, ...], ...] = (("sim", "train", "seed"), ("pose", "train", "seed"), ("round", "split_seed"))
 
-    seed: int = 0
+
+def _explicit_fields(node: Any) -> dict[str, Any]:
+    """The fields a config section sets itself: a dict as given, a model's set fields."""
+    if isinstance(node, BaseModel):
+        return node.model_dump(exclude_unset=True)
+    return dict(node) if isinstance(node, dict) else {}
+
+
+class SelfposeConfig(Strict):
+    """The whole configuration of one selfpose run.
+
+    ``seed`` is the run's seed: it is added to the seeds that draw the simulated training set
+    (``sim.train.seed``, default 1000), training (``pose.train.seed``) and the 2/3 : 1/3 split
+    (``round.split_seed``) wherever the config does not set those itself. A validated config
+    holds them all explicitly, so dumping and loading it again gives the same seeds. The
+    captured stages' seeds stay as given: they name the data, not the run."""
+
+    seed: int = Field(0, ge=0, description="the run's seed, added to the simulation, training and split seeds "
+                      "the config does not set itself")
     workdir: Path = Path("outputs")
     sim: SimConfig = SimConfig()
     annotate: AnnotateConfig = AnnotateConfig()
     online: OnlineConfig = OnlineConfig()
     pose: PoseConfig = PoseConfig()
     round: RoundConfig = RoundConfig()
+
+    @model_validator(mode="before")
+    @classmethod
+    def _offset_run_seeds(cls, data: Any) -> Any:
+        if not isinstance(data, dict) or type(data.get("seed", 0)) is not int or data.get("seed", 0) == 0:
+            return data
+        base, data = data["seed"], dict(data)
+        defaults = {RUN_SEEDS[0]: SimTrainConfig().seed, RUN_SEEDS[1]: TrainConfig().seed,
+                    RUN_SEEDS[2]: RoundConfig().split_seed}
+        for path in RUN_SEEDS:
+            parents, node = [data], data
+            for key in path[:-1]:
+                node = _explicit_fields(node.get(key, {}))
+                parents.append(node)
+            if path[-1] in node:
+                continue
+            node[path[-1]] = defaults[path] + base
+            for parent, key, child in zip(parents[-2::-1], path[-2::-1], parents[:0:-1], strict=True):
+                parent[key] = child
+        return data
 
 
 def format_validation_error(err: ValidationError, source: str) -> str:

@@ -64,6 +64,19 @@ def test_digest_is_stable_and_content_sensitive(tmp_path: Path) -> None:
     assert b.seed == 7 and b.digest() != a.digest()
 
 
+def test_run_seed_offsets_the_seeds_the_config_leaves_unset() -> None:
+    """``seed`` moves the simulation, training and split seeds (so another seed is another run),
+    keeps those the config sets itself and the captured stages' seeds, and a dumped config
+    validates to the same seeds again (not offset twice)."""
+    base = named_config("tiny")
+    cfg = load_config(CONFIG_DIR / "tiny.yaml", overrides={"seed": 3, "pose": {"train": {"seed": 9}}})
+    assert (cfg.sim.train.seed, cfg.pose.train.seed, cfg.round.split_seed) == (base.sim.train.seed + 3, 9,
+                                                                              base.round.split_seed + 3)
+    assert [s.seed for s in cfg.sim.stages] == [s.seed for s in base.sim.stages]
+    assert SelfposeConfig.model_validate(cfg.model_dump(mode="json")) == cfg
+    assert (base.sim.train.seed, base.pose.train.seed, base.round.split_seed) == (1000, 0, 0)  # seed 0: as given
+
+
 def test_overrides_deep_merge(tmp_path: Path) -> None:
     cfg = load_config(CONFIG_DIR / "tiny.yaml", overrides={"sim": {"camera": {"fx": 99.0}}})
     tiny = named_config("tiny")
