@@ -26,7 +26,8 @@ sim:
       appearance: {light_intensity: 0.8, hue_shift_deg: 12.0, saturation: 0.9, specular: 0.2, color_temperature_shift: 0.5, rgb_noise: 0.025}
 # Learned models: sized to train in minutes on a 2-core CPU (pad-and-mask batches).
 pose:
-  detector: {input_scale: 0.5, widths: [16, 32, 48, 64], epochs: 8, batch_size: 8}
+  # detector: 20 epochs (35 s more than 8): with 8, stage 2's box AP50 was 0.39 with seed 1 (0.85 with 20)
+  detector: {input_scale: 0.5, widths: [16, 32, 48, 64], epochs: 20, batch_size: 8}
   # pose_top_k: the 64 most confident target points vote (rotation chordal mean, translation mean)
   model: {crop_size: 64, max_points: 256, baseline_points: 256, randla_dims: [16, 32, 64], knn: 12, refine_iterations: 2, pose_top_k: 64}
   # The refiner (model correspondences + a point-to-plane solve) trains with the net frozen, on the
