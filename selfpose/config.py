@@ -429,12 +429,17 @@ class RoundConfig(Strict):
     experiment: str = Field("selfpose", min_length=1, description="MLflow experiment name")
 
 
-# the seeds that draw a run's random numbers, which the top-level ``seed`` offsets
-RUN_SEEDS: tuple[tuple[str, ...], ...] = (("sim", "train", "seed"), ("pose", "train", "seed"), ("round", "split_seed"))
+# the seeds that draw a run's random numbers (path in the config, default), which the
+# top-level ``seed`` offsets
+RUN_SEEDS: tuple[tuple[tuple[str, ...], int], ...] = (
+    (("sim", "train", "seed"), SimTrainConfig.model_fields["seed"].default),
+    (("pose", "train", "seed"), TrainConfig.model_fields["seed"].default),
+    (("round", "split_seed"), RoundConfig.model_fields["split_seed"].default),
+)
 
 
 def _explicit_fields(node: Any) -> dict[str, Any]:
-    """The fields a config section sets itself: a dict as given, a model's set fields."""
+    """The fields a config section sets itself, as a new dict: a dict as given, a model's set fields."""
     if isinstance(node, BaseModel):
         return node.model_dump(exclude_unset=True)
     return dict(node) if isinstance(node, dict) else {}
@@ -463,19 +468,13 @@ class SelfposeConfig(Strict):
     def _offset_run_seeds(cls, data: Any) -> Any:
         if not isinstance(data, dict) or type(data.get("seed", 0)) is not int or data.get("seed", 0) == 0:
             return data
-        base, data = data["seed"], dict(data)
-        defaults = {RUN_SEEDS[0]: SimTrainConfig().seed, RUN_SEEDS[1]: TrainConfig().seed,
-                    RUN_SEEDS[2]: RoundConfig().split_seed}
-        for path in RUN_SEEDS:
-            parents, node = [data], data
-            for key in path[:-1]:
-                node = _explicit_fields(node.get(key, {}))
-                parents.append(node)
-            if path[-1] in node:
-                continue
-            node[path[-1]] = defaults[path] + base
-            for parent, key, child in zip(parents[-2::-1], path[-2::-1], parents[:0:-1], strict=True):
-                parent[key] = child
+        data = dict(data)
+        for path, default in RUN_SEEDS:
+            node = data
+            for key in path[:-1]:  # copies of the sections on the way, so the input is not changed
+                node[key] = _explicit_fields(node.get(key, {}))
+                node = node[key]
+            node.setdefault(path[-1], default + data["seed"])
         return data
 
 

@@ -23,6 +23,7 @@ os.environ["MLFLOW_TRACKING_URI"] = f"sqlite:///{_SESSION_DIR / 'mlflow.db'}"
 os.environ.setdefault("GIT_PYTHON_REFRESH", "quiet")
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
+SHARED_DATA = REPO_ROOT.parent / "shared" / "data"
 
 
 def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
@@ -30,7 +31,6 @@ def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
     SELFPOSE_KEEP_TEST_DIR is set, so repeated test runs leave nothing in /tmp."""
     if not os.environ.get("SELFPOSE_KEEP_TEST_DIR"):
         shutil.rmtree(_SESSION_DIR, ignore_errors=True)
-SHARED_DATA = REPO_ROOT.parent / "shared" / "data"
 
 
 @pytest.fixture(scope="session")

@@ -23,7 +23,6 @@ from selfpose.pose.layers import (
     PointMLP,
     axis_angle_to_rotation,
     compose_pose,
-    gather_points,
     invert_pose,
     masked_max,
     masked_mean,
@@ -253,7 +252,7 @@ def weighted_point_to_plane(src: Tensor, dst: Tensor, normals: Tensor, w: Tensor
     s = (src - c).double()
     n, wd = normals.double(), wn.double()
     A = torch.cat([torch.cross(s, n, dim=-1), n], dim=-1)  # (B, N, 6): d residual / d (omega, v)
-    b = ((dst.double() - c.double() - s) * n).sum(-1)  # (B, N): the signed point-to-plane gaps
+    b = ((dst.double() - src.double()) * n).sum(-1)  # (B, N): the signed point-to-plane gaps
     H = torch.einsum("bn,bni,bnj->bij", wd, A, A)
     g = torch.einsum("bn,bni,bn->bi", wd, A, b)
     eye = torch.eye(6, dtype=H.dtype, device=H.device)
@@ -329,9 +328,9 @@ class CorrespondenceRefiner(IterativeRefiner):
         """Point-to-plane offsets o (B, N, 3) m to the nearest model points, their unit normals
         (B, N, 3), and the MLP's evidence features (B, N, 7): o and the distance in 2 cm units
         (clamped), the normal."""
-        q, n = self.model_xyz[obj_index], self.model_normals[obj_index]
         nearest = self.nearest_model_point(p_obj, obj_index)
-        qn, nn_ = gather_points(q, nearest), gather_points(n, nearest)
+        obj = obj_index[:, None].expand_as(nearest)  # index the buffers directly: no (B, M, 3) copy
+        qn, nn_ = self.model_xyz[obj, nearest], self.model_normals[obj, nearest]
         d = qn - p_obj
         o = (d * nn_).sum(-1, keepdim=True) * nn_
         u = self.OFFSET_UNIT_M

@@ -212,9 +212,10 @@ def train_pose(
             raise InputError(init_checkpoint, f"checkpoint has a {ref0} refiner, the config a {mcfg.refiner} one")
         system.net.load_state_dict(ck0["net"])
         # the surface samples are refilled from the models below, at this config's density
-        learned = {k: v for k, v in ck0["refiner"].items() if k not in ("model_xyz", "model_normals")}
+        surface = {"model_xyz", "model_normals"}
+        learned = {k: v for k, v in ck0["refiner"].items() if k not in surface}
         missing, unexpected = system.refiner.load_state_dict(learned, strict=False)
-        if unexpected or set(missing) - {"model_xyz", "model_normals"}:
+        if unexpected or set(missing) - surface:
             raise InputError(init_checkpoint, f"refiner weights do not fit this config: missing {missing}, "
                              f"unexpected {unexpected}")
     system.set_models(models)
