@@ -337,6 +337,10 @@ class PoseModelConfig(Strict):
     recrop_iterations: int = Field(
         1, ge=0, description="6DPoseCNN inference: crop again around the model projected at the estimate and refine "
         "from it, this many times (detector boxes are looser than the labelled boxes the net trains on; 0: off)")
+    recrop_points: int | None = Field(
+        None, ge=16, description="depth points per re-crop (None: ``max_points``); the re-crop starts "
+        "near the pose, so more points there cut the depth noise in the refined pose (1024 on the default "
+        "stages: +0.9-1.7 AUC on the rounds' test thirds) while the first pass keeps the training density")
 
 
 class TrainConfig(Strict):

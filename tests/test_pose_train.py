@@ -75,6 +75,13 @@ def test_save_reload_predicts_the_same_and_resume_matches(toy, tmp_path):
     assert np.allclose(again.T_cam_obj, expected.T_cam_obj) and not np.allclose(again.T_cam_obj, first.T_cam_obj)
     assert again.box == first.box == list(map(float, box[0][1])) and again.score == 1.0
     assert np.array_equal(again.mask, expected.mask)
+    # the re-crop's own point count: the refine it runs samples that many depth points
+    n2 = 2 * est2.mcfg.max_points
+    assert len(est2._crop(f.rgb, f.depth_m, f.K, 1, tight, points=n2).points) > len(est2._crop(f.rgb, f.depth_m, f.K, 1, tight).points)
+    est2.mcfg = est2.mcfg.model_copy(update={"recrop_points": n2})
+    dense = est2.predict(f.rgb, f.depth_m, f.K, boxes=box)[0]
+    expected = est2.refine(f.rgb, f.depth_m, f.K, 1, first.T_cam_obj, box=tight, points=n2)
+    assert np.allclose(dense.T_cam_obj, expected.T_cam_obj) and not np.allclose(dense.T_cam_obj, again.T_cam_obj)
     with pytest.raises(InputError, match="one mask per given box"):
         est2.predict(f.rgb, f.depth_m, f.K, masks=[f.instances[0].mask_visib])
     with pytest.raises(InputError, match="rgb"):

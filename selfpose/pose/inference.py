@@ -108,7 +108,9 @@ class PoseEstimator:
         return [d for d in dets if d.obj_id in self.system.obj_ids]
 
     def _crop(self, rgb: NDArray, depth: NDArray, K: NDArray, obj_id: int, box: list[float],
-              mask: NDArray[np.bool_] | None = None) -> Crop:
+              mask: NDArray[np.bool_] | None = None, points: int | None = None) -> Crop:
+        """The crop of ``box`` with up to ``points`` (default ``max_points``) depth points, in
+        a seeded random order (the same crop for the same frame)."""
         rng = np.random.default_rng(0)
         m = self.mcfg
         if self.system.kind == "densefusion":
@@ -118,7 +120,7 @@ class PoseEstimator:
                 sel = rng.choice(len(c.points), m.baseline_points, replace=len(c.points) < m.baseline_points)
                 c = Crop(c.rgb, c.points[sel], c.pix[sel], c.image_pix[sel], None, c.square)
             return c
-        return make_crop(rgb, depth, K, box, m.crop_size, m.box_margin, m.max_points, rng)
+        return make_crop(rgb, depth, K, box, m.crop_size, m.box_margin, points or m.max_points, rng)
 
     def _depth_gate(self, depth: NDArray, box: list[float], obj_id: int) -> NDArray[np.bool_]:
         """The baseline's mask (it has no segmentation head): box pixels whose depth lies within
@@ -219,8 +221,9 @@ class PoseEstimator:
 
     def _recrop(self, rgb: NDArray, depth: NDArray, K: NDArray, pred: Prediction) -> Prediction:
         """``mcfg.recrop_iterations`` times: crop around the model projected at the current
-        estimate (a box as tight as the labelled boxes the net trained on) and run the
-        segmentation and the refiner from that estimate. The prediction keeps its box and
+        estimate (a box as tight as the labelled boxes the net trained on), with
+        ``mcfg.recrop_points`` depth points, and run the segmentation and the refiner from
+        that estimate. The prediction keeps its box and
         score (the detection); a crop without depth points keeps the estimate."""
         if pred.obj_id not in self.model_points:  # a checkpoint without stored model points
             return pred
@@ -228,7 +231,7 @@ class PoseEstimator:
             box = self.box_from_pose(pred.obj_id, pred.T_cam_obj, K, depth.shape)
             if box[2] < 2 or box[3] < 2:
                 break
-            q = self.refine(rgb, depth, K, pred.obj_id, pred.T_cam_obj, box=box)
+            q = self.refine(rgb, depth, K, pred.obj_id, pred.T_cam_obj, box=box, points=self.mcfg.recrop_points)
             if q is None:
                 break
             pred = Prediction(pred.obj_id, q.T_cam_obj, q.confidence, q.mask, pred.box, pred.score)
@@ -251,17 +254,18 @@ class PoseEstimator:
     @torch.no_grad()
     def refine(
         self, rgb: ArrayLike, depth_m: ArrayLike, K: ArrayLike, obj_id: int, T_init: ArrayLike,
-        box: list[float] | None = None, iterations: int | None = None,
+        box: list[float] | None = None, iterations: int | None = None, points: int | None = None,
     ) -> Prediction | None:
         """Refine a given initial pose (tracking): crop around ``box`` (default: the model
-        projected with T_init), segment with the pose net, run the refiner from T_init.
-        None when the crop has no depth point."""
+        projected with T_init) with up to ``points`` depth points (default ``max_points``),
+        segment with the pose net, run the refiner from T_init. None when the crop has no
+        depth point."""
         rgb, depth, K = np.asarray(rgb), np.asarray(depth_m, dtype=np.float32), np.asarray(K, dtype=np.float64)
         _check_frame(rgb, depth, K)
         if obj_id not in self.system.obj_ids:
             raise InputError("obj_id", f"{obj_id} is not one of this model's objects {self.system.obj_ids}")
         box = box if box is not None else self.box_from_pose(obj_id, T_init, K, depth.shape)
-        crop = self._crop(rgb, depth, K, obj_id, box)
+        crop = self._crop(rgb, depth, K, obj_id, box, points=points)
         if len(crop.points) < 4:
             return None
         batch = self._batch([crop], [obj_id])
