@@ -30,7 +30,7 @@ pose:
   detector: {input_scale: 0.5, widths: [16, 32, 48, 64], epochs: 20, batch_size: 8}
   # pose_top_k: the 64 most confident target points vote (rotation chordal mean, translation mean)
   # recrop_points: the re-crop around the first estimate samples 1024 depth points (the net trains on 256):
-  # the depth noise on 256 points left 1-13 mm per frame (README "What the fine-tuning gains")
+  # the depth noise on 256 points left 1-13 mm per frame (README "Dense re-crop")
   model: {crop_size: 64, max_points: 256, recrop_points: 1024, baseline_points: 256, randla_dims: [16, 32, 64], knn: 12, refine_iterations: 2, pose_top_k: 64}
   # The refiner (model correspondences + a point-to-plane solve) trains with the net frozen, on the
   # net's estimates given extra random errors (up to 6 deg, 8 mm): 12 epochs here, for the main

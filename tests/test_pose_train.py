@@ -77,7 +77,8 @@ def test_save_reload_predicts_the_same_and_resume_matches(toy, tmp_path):
     assert np.array_equal(again.mask, expected.mask)
     # the re-crop's own point count: the refine it runs samples that many depth points
     n2 = 2 * est2.mcfg.max_points
-    assert len(est2._crop(f.rgb, f.depth_m, f.K, 1, tight, points=n2).points) > len(est2._crop(f.rgb, f.depth_m, f.K, 1, tight).points)
+    n_dense = len(est2._crop(f.rgb, f.depth_m, f.K, 1, tight, points=n2).points)
+    assert n_dense > len(est2._crop(f.rgb, f.depth_m, f.K, 1, tight).points)
     est2.mcfg = est2.mcfg.model_copy(update={"recrop_points": n2})
     dense = est2.predict(f.rgb, f.depth_m, f.K, boxes=box)[0]
     expected = est2.refine(f.rgb, f.depth_m, f.K, 1, first.T_cam_obj, box=tight, points=n2)

@@ -109,8 +109,9 @@ class PoseEstimator:
 
     def _crop(self, rgb: NDArray, depth: NDArray, K: NDArray, obj_id: int, box: list[float],
               mask: NDArray[np.bool_] | None = None, points: int | None = None) -> Crop:
-        """The crop of ``box`` with up to ``points`` (default ``max_points``) depth points, in
-        a seeded random order (the same crop for the same frame)."""
+        """The crop of ``box``, its depth points in a seeded random order (the same crop for the
+        same frame): up to ``points`` (default ``max_points``) for 6DPoseCNN; the baseline
+        always takes ``baseline_points`` inside ``mask`` (or its depth gate)."""
         rng = np.random.default_rng(0)
         m = self.mcfg
         if self.system.kind == "densefusion":
@@ -223,8 +224,8 @@ class PoseEstimator:
         """``mcfg.recrop_iterations`` times: crop around the model projected at the current
         estimate (a box as tight as the labelled boxes the net trained on), with
         ``mcfg.recrop_points`` depth points, and run the segmentation and the refiner from
-        that estimate. The prediction keeps its box and
-        score (the detection); a crop without depth points keeps the estimate."""
+        that estimate. The prediction keeps its box and score (the detection); a crop
+        without depth points keeps the estimate."""
         if pred.obj_id not in self.model_points:  # a checkpoint without stored model points
             return pred
         for _ in range(self.mcfg.recrop_iterations):
