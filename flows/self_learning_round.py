@@ -101,10 +101,11 @@ def validate_round(params: dict[str, Any]) -> tuple[RoundParams, SelfposeConfig]
 
 
 def finetune_config(cfg: SelfposeConfig) -> SelfposeConfig:
-    """The config of the fine-tuning step: the round's epochs and learning rate."""
+    """The config of the fine-tuning step: the round's epochs, learning rate and weight average."""
     train = cfg.pose.train.model_copy(update={"epochs_predict": cfg.round.finetune_epochs_predict,
                                               "epochs_refine": cfg.round.finetune_epochs_refine,
                                               "lr": cfg.round.finetune_lr,
+                                              "ema_decay": cfg.round.finetune_ema_decay,
                                               "confidence_warmup_epochs": cfg.round.finetune_confidence_warmup_epochs})
     return cfg.model_copy(update={"pose": cfg.pose.model_copy(update={"train": train})})
 

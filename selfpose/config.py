@@ -367,6 +367,10 @@ class TrainConfig(Strict):
     saturation_jitter: float = Field(0.3, ge=0, le=1, description="saturation scaled by 1 +- up to this")
     temperature_jitter: float = Field(0.08, ge=0, le=0.5, description="red gain 1 + t, blue 1 - t, |t| up to this")
     depth_noise_m: float = Field(0.002, ge=0, description="extra Gaussian noise on points")
+    ema_decay: float | None = Field(
+        None, gt=0, lt=1, description="end each stage on an exponential moving average of its weights: per step t "
+        "avg <- d avg + (1 - d) w with d = min(ema_decay, (1 + t) / (10 + t)), so in short runs the ramp binds and "
+        "the average spans about the last tenth of the stage; None: the last weights")
     num_threads: int = Field(2, gt=0, description="torch CPU threads")
     max_train_frames: int | None = Field(None, gt=0, description="cap on frames read (None: all)")
     seed: int = 0
@@ -420,6 +424,9 @@ class RoundConfig(Strict):
     finetune_epochs_predict: int = Field(24, ge=0, description="prediction-stage epochs when fine-tuning")
     finetune_epochs_refine: int = Field(10, ge=0, description="refinement-stage epochs when fine-tuning")
     finetune_lr: float = Field(5e-4, gt=0)
+    finetune_ema_decay: float | None = Field(
+        None, gt=0, lt=1, description="fine-tuning ends each stage on a moving average of its weights "
+        "(pose.train.ema_decay); None: the last weights")
     finetune_confidence_warmup_epochs: int = Field(
         0, ge=0, description="plain-ADD epochs before the confidence term when fine-tuning (the champion's "
         "confidence head is trained already)")

@@ -118,6 +118,7 @@ def test_unknown_keys_are_rejected_with_their_path(tmp_path: Path, data: dict, k
         ({"sim": {"noise": {"edge_dropout": 1.5}}}, "sim.noise.edge_dropout"),
         ({"sim": {"train": {"n_scenes": "many"}}}, "sim.train.n_scenes"),
         ({"seed": "x"}, "seed"),
+        ({"round": {"finetune_ema_decay": 1.0}}, "round.finetune_ema_decay"),
         ({"sim": {"stages": [{"name": "a", "n_frames": 2, "radius_m": [2.0, 1.0]}]}}, "sim.stages.0"),
     ],
 )

@@ -134,3 +134,60 @@ def test_the_refiner_is_used_only_where_validation_says_it_helps():
     assert not refiner_helps([rec(0.04, 0.05)])
     assert refiner_helps([rec(0.05, 0.06), rec(0.05, 0.045)])  # the last validation decides
     assert refiner_helps([]) and refiner_helps([{"metrics": {}}])  # no validation: keep the refiner
+
+
+def test_weight_average_follows_the_ramped_recurrence():
+    from selfpose.pose.train import WeightAverage
+
+    lin = torch.nn.Linear(2, 1)
+    with torch.no_grad():
+        lin.weight.zero_()
+    avg = WeightAverage(lin, decay=0.9)
+    with torch.no_grad():
+        lin.weight.fill_(1.0)
+    avg.update(lin)  # decay min(0.9, 1/10) = 0.1: 0.1 * 0 + 0.9 * 1
+    assert torch.allclose(avg.shadow["weight"], torch.full((1, 2), 0.9))
+    avg.update(lin)  # decay 2/11
+    assert torch.allclose(avg.shadow["weight"], torch.full((1, 2), 0.9 * 2 / 11 + 9 / 11))
+    for _ in range(200):
+        avg.update(lin)
+    assert avg.steps == 202
+    assert torch.allclose(avg.shadow["weight"], torch.ones(1, 2), atol=1e-6)
+    with torch.no_grad():
+        lin.weight.fill_(5.0)
+    avg.copy_to(lin)
+    assert torch.allclose(lin.weight, avg.shadow["weight"])
+    other = WeightAverage(lin, decay=0.5)
+    other.load_state_dict(avg.state_dict())
+    assert other.decay == 0.9 and other.steps == 202
+
+
+class _Stop(Exception):
+    pass
+
+
+def test_weight_averaged_training_ends_on_the_average_and_resumes_exactly(toy, tmp_path):
+    frames, model = toy
+    tc = TINY.train.model_copy(update={"epochs_predict": 3, "epochs_refine": 2, "ema_decay": 0.9})
+    items = build_crop_items(frames[:4], TINY.model, tc, seed=0, train=True)
+    straight = load_checkpoint(train_pose(items, items[:2], {1: model}, TINY.model, tc, tmp_path / "a" / "p.pt"),
+                               "selfpose-pose-v1")
+    plain = load_checkpoint(train_pose(items, items[:2], {1: model}, TINY.model,
+                                       tc.model_copy(update={"ema_decay": None}), tmp_path / "c" / "p.pt"),
+                            "selfpose-pose-v1")
+    assert any(not torch.allclose(straight["net"][k], plain["net"][k]) for k in straight["net"])
+    # killed after each of the epochs 0 (mid-stage, average in flight) and 3 (first refine epoch), resumed
+    for stop in [("predict", 0), ("refine", 0)]:
+        b = tmp_path / f"b_{stop[0]}" / "p.pt"
+
+        def kill(rep, stop=stop):
+            if (rep.stage, rep.epoch) == stop:
+                raise _Stop
+
+        with pytest.raises(_Stop):
+            train_pose(items, items[:2], {1: model}, TINY.model, tc, b, callback=kill)
+        assert load_checkpoint(b.with_suffix(".last.pt"), "selfpose-pose-v1")["weight_average"]["steps"] > 0
+        resumed = load_checkpoint(train_pose(items, items[:2], {1: model}, TINY.model, tc, b), "selfpose-pose-v1")
+        for part in ("net", "refiner"):
+            for k in straight[part]:
+                assert torch.allclose(straight[part][k], resumed[part][k], atol=1e-6), (stop, part, k)

@@ -178,3 +178,16 @@ def test_deleted_outputs_are_recomputed_not_trusted_from_the_cache(bootstrapped:
     Path(ev["metrics_path"]).unlink()
     again = call(evaluate_task, **kw)
     assert Path(again["metrics_path"]).is_file() and again["auc"] == ev["auc"]
+
+
+def test_finetune_config_takes_the_rounds_epochs_lr_and_weight_average() -> None:
+    from flows.self_learning_round import finetune_config
+    from selfpose.config import named_config
+
+    cfg = named_config("default")
+    ft = finetune_config(cfg).pose.train
+    rc = cfg.round
+    assert (ft.epochs_predict, ft.epochs_refine, ft.lr) == (rc.finetune_epochs_predict, rc.finetune_epochs_refine,
+                                                            rc.finetune_lr)
+    assert ft.ema_decay == rc.finetune_ema_decay == 0.98 and cfg.pose.train.ema_decay is None
+    assert ft.confidence_warmup_epochs == rc.finetune_confidence_warmup_epochs

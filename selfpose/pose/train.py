@@ -174,6 +174,37 @@ def evaluate_crops(system: PoseSystem, ds: PoseCropDataset, batch_size: int = 16
     return out
 
 
+class WeightAverage:
+    """Exponential moving average of a module's parameters (buffers are not averaged).
+
+    ``update`` after each optimiser step: avg <- d avg + (1 - d) w, with the decay ramped as
+    min(decay, (1 + t) / (10 + t)) over the first steps t, so the average does not remember the
+    starting weights for long. ``copy_to`` writes the average into the module."""
+
+    def __init__(self, module: nn.Module, decay: float) -> None:
+        self.decay, self.steps = float(decay), 0
+        self.shadow = {k: p.detach().clone() for k, p in module.named_parameters()}
+
+    @torch.no_grad()
+    def update(self, module: nn.Module) -> None:
+        d = min(self.decay, (1 + self.steps) / (10 + self.steps))
+        for k, p in module.named_parameters():
+            self.shadow[k].mul_(d).add_(p.detach(), alpha=1 - d)
+        self.steps += 1
+
+    @torch.no_grad()
+    def copy_to(self, module: nn.Module) -> None:
+        for k, p in module.named_parameters():
+            p.copy_(self.shadow[k])
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"decay": self.decay, "steps": self.steps, "shadow": self.shadow}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.decay, self.steps = float(state["decay"]), int(state["steps"])
+        self.shadow = {k: v.clone() for k, v in state["shadow"].items()}
+
+
 def train_pose(
     train_items: list[CropItem],
     val_items: list[CropItem],
@@ -232,6 +263,7 @@ def train_pose(
     stages = [("predict", tcfg.epochs_predict), ("refine", tcfg.epochs_refine if mcfg.refine_iterations else 0)]
     history: list[dict[str, Any]] = []
     start_stage, start_epoch, opt_state = 0, 0, None
+    avg_state: dict[str, Any] | None = None
     if resume and last_path.is_file():
         ck = load_checkpoint(last_path, POSE_FORMAT)
         same = all(ck[k] == meta[k] for k in ("kind", "obj_ids", "model_config", "train_config", "data_hashes"))
@@ -240,6 +272,7 @@ def train_pose(
             system.refiner.load_state_dict(ck["refiner"])
             history = ck["history"]
             start_stage, start_epoch, opt_state = ck["stage_index"], ck["epoch"] + 1, ck["optimizer"]
+            avg_state = ck.get("weight_average")
             torch.set_rng_state(ck["torch_rng"])
     for si, (stage, n_epochs) in enumerate(stages):
         if si < start_stage:
@@ -247,11 +280,14 @@ def train_pose(
         refine = stage == "refine"
         for p in system.net.parameters():
             p.requires_grad_(not refine)
-        params = list((system.refiner if refine else system.net).parameters())
-        opt = torch.optim.Adam(params, lr=tcfg.refine_lr if refine else tcfg.lr)
+        trained = system.refiner if refine else system.net
+        opt = torch.optim.Adam(list(trained.parameters()), lr=tcfg.refine_lr if refine else tcfg.lr)
+        avg = WeightAverage(trained, tcfg.ema_decay) if tcfg.ema_decay and n_epochs > 0 else None
         first = start_epoch if si == start_stage else 0
         if si == start_stage and opt_state is not None:
             opt.load_state_dict(opt_state)
+            if avg is not None and avg_state is not None:
+                avg.load_state_dict(avg_state)
         base_lr = tcfg.refine_lr if refine else tcfg.lr
         for epoch in range(first, n_epochs):
             t0 = time.perf_counter()
@@ -273,18 +309,23 @@ def train_pose(
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
+                if avg is not None:
+                    avg.update(trained)
                 total += float(loss.detach()) * len(batch["rgb"])
                 n_seen += len(batch["rgb"])
             secs = time.perf_counter() - t0
+            if avg is not None and epoch == n_epochs - 1:
+                avg.copy_to(trained)  # the stage ends on the average: validated, saved, used by the next stage
             metrics = evaluate_crops(system, val_ds) if val_ds is not None else {}
             rep = EpochReport(kind, stage, epoch, total / max(n_seen, 1), metrics, secs, n_seen / max(secs, 1e-9))
             history.append(rep.to_dict())
             _save(last_path, {**meta, "net": system.net.state_dict(), "refiner": system.refiner.state_dict(),
                               "optimizer": opt.state_dict(), "stage_index": si, "epoch": epoch,
-                              "history": history, "torch_rng": torch.get_rng_state()})
+                              "history": history, "torch_rng": torch.get_rng_state(),
+                              "weight_average": avg.state_dict() if avg is not None else None})
             if callback is not None:
                 callback(rep)
-        start_epoch, opt_state = 0, None
+        start_epoch, opt_state, avg_state = 0, None, None
     for p in system.net.parameters():
         p.requires_grad_(True)
     _save(out_path, {**meta, "net": system.net.state_dict(), "refiner": system.refiner.state_dict(),
