@@ -12,16 +12,18 @@ sim:
   stages:
     # Captured stages differ from the simulation and from each other in light,
     # object appearance (hue, saturation, specular) and colour temperature.
+    # The protocol's sizes (DESIGN.md §7): with 120-frame stages a round's gain (about +0.3 AUC)
+    # was below the spread of one fine-tune on a 40-frame test third (README "What the fine-tuning gains").
     - name: stage1
-      n_frames: 120
+      n_frames: 389
       seed: 1
       appearance: {light_intensity: 0.55, hue_shift_deg: 8.0, saturation: 0.8, specular: 0.3, color_temperature_shift: 0.3, rgb_noise: 0.02}
     - name: stage2
-      n_frames: 120
+      n_frames: 415
       seed: 2
       appearance: {light_intensity: 1.5, hue_shift_deg: -6.0, saturation: 1.2, specular: 0.5, color_temperature_shift: -0.3, rgb_noise: 0.015}
     - name: stage3
-      n_frames: 120
+      n_frames: 429
       seed: 3
       appearance: {light_intensity: 0.8, hue_shift_deg: 12.0, saturation: 0.9, specular: 0.2, color_temperature_shift: 0.5, rgb_noise: 0.025}
 # Learned models: sized to train in minutes on a 2-core CPU (pad-and-mask batches).
