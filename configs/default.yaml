@@ -41,7 +41,7 @@ pose:
   # the start, the net lowers its confidences instead of learning rotation (sim-only AUC ~0).
   train: {epochs_predict: 36, epochs_refine: 12, batch_size: 8, lr: 0.002, refine_lr: 0.001, confidence_warmup_epochs: 24, num_threads: 2}
 # Self-learning round: fine-tuning 48 + 20 epochs (24 + 10 raised the test AUC in 7 of 8 measured
-# (round, seed) cases, 48 + 20 in 8 of 8; README "What the fine-tuning gains").
+# (round, seed) cases, 48 + 20 in 8 of 8, on the 120-frame stages of then; README "Fine-tuning epochs").
 # finetune_ema_decay: each stage ends on a moving average of its weights (README "Weight average").
 round: {finetune_epochs_predict: 48, finetune_epochs_refine: 20, finetune_ema_decay: 0.98}
 # Annotation module (stages 1-7): camera poses from SLAM by default; lengths in metres.

@@ -12,7 +12,7 @@ pose:
   detector: {widths: [8, 16, 16, 32], epochs: 30, batch_size: 4}
   model: {crop_size: 32, max_points: 96, baseline_points: 64, rgb_channels: 8, rgb_widths: [8, 8, 16], randla_dims: [8, 16], knn: 8, fusion_dims: [32, 16], refine_dims: [16, 32], loss_model_points: 50}
   train: {epochs_predict: 12, epochs_refine: 2, batch_size: 4, num_threads: 1}
-# Rounds: short fine-tuning (the defaults train 24 + 10 epochs).
+# Rounds: short fine-tuning (default.yaml trains 48 + 20 epochs).
 round: {finetune_epochs_predict: 8, finetune_epochs_refine: 3, finetune_ema_decay: 0.98}
 # Annotation on tiny scenes.
 annotate: {camera_poses: slam, icp_model_points: 8000, refine_camera_poses: 0}
