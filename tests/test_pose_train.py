@@ -176,7 +176,7 @@ def test_weight_averaged_training_ends_on_the_average_and_resumes_exactly(toy, t
                                        tc.model_copy(update={"ema_decay": None}), tmp_path / "c" / "p.pt"),
                             "selfpose-pose-v1")
     assert any(not torch.allclose(straight["net"][k], plain["net"][k]) for k in straight["net"])
-    # killed after each of the epochs 0 (mid-stage, average in flight) and 3 (first refine epoch), resumed
+    # killed after predict epoch 0 (mid-stage, average in flight), then after refine epoch 0; resumed
     for stop in [("predict", 0), ("refine", 0)]:
         b = tmp_path / f"b_{stop[0]}" / "p.pt"
 

@@ -8,9 +8,10 @@ pad-and-mask (see :mod:`selfpose.pose.data`), so batches of crops with different
 point counts run as one step.
 
 Checkpoints are ``torch.save`` dicts: state_dicts, the model/train configs, obj_ids,
-data hashes, the history and the optimiser state; the last one (``*.last.pt``) lets a
-run resume after an interruption at the next epoch. Each finished epoch is reported
-through an optional callback (MLflow logging hooks in there).
+data hashes, the history and the optimiser state (and the weight average, with
+``ema_decay``); the last one (``*.last.pt``) lets a run resume after an interruption at the
+next epoch. Each finished epoch is reported through an optional callback (MLflow logging
+hooks in there).
 """
 
 from __future__ import annotations
