@@ -31,7 +31,7 @@ bench: setup
 	$(PY) -m benchmarks.run_all
 
 lint: setup
-	$(VENV)/bin/ruff check selfpose tasks flows tests benchmarks
+	$(VENV)/bin/ruff check selfpose tests benchmarks
 
 clean:
 	rm -rf outputs .pytest_cache .ruff_cache

@@ -28,7 +28,7 @@ def scenes(tmp_path_factory):
 def test_batch_on_a_dask_cluster_one_failure_stays_alone(prefect_server, scenes, tmp_path):
     from distributed import LocalCluster
 
-    from flows.batch_annotate import batch_annotate_flow
+    from selfpose.flows.batch_annotate import batch_annotate_flow
 
     good, bad, init = scenes
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None) as cluster:
@@ -43,7 +43,7 @@ def test_batch_on_a_dask_cluster_one_failure_stays_alone(prefect_server, scenes,
 
 
 def test_batch_local_thread_pool(prefect_server, scenes, tmp_path):
-    from flows.batch_annotate import batch_annotate_flow
+    from selfpose.flows.batch_annotate import batch_annotate_flow
 
     good, _, init = scenes
     res = batch_annotate_flow([str(good.scene_dir)], str(good.models_dir), str(tmp_path / "out"),

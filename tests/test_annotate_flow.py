@@ -31,7 +31,7 @@ def scene(tmp_path_factory):
 
 
 def _run(scene, out, **kw):
-    from flows.annotate import annotate_flow
+    from selfpose.flows.annotate import annotate_flow
 
     args = dict(init_poses=str(scene.init_poses), camera_poses="device", cfg=CFG) | kw
     return annotate_flow(str(scene.scene_dir), str(scene.models_dir), str(out), **args)
@@ -82,7 +82,7 @@ def test_bad_frames_are_rejected_with_reasons_never_labelled_wrong(prefect_serve
     ip = tmp_path / "init.json"
     bop.write_scene_gt(ip, init)
     bop.write_depth(sd, 12, np.full((144, 160), 4.0), 0.0001)
-    from flows.annotate import annotate_flow
+    from selfpose.flows.annotate import annotate_flow
 
     out = tmp_path / "out"
     s = annotate_flow(str(sd), str(scene.models_dir), str(out), init_poses=str(ip), camera_poses="device", cfg=CFG)

@@ -14,7 +14,7 @@ from selfpose.io.store import read_table
 
 
 def test_track_camera_on_the_kitchen(prefect_server, kitchen_scene, tmp_path):
-    from flows.track_camera import track_camera_flow
+    from selfpose.flows.track_camera import track_camera_flow
 
     out = tmp_path / "track"
     r = track_camera_flow(str(kitchen_scene), str(out), cfg=AnnotateConfig(odometry_method="point_to_plane"))

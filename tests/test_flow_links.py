@@ -10,7 +10,7 @@ from prefect.settings import (
     temporary_settings,
 )
 
-from flows.links import flow_run_ui_url
+from selfpose.flows.links import flow_run_ui_url
 
 RUN = "966a5321-b38e-4d2b-b2ad-0b08596dcfa4"
 

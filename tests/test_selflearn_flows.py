@@ -32,7 +32,7 @@ def tiny_yaml(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def bootstrapped(prefect_server, mlflow_uri, tiny_yaml: Path) -> dict:
-    from flows.bootstrap import bootstrap_flow
+    from selfpose.flows.bootstrap import bootstrap_flow
 
     return bootstrap_flow(None, str(tiny_yaml))
 
@@ -52,7 +52,7 @@ def test_bootstrap_registers_champions(bootstrapped: dict) -> None:
 
 
 def test_bootstrap_rerun_reuses_cache_and_versions(bootstrapped: dict, tiny_yaml: Path) -> None:
-    from flows.bootstrap import bootstrap_flow
+    from selfpose.flows.bootstrap import bootstrap_flow
 
     again = bootstrap_flow(None, str(tiny_yaml))
     assert [v["version"] for v in again["versions"]] == [v["version"] for v in bootstrapped["versions"]]
@@ -60,7 +60,7 @@ def test_bootstrap_rerun_reuses_cache_and_versions(bootstrapped: dict, tiny_yaml
 
 
 def test_round_rejects_bad_parameters_before_any_work(prefect_server, tmp_path: Path) -> None:
-    from flows.self_learning_round import self_learning_round
+    from selfpose.flows.self_learning_round import self_learning_round
 
     out = tmp_path / "round"
     with pytest.raises(InputError, match="scenes"):
@@ -75,7 +75,7 @@ def test_round_rejects_bad_parameters_before_any_work(prefect_server, tmp_path: 
 
 def _stage(bootstrapped: dict, tiny_yaml: Path, name: str) -> Path:
     from selfpose.config import load_config
-    from tasks.selflearn import synth_task
+    from selfpose.tasks.selflearn import synth_task
 
     dataset = Path(bootstrapped["dataset"])
     synth_task(load_config(tiny_yaml), str(dataset), None, train=False, stages=True)
@@ -97,7 +97,7 @@ def _perturbed_init_poses(scene: Path, out: Path) -> Path:
 def test_round_end_to_end(bootstrapped: dict, tiny_yaml: Path, tmp_path: Path) -> None:
     """Annotate (initial poses given), split, evaluate, fine-tune, evaluate, register, decide;
     then the same round again: all from the cache, the same label table."""
-    from flows.self_learning_round import self_learning_round
+    from selfpose.flows.self_learning_round import self_learning_round
 
     cfg_path = str(tiny_yaml)
     scene = _stage(bootstrapped, tiny_yaml, "stage1")
@@ -151,7 +151,7 @@ def test_round_end_to_end(bootstrapped: dict, tiny_yaml: Path, tmp_path: Path) -
 
 def test_round_with_too_few_labels_keeps_the_champion(bootstrapped: dict, tiny_yaml: Path, tmp_path: Path) -> None:
     """The tiny champion cannot label the scene: the round ends with a refusal and its reasons."""
-    from flows.self_learning_round import self_learning_round
+    from selfpose.flows.self_learning_round import self_learning_round
 
     scene = _stage(bootstrapped, tiny_yaml, "stage2")
     pose_name = registry.model_name("pose", [1])
@@ -169,7 +169,7 @@ def test_round_with_too_few_labels_keeps_the_champion(bootstrapped: dict, tiny_y
 
 def test_deleted_outputs_are_recomputed_not_trusted_from_the_cache(bootstrapped: dict, tiny_yaml: Path) -> None:
     """A cached evaluation whose metrics file was deleted runs again instead of pointing at nothing."""
-    from tasks.selflearn import call, evaluate_task
+    from selfpose.tasks.selflearn import call, evaluate_task
 
     ev = bootstrapped["sim_eval"]
     kw = dict(pose_checkpoint=str(Path(ev["metrics_path"]).parent.parent / "train" / "pose.pt"),
@@ -181,7 +181,7 @@ def test_deleted_outputs_are_recomputed_not_trusted_from_the_cache(bootstrapped:
 
 
 def test_finetune_config_takes_the_rounds_epochs_lr_and_weight_average() -> None:
-    from flows.self_learning_round import finetune_config
+    from selfpose.flows.self_learning_round import finetune_config
     from selfpose.config import named_config
 
     cfg = named_config("default")

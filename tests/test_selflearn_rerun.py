@@ -28,11 +28,11 @@ def test_cli_loads_no_heavy_library_before_a_verb_runs() -> None:
 
 def test_round_flow_module_does_not_load_torch() -> None:
     """torch loads only in tasks that compute (train, evaluate, a new registration)."""
-    assert _loaded_after("import flows.self_learning_round", ("torch", "matplotlib", "mujoco")) == []
+    assert _loaded_after("import selfpose.flows.self_learning_round", ("torch", "matplotlib", "mujoco")) == []
 
 
 def test_scene_token_follows_the_json_files_and_the_image_sizes(tmp_path: Path) -> None:
-    from tasks.caching import scene_token
+    from selfpose.tasks.caching import scene_token
 
     (tmp_path / "rgb").mkdir()
     (tmp_path / "rgb" / "000000.png").write_bytes(b"x" * 10)

@@ -1,4 +1,4 @@
-"""The seven stages in order, without Prefect (the Prefect flow in ``flows/annotate.py``
+"""The seven stages in order, without Prefect (the Prefect flow in ``selfpose/flows/annotate.py``
 calls the same ``run_*`` functions one task each)."""
 
 from __future__ import annotations

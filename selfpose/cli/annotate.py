@@ -62,7 +62,7 @@ def annotate(
         detector_checkpoint = str(checkpoint.parent / "detector.pt")
     AnnotateInputs(scene_dir, models, out, init_poses, boxes, selection, camera_poses,
                    pose_checkpoint=checkpoint if init_poses is None else None).check()
-    from flows.annotate import annotate_flow
+    from selfpose.flows.annotate import annotate_flow
     from selfpose.annotate.summary import summary_markdown
 
     s = annotate_flow(str(scene_dir), str(models), str(out), str(init_poses) if init_poses else None,
@@ -86,7 +86,7 @@ def track_camera(
     if camera_poses not in ("slam", "device"):
         raise InputError("--camera-poses", f"must be slam or device, got {camera_poses!r}")
     _precheck(scene_dir)
-    from flows.track_camera import track_camera_flow
+    from selfpose.flows.track_camera import track_camera_flow
 
     r = track_camera_flow(str(scene_dir), str(out), cfg=cfg, source=camera_poses)
     msg = f"tracked {r['n_tracked']}/{r['n_frames']} frames in {r['seconds']} s"
@@ -111,7 +111,7 @@ def batch_annotate(
     cfg = _config(config)
     if not models.is_dir():
         raise InputError(models, "models directory not found")
-    from flows.batch_annotate import batch_annotate_flow
+    from selfpose.flows.batch_annotate import batch_annotate_flow
 
     res = batch_annotate_flow([str(s) for s in scene_dirs], str(models), str(out),
                               str(init_poses) if init_poses else None, camera_poses, cfg=cfg,

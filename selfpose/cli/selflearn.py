@@ -29,8 +29,8 @@ def bootstrap(
     workdir: Path | None = typer.Option(None, "--workdir", help="where dataset and checkpoints go (default: config)"),
 ) -> None:
     """Round 0: simulate the objects, train detector + 6DPoseCNN, register both as `champion`."""
-    preload("flows.bootstrap", *client_modules())
-    from flows.bootstrap import bootstrap_flow
+    preload("selfpose.flows.bootstrap", *client_modules())
+    from selfpose.flows.bootstrap import bootstrap_flow
 
     load_config(config)  # bad config: one line, exit 2, before the flow starts
     s = bootstrap_flow(None if models is None else str(models), None if config is None else str(config),
@@ -55,8 +55,8 @@ def round_(
 ) -> None:
     """One self-learning round as one Prefect flow run. Re-run the same command to resume a
     failed round: finished steps are reused from Prefect's cache."""
-    preload("flows.self_learning_round", *client_modules())
-    from flows.self_learning_round import self_learning_round, validate_round
+    preload("selfpose.flows.self_learning_round", *client_modules())
+    from selfpose.flows.self_learning_round import self_learning_round, validate_round
 
     params = {"scenes": [str(s) for s in scenes], "models_dir": str(models), "alias": alias,
               "config_path": None if config is None else str(config), "out_dir": None if out is None else str(out),
@@ -87,10 +87,10 @@ def run(
 ) -> None:
     """The main job: simulate, bootstrap the champion, then one self-learning round on a
     captured stage; prints the AUC before/after and where to look."""
-    preload("flows.bootstrap", "flows.self_learning_round", *client_modules())
-    from flows.bootstrap import bootstrap_flow
-    from flows.self_learning_round import self_learning_round
-    from tasks.selflearn import call, synth_task
+    preload("selfpose.flows.bootstrap", "selfpose.flows.self_learning_round", *client_modules())
+    from selfpose.flows.bootstrap import bootstrap_flow
+    from selfpose.flows.self_learning_round import self_learning_round
+    from selfpose.tasks.selflearn import call, synth_task
 
     cfg = load_config(config)
     cfg_path = None if config is None else str(config)
@@ -117,7 +117,7 @@ def serve(
 ) -> None:
     """Serve the round flow on a schedule (Prefect ``flow.serve``; needs a Prefect server:
     ``prefect server start`` and PREFECT_API_URL)."""
-    from flows.self_learning_round import self_learning_round, validate_round
+    from selfpose.flows.self_learning_round import self_learning_round, validate_round
 
     params = {"scenes": [str(s) for s in scenes], "models_dir": str(models),
               "config_path": None if config is None else str(config)}

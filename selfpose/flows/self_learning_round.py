@@ -25,14 +25,14 @@ from prefect import flow
 from prefect.artifacts import create_markdown_artifact
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from flows.annotate import annotate_flow
-from flows.links import link_runs
+from selfpose.flows.annotate import annotate_flow
+from selfpose.flows.links import link_runs
 from selfpose.config import SelfposeConfig, format_validation_error, load_config
 from selfpose.errors import InputError
 from selfpose.io.files import atomic_write_json
 from selfpose.io.models import load_models_info
 from selfpose.selflearn.tracking import git_commit, log_run, start_run
-from tasks.selflearn import (
+from selfpose.tasks.selflearn import (
     call_cached,
     champion_task,
     evaluate_task,

@@ -22,7 +22,7 @@ from selfpose.config import SelfposeConfig
 from selfpose.io.files import file_digest
 from selfpose.selflearn import tracking
 from selfpose.selflearn.pseudo import AnnotatedScene, build_pseudo_dataset
-from tasks.caching import content_cache_key, scene_token
+from selfpose.tasks.caching import content_cache_key, scene_token
 
 HEAVY = dict(persist_result=True, retries=0)
 
@@ -175,6 +175,6 @@ def call(task, **kwargs: Any) -> Any:
 
 def call_cached(task, **kwargs: Any) -> tuple[Any, bool]:
     """:func:`call`, and whether the result came from the cache."""
-    from tasks.caching import run_task
+    from selfpose.tasks.caching import run_task
 
     return run_task(task, OUTPUTS[task.name], **kwargs)

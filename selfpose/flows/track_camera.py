@@ -19,7 +19,7 @@ from selfpose.annotate.track import (
 from selfpose.config import AnnotateConfig, load_config
 from selfpose.errors import InputError
 from selfpose.io.files import atomic_write_json
-from tasks.annotate import camera_poses_task, collect_task
+from selfpose.tasks.annotate import camera_poses_task, collect_task
 
 
 @flow(name="track-camera", validate_parameters=False)

@@ -20,7 +20,7 @@ from prefect.context import TaskRunContext
 
 from selfpose.annotate.records import StageRecord
 from selfpose.config import AnnotateConfig
-from tasks.caching import content_cache_key, scene_token
+from selfpose.tasks.caching import content_cache_key, scene_token
 
 # The stage modules (Open3D, SciPy, the renderer) are imported inside the tasks: a stage
 # whose result comes from the cache never loads them.

@@ -22,7 +22,7 @@ from prefect.artifacts import (
 from selfpose.annotate.records import StageRecord
 from selfpose.config import AnnotateConfig, load_config
 from selfpose.io.files import atomic_write_json
-from tasks.annotate import (
+from selfpose.tasks.annotate import (
     boxes_task,
     camera_poses_task,
     collect_task,
@@ -33,7 +33,7 @@ from tasks.annotate import (
     select_task,
     summary_task,
 )
-from tasks.caching import run_task
+from selfpose.tasks.caching import run_task
 
 
 def _slug(s: str) -> str:

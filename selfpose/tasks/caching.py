@@ -18,7 +18,7 @@ from prefect.context import TaskRunContext
 from selfpose.config import Strict
 from selfpose.io.files import file_digest, tree_digest
 
-LIBRARY_DIR = Path(__file__).resolve().parent.parent / "selfpose"
+LIBRARY_DIR = Path(__file__).resolve().parent.parent
 
 
 @functools.cache
