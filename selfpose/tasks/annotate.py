@@ -12,24 +12,18 @@ reruns only the stages downstream of it. The run directory is part of the key, t
 
 from __future__ import annotations
 
-import hashlib
-from typing import Any
-
 from prefect import task
-from prefect.context import TaskRunContext
 
 from selfpose.annotate.records import StageRecord
 from selfpose.config import AnnotateConfig
-from selfpose.tasks.caching import content_cache_key, scene_token
+from selfpose.tasks.caching import content_cache_key
 
 # The stage modules (Open3D, SciPy, the renderer) are imported inside the tasks: a stage
 # whose result comes from the cache never loads them.
 
 CONTENT_DIRS = {"scene_dir", "models_dir"}
 CONTENT_FILES = {"boxes_file", "init_poses_file", "selection_file", "pose_checkpoint", "detector_checkpoint"}
-# the annotate code, and for stages 2-3 the learned models' inference code, key the cache
-stage_cache_key = content_cache_key(["annotate", "pose", "selflearn", "io", "render.py", "camera.py"],
-                                    dirs=CONTENT_DIRS, files=CONTENT_FILES)
+stage_cache_key = content_cache_key(dirs=CONTENT_DIRS, files=CONTENT_FILES)
 
 
 def _models(models_dir: str, cfg: AnnotateConfig):
@@ -135,17 +129,7 @@ def labels_task(frames: dict, camera_poses: dict, global_pose: dict, local_icp: 
                              store_root, out_dir, cfg, _models(models_dir, cfg)).to_json()
 
 
-_SUMMARY_BASE_KEY = content_cache_key(["annotate", "io", "metrics.py", "geometry.py"], dirs={"models_dir"})
-
-
-def _summary_key(context: TaskRunContext, parameters: dict[str, Any]) -> str:
-    """The summary reads only the scene's JSON files (scene_gt, scene_gt_info): key the scene
-    by :func:`tasks.caching.scene_token`, not by the bytes of all its images."""
-    base = _SUMMARY_BASE_KEY(context, parameters)
-    return hashlib.sha256(f"{base};{scene_token(parameters['scene_dir'])}".encode()).hexdigest()
-
-
-@task(name="annotate-summary", cache_key_fn=_summary_key, persist_result=True, retries=0)
+@task(name="annotate-summary", cache_key_fn=content_cache_key(dirs={"scene_dir", "models_dir"}), persist_result=True, retries=0)
 def summary_task(records: list[dict], labels: dict, scene_dir: str, models_dir: str, store_root: str,
                  extra: dict, seed: int) -> dict:
     """The timings table and the summary of a run from its stage records (accuracy against

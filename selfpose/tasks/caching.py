@@ -1,12 +1,15 @@
 """Cache keys on input content: a re-run with the same inputs skips a finished task.
 
-A key is the sha256 of the task's name, the digest of the library code it runs, and a
-token per parameter: configs by their digest, table references by their content
-version, folders and files by the digest of their bytes, anything else by ``repr``.
+A key is the sha256 of the task's name, the digest of the library code it runs (the
+sources of every ``selfpose`` module its own module imports, found by reading the imports,
+so an edit anywhere the task's code can reach invalidates it), and a token per parameter:
+configs by their digest, table references by their content version, folders and files by
+the digest of their bytes, anything else by ``repr``.
 """
 
 from __future__ import annotations
 
+import ast
 import functools
 import hashlib
 from collections.abc import Callable, Iterable
@@ -19,16 +22,70 @@ from selfpose.config import Strict
 from selfpose.io.files import file_digest, tree_digest
 
 LIBRARY_DIR = Path(__file__).resolve().parent.parent
+PACKAGE = LIBRARY_DIR.name
+
+
+def module_path(module: str, root: Path = LIBRARY_DIR) -> Path | None:
+    """The source file of ``module`` (dotted, e.g. ``selfpose.pose.train``) inside the package
+    at ``root``: ``x/y.py`` or ``x/y/__init__.py``; None when it is not a module of it."""
+    parts = module.split(".")
+    if parts[0] != root.name:
+        return None
+    base = root.joinpath(*parts[1:])
+    for p in (base.with_suffix(".py"), base / "__init__.py"):
+        if p.is_file():
+            return p
+    return None
+
+
+def imported_modules(source: str, module: str, is_package: bool) -> set[str]:
+    """Dotted names of every module an ``import`` or ``from ... import`` anywhere in ``source``
+    (function bodies included: the tasks import their stage code lazily) may load, relative
+    imports resolved against ``module``. ``from a import b`` yields ``a`` and ``a.b`` (``b``
+    may be a submodule); every parent package of a name is included, as Python imports it."""
+    out: set[str] = set()
+    pkg = module.split(".") if is_package else module.split(".")[:-1]
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                anchor = pkg[: len(pkg) - node.level + 1]
+                base = ".".join([*anchor, base] if base else anchor)
+            names = [base] + [f"{base}.{a.name}" for a in node.names if a.name != "*"]
+        else:
+            continue
+        for name in names:
+            parts = name.split(".")
+            out.update(".".join(parts[: i + 1]) for i in range(len(parts)))
+    return out
+
+
+def import_closure(module: str, root: Path = LIBRARY_DIR) -> dict[str, Path]:
+    """Every module of the package at ``root`` that ``module`` imports, directly or through
+    the modules it imports, ``module`` itself included: {dotted name: source file}."""
+    seen: dict[str, Path] = {}
+    todo = [module]
+    while todo:
+        name = todo.pop()
+        if name in seen:
+            continue
+        path = module_path(name, root)
+        if path is None:
+            continue
+        seen[name] = path
+        todo.extend(imported_modules(path.read_text(), name, path.name == "__init__.py") - seen.keys())
+    return seen
 
 
 @functools.cache
-def code_digest(*packages: str) -> str:
-    """sha256 over the ``*.py`` sources of the named ``selfpose`` sub-packages (or modules),
-    read once per process: the code a process runs is the code it imported at its start."""
+def code_digest(module: str) -> str:
+    """sha256 over the sources of :func:`import_closure` of ``module`` (sorted by name), read
+    once per process: the code a process runs is the code it imported at its start."""
     h = hashlib.sha256()
-    for name in packages:
-        p = LIBRARY_DIR / name
-        h.update((tree_digest(p, "**/*.py") if p.is_dir() else file_digest(p.with_suffix(".py"))).encode())
+    for name, path in sorted(import_closure(module).items()):
+        h.update(f"{name}:{file_digest(path)};".encode())
     return h.hexdigest()
 
 
@@ -48,28 +105,23 @@ def param_token(name: str, value: Any, dirs: set[str], files: set[str]) -> str:
 
 
 def scene_token(scene_dir: str | Path) -> str:
-    """A fast content token of a BOP scene folder: the bytes of its JSON files (poses,
-    cameras, labels) and the names and sizes of the others (images, masks), which are
-    written once and never edited in place."""
-    root = Path(scene_dir)
-    h = hashlib.sha256(tree_digest(root, "**/*.json").encode())
-    for p in sorted(root.rglob("*")):
-        if p.is_file() and p.suffix != ".json":
-            h.update(f"{p.relative_to(root)}:{p.stat().st_size};".encode())
-    return h.hexdigest()
+    """The content token of a BOP scene folder: :func:`tree_digest` of every file in it,
+    images included (an image rewritten with the same name and size is a new scene)."""
+    return tree_digest(scene_dir)
 
 
 def content_cache_key(
-    packages: Iterable[str], dirs: Iterable[str] = (), files: Iterable[str] = ()
+    dirs: Iterable[str] = (), files: Iterable[str] = ()
 ) -> Callable[[TaskRunContext, dict[str, Any]], str]:
-    """A Prefect ``cache_key_fn`` over the code of ``packages`` and the parameters'
-    content; ``dirs``/``files`` name the parameters that are folders/files to hash."""
-    pkgs, d, f = tuple(packages), set(dirs), set(files)
+    """A Prefect ``cache_key_fn`` over the task's code (:func:`code_digest` of the module that
+    defines it) and the parameters' content; ``dirs``/``files`` name the parameters that are
+    folders/files to hash."""
+    d, f = set(dirs), set(files)
 
     def key(context: TaskRunContext, parameters: dict[str, Any]) -> str:
         h = hashlib.sha256()
         h.update(context.task.name.encode())
-        h.update(code_digest(*pkgs).encode())
+        h.update(code_digest(context.task.fn.__module__).encode())
         for k in sorted(parameters):
             h.update(f"{k}={param_token(k, parameters[k], d, f)};".encode())
         return h.hexdigest()

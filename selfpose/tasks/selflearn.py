@@ -39,7 +39,7 @@ def _scenes_key(base):
     return key
 
 
-@task(name="synthesize", cache_key_fn=content_cache_key(["sim", "io", "render.py", "config.py"], dirs={"models_dir"}),
+@task(name="synthesize", cache_key_fn=content_cache_key(dirs={"models_dir"}),
       **HEAVY)
 def synth_task(cfg: SelfposeConfig, dataset_dir: str, models_dir: str | None, train: bool, stages: bool) -> dict:
     """Simulate the dataset (training scenes and/or captured stages); returns the frames table ref."""
@@ -52,7 +52,7 @@ def synth_task(cfg: SelfposeConfig, dataset_dir: str, models_dir: str | None, tr
     return ref.to_json()
 
 
-@task(name="train", cache_key_fn=_scenes_key(content_cache_key(["pose", "io"], files={"init_checkpoint"})), **HEAVY)
+@task(name="train", cache_key_fn=_scenes_key(content_cache_key(files={"init_checkpoint"})), **HEAVY)
 def train_task(cfg: SelfposeConfig, dataset_dir: str, scenes: list[str], out_dir: str,
                init_checkpoint: str | None = None, init_detector: str | None = None, baseline: bool = False,
                detector: bool = True, val_scenes: list[str] | None = None) -> dict:
@@ -87,8 +87,8 @@ def train_task(cfg: SelfposeConfig, dataset_dir: str, scenes: list[str], out_dir
     }
 
 
-@task(name="evaluate", cache_key_fn=_scenes_key(content_cache_key(["pose"], files={"pose_checkpoint",
-                                                                                   "detector_checkpoint"})), **HEAVY)
+@task(name="evaluate", cache_key_fn=_scenes_key(content_cache_key(files={"pose_checkpoint", "detector_checkpoint"})),
+      **HEAVY)
 def evaluate_task(pose_checkpoint: str, detector_checkpoint: str | None, dataset_dir: str, scenes: list[str],
                   out_dir: str, max_frames: int | None = None, depth_icp: dict | None = None) -> dict:
     """Score a model on BOP scenes with labels: ADD(-S), < 2 cm, AUC (and, given the ICP
@@ -103,7 +103,7 @@ def evaluate_task(pose_checkpoint: str, detector_checkpoint: str | None, dataset
                                depth_icp=icp)
 
 
-@task(name="split-pseudo-labels", cache_key_fn=content_cache_key(["selflearn", "split.py"]), **HEAVY)
+@task(name="split-pseudo-labels", cache_key_fn=content_cache_key(), **HEAVY)
 def split_task(annotated: list[dict], label_versions: list[str], models_dir: str, round_dir: str, seed: int) -> dict:
     """Split the pseudo-labelled frames 2/3 : 1/3 (seeded) into the round's BOP dataset.
 
