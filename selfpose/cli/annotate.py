@@ -53,8 +53,11 @@ def annotate(
     _precheck(scene_dir)
     detector_checkpoint = None
     if init_poses is None and checkpoint is None:
+        from selfpose.cli.services import ensure_mlflow
         from selfpose.io.models import load_models_info
         from selfpose.selflearn.champion import fetch_models
+
+        ensure_mlflow()
 
         got = fetch_models(sorted(load_models_info(models)), alias, out / "models_used")
         checkpoint, detector_checkpoint = Path(got["pose_checkpoint"]), got["detector_checkpoint"]
@@ -62,9 +65,11 @@ def annotate(
         detector_checkpoint = str(checkpoint.parent / "detector.pt")
     AnnotateInputs(scene_dir, models, out, init_poses, boxes, selection, camera_poses,
                    pose_checkpoint=checkpoint if init_poses is None else None).check()
-    from selfpose.flows.annotate import annotate_flow
     from selfpose.annotate.summary import summary_markdown
+    from selfpose.cli.services import ensure_prefect
+    from selfpose.flows.annotate import annotate_flow
 
+    ensure_prefect()
     s = annotate_flow(str(scene_dir), str(models), str(out), str(init_poses) if init_poses else None,
                       str(boxes) if boxes else None, str(selection) if selection else None, camera_poses,
                       cfg=cfg, refresh_cache=refresh,
@@ -86,8 +91,10 @@ def track_camera(
     if camera_poses not in ("slam", "device"):
         raise InputError("--camera-poses", f"must be slam or device, got {camera_poses!r}")
     _precheck(scene_dir)
+    from selfpose.cli.services import ensure_prefect
     from selfpose.flows.track_camera import track_camera_flow
 
+    ensure_prefect()
     r = track_camera_flow(str(scene_dir), str(out), cfg=cfg, source=camera_poses)
     msg = f"tracked {r['n_tracked']}/{r['n_frames']} frames in {r['seconds']} s"
     if r["accuracy"]:
@@ -111,8 +118,10 @@ def batch_annotate(
     cfg = _config(config)
     if not models.is_dir():
         raise InputError(models, "models directory not found")
+    from selfpose.cli.services import ensure_prefect
     from selfpose.flows.batch_annotate import batch_annotate_flow
 
+    ensure_prefect()
     res = batch_annotate_flow([str(s) for s in scene_dirs], str(models), str(out),
                               str(init_poses) if init_poses else None, camera_poses, cfg=cfg,
                               dask_address=dask_address)

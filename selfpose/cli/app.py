@@ -13,12 +13,15 @@ import sys
 
 import typer
 
+from selfpose.cli.services import STARTUP_TIMEOUT_S
 from selfpose.errors import InputError
 
 # Prefect's temporary server would start its telemetry service, which sends anonymous usage
 # data (this machine has no internet) and, racing the flow's first writes to the SQLite
 # database, printed a "database is locked" traceback on some runs. Set it to true to keep it.
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+# Prefect's temporary server waits 20 s by default; a busy 2-core machine has needed more.
+os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", str(STARTUP_TIMEOUT_S))
 
 app = typer.Typer(
     name="selfpose",

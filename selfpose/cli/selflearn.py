@@ -22,6 +22,14 @@ def _where_to_look() -> str:
             "used when PREFECT_API_URL is unset keeps its history in PREFECT_HOME)")
 
 
+def ensure_services() -> None:
+    """MLflow's store, then Prefect's API, up and answering before the flow starts."""
+    from selfpose.cli.services import ensure_mlflow, ensure_prefect
+
+    ensure_mlflow()
+    ensure_prefect()
+
+
 @app.command()
 def bootstrap(
     models: Path | None = typer.Option(None, "--models", help="BOP models folder (mm); default: the shipped robot"),
@@ -33,6 +41,7 @@ def bootstrap(
     from selfpose.flows.bootstrap import bootstrap_flow
 
     load_config(config)  # bad config: one line, exit 2, before the flow starts
+    ensure_services()
     s = bootstrap_flow(None if models is None else str(models), None if config is None else str(config),
                        None if workdir is None else str(workdir))
     v = {x["name"]: x["version"] for x in s["versions"]}
@@ -62,6 +71,7 @@ def round_(
               "config_path": None if config is None else str(config), "out_dir": None if out is None else str(out),
               "camera_poses": camera_poses, "init_poses": [str(p) for p in init_poses] if init_poses else None}
     validate_round(params)  # bad parameters: one line, exit 2, before any work
+    ensure_services()
     s = self_learning_round(**params)
     _print_round(s)
 
@@ -95,6 +105,7 @@ def run(
     cfg = load_config(config)
     cfg_path = None if config is None else str(config)
     work = Path(cfg.workdir).resolve()
+    ensure_services()
     b = bootstrap_flow(None, cfg_path, str(work))
     typer.echo(f"bootstrap: simulated held-out AUC {b['sim_eval']['auc']:.2f}")
     dataset = work / "dataset"
