@@ -37,6 +37,7 @@ from selfpose.pose.randla import (
     DilatedResidualBlock,
     LocalSpatialEncoding,
     RandLANet,
+    decimate,
 )
 
 torch.set_num_threads(1)
@@ -104,28 +105,38 @@ def test_randla_blocks_shapes_and_gradients():
     _grads_ok(blk)
 
 
-def test_randla_variable_counts_padding_invariant():
+def test_randla_output_of_a_crop_does_not_depend_on_its_batch_mates():
+    """A 37-point crop alone gives the same features as when batched beside a 64-point crop
+    (padded to 64), whatever the padding holds."""
     torch.manual_seed(0)
-    net = RandLANet(3, (8, 16), k=6, decimation=4, out_dim=10).eval()
+    net = RandLANet(3, (8, 16, 16), k=6, decimation=4, out_dim=10).eval()
     a = torch.randn(1, 37, 3)
     alone = net(a, a, torch.ones(1, 37, dtype=torch.bool))
-    padded = torch.cat([a, torch.zeros(1, 27, 3)], 1)
+    assert alone.shape == (1, 37, 10)
     other = torch.randn(1, 64, 3)
-    both = torch.cat([padded, other])
+    both = torch.cat([torch.cat([a, torch.zeros(1, 27, 3)], 1), other])
     mask = torch.ones(2, 64, dtype=torch.bool)
     mask[0, 37:] = False
     out = net(both, both, mask)
-    assert out.shape == (2, 64, 10)
-    # the first decimation keeps ceil(64/4) = 16 slots, all valid for sample 0 as when alone (ceil(37/4) = 10):
-    # outputs agree where the sampled sets agree, at least on the finest level's neighbourhoods
-    assert torch.isfinite(out).all()
-    out.sum().backward() if out.requires_grad else None
-    # padding must not leak: changing padded values does not change sample 0's output
+    assert out.shape == (2, 64, 10) and torch.isfinite(out).all()
+    assert torch.allclose(out[0, :37], alone[0], atol=1e-5)
+    assert torch.allclose(out[1:], net(other, other, torch.ones(1, 64, dtype=torch.bool)), atol=1e-5)
+    # padding must not leak: changing padded values does not change the short crop's output
     both2 = both.clone()
     both2[0, 37:] = 50.0
-    out2 = net(both2, both2, mask)
-    assert torch.allclose(out[0, :37], out2[0, :37], atol=1e-5)
-    assert alone.shape == (1, 37, 10)
+    assert torch.allclose(net(both2, both2, mask)[0, :37], alone[0], atol=1e-5)
+
+
+def test_decimate_keeps_each_samples_own_share():
+    xyz = torch.arange(2 * 10 * 3, dtype=torch.float32).reshape(2, 10, 3)
+    mask = torch.zeros(2, 10, dtype=torch.bool)
+    mask[0, :9], mask[1, :3] = True, True
+    x, m, f = decimate(xyz, mask, xyz[..., :1], 4)
+    assert x.shape == (2, 3, 3) and f.shape == (2, 3, 1)  # ceil(9/4) = 3 slots
+    assert m.tolist() == [[True, True, True], [True, False, False]]  # ceil(3/4) = 1 for the short one
+    assert torch.equal(x, xyz[:, :3])
+    with pytest.raises(ValueError):
+        decimate(xyz, mask, xyz, 0)
 
 
 def _pose_batch(n_points: int = 64, B: int = 2) -> dict[str, torch.Tensor]:

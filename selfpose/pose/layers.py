@@ -10,6 +10,7 @@ change any valid point's output.
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 
@@ -68,21 +69,21 @@ class PointMLP(nn.Module):
 def knn(query: Tensor, support: Tensor, k: int, support_mask: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """k nearest support points of each query point (Euclidean, brute force).
 
-    query (B, M, 3), support (B, N, 3), support_mask (B, N) bool (False = padding,
-    never chosen unless a sample has fewer than k valid points, then repeated).
-    Returns (idx (B, M, k) long, dist (B, M, k) metres), nearest first.
+    query (B, M, 3), support (B, N, 3), support_mask (B, N) bool (False = padding, never
+    chosen). Always k neighbours: where a sample has fewer than k valid support points,
+    the nearest one fills the rest, so the result does not depend on how far the support
+    is padded. Returns (idx (B, M, k) long, dist (B, M, k) metres), nearest first.
     """
     d = torch.cdist(query, support)
     if support_mask is not None:
         d = d.masked_fill(~support_mask[:, None, :], float("inf"))
-    k = min(k, support.shape[1])
+    if d.shape[-1] < k:
+        d = F.pad(d, (0, k - d.shape[-1]), value=float("inf"))
     dist, idx = torch.topk(d, k, dim=-1, largest=False)
-    if support_mask is not None:
-        # Replace padding picks (inf) by the nearest valid neighbour.
-        bad = ~torch.isfinite(dist)
-        if bad.any():
-            idx = torch.where(bad, idx[..., :1].expand_as(idx), idx)
-            dist = torch.where(bad, dist[..., :1].expand_as(dist), dist)
+    bad = ~torch.isfinite(dist)  # padding, or slots past the support: the nearest valid point instead
+    if bad.any():
+        idx = torch.where(bad, idx[..., :1].expand_as(idx), idx)
+        dist = torch.where(bad, dist[..., :1].expand_as(dist), dist)
     return idx, dist
 
 

@@ -5,14 +5,13 @@ random sampling between levels; nearest-neighbour upsampling with skip connectio
 
 Variable sizes by pad-and-mask: points (B, N, 3) come in random order with each
 sample's valid points first (mask (B, N) bool). Random sampling by ``decimation`` r
-keeps the first ceil(N_l / r) slots of level l, a uniform random subset of every
-sample because the order is random; padding never enters a neighbourhood (kNN
+keeps, of a sample with n_l valid points at level l, its first ceil(n_l / r) points, a
+uniform random subset because the order is random (:func:`decimate`). The level's slots
+are as many as its largest sample keeps; padding never enters a neighbourhood (kNN
 skips it), so a sample's output does not depend on what it is batched with.
 """
 
 from __future__ import annotations
-
-import math
 
 import torch
 import torch.nn.functional as F
@@ -75,6 +74,26 @@ class DilatedResidualBlock(nn.Module):
         return F.leaky_relu(self.mlp2(f) + self.shortcut(feats), 0.2)
 
 
+def decimate(xyz: Tensor, mask: Tensor, feats: Tensor, r: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Random sampling between levels, per sample: keep the first ceil(n_b / r) valid points
+    of each sample b (n_b = its valid count, at least one kept).
+
+    Args:
+        xyz: (B, N, 3) coordinates, valid points of each sample first.
+        mask: (B, N) bool, True for valid points.
+        feats: (B, N, C) per-point features.
+        r: decimation ratio, >= 1.
+    Returns:
+        (xyz (B, M, 3), mask (B, M) bool, feats (B, M, C)) with M = max_b ceil(n_b / r).
+    """
+    if r < 1:
+        raise ValueError(f"decimation ratio must be >= 1, got {r}")
+    keep = torch.clamp((mask.sum(dim=1) + r - 1) // r, min=1)  # (B,) ceil(n_b / r)
+    m = int(keep.max())
+    new_mask = torch.arange(m, device=mask.device)[None, :] < keep[:, None]
+    return xyz[:, :m], new_mask & mask[:, :m], feats[:, :m]
+
+
 class RandLANet(nn.Module):
     """Encoder-decoder giving per-point features for a variable number of points.
 
@@ -112,8 +131,7 @@ class RandLANet(nn.Module):
             f = enc(xyz, f, idx)
             levels.append((xyz, mask, f))
             if i < len(self.encoders) - 1:
-                n = max(1, math.ceil(xyz.shape[1] / self.decimation))
-                xyz, mask, f = xyz[:, :n], mask[:, :n], f[:, :n]
+                xyz, mask, f = decimate(xyz, mask, f, self.decimation)
         f = self.middle(f)
         for dec, (xyz_l, mask_l, skip) in zip(self.decoders, reversed(levels[:-1]), strict=True):
             up, _ = knn(xyz_l, xyz, 1, mask)
