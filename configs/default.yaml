@@ -11,9 +11,8 @@ sim:
     upright_probability: 0.8
   stages:
     # Captured stages differ from the simulation and from each other in light,
-    # object appearance (hue, saturation, specular) and colour temperature.
-    # The protocol's sizes (DESIGN.md §7): with 120-frame stages a round's gain (about +0.3 AUC)
-    # was below the spread of one fine-tune on a 40-frame test third (README "What the fine-tuning gains").
+    # object appearance (hue, saturation, specular) and colour temperature;
+    # 389 / 415 / 429 frames, the protocol's sizes (docs/architecture.md §7).
     - name: stage1
       n_frames: 389
       seed: 1
@@ -28,21 +27,16 @@ sim:
       appearance: {light_intensity: 0.8, hue_shift_deg: 12.0, saturation: 0.9, specular: 0.2, color_temperature_shift: 0.5, rgb_noise: 0.025}
 # Learned models: sized to train in minutes on a 2-core CPU (pad-and-mask batches).
 pose:
-  # detector: 20 epochs (35 s more than 8): with 8, stage 2's box AP50 was 0.39 with seed 1 (0.85 with 20)
   detector: {input_scale: 0.5, widths: [16, 32, 48, 64], epochs: 20, batch_size: 8}
   # pose_top_k: the 64 most confident target points vote (rotation chordal mean, translation mean)
-  # recrop_points: the re-crop around the first estimate samples 1024 depth points (the net trains on 256):
-  # the depth noise on 256 points left 1-13 mm per frame (README "Dense re-crop")
+  # recrop_points: the re-crop around the first estimate samples 1024 depth points (the net trains on 256)
   model: {crop_size: 64, max_points: 256, recrop_points: 1024, baseline_points: 256, randla_dims: [16, 32, 64], knn: 12, refine_iterations: 2, pose_top_k: 64}
   # The refiner (model correspondences + a point-to-plane solve) trains with the net frozen, on the
-  # net's estimates given extra random errors (up to 6 deg, 8 mm): 12 epochs here, for the main
-  # job's minutes; the paper-protocol benchmark (bench_pose --epochs 36 40) trains it 40.
+  # net's estimates given extra random errors (up to 6 deg, 8 mm).
   # Plain ADD (confidence held at 1) for the first 24 epochs: with the confidence term from
-  # the start, the net lowers its confidences instead of learning rotation (sim-only AUC ~0).
+  # the start, the net lowers its confidences instead of learning rotation.
   train: {epochs_predict: 36, epochs_refine: 12, batch_size: 8, lr: 0.002, refine_lr: 0.001, confidence_warmup_epochs: 24, num_threads: 2}
-# Self-learning round: fine-tuning 48 + 20 epochs (24 + 10 raised the test AUC in 7 of 8 measured
-# (round, seed) cases, 48 + 20 in 8 of 8, on the 120-frame stages of then; README "Fine-tuning epochs").
-# finetune_ema_decay: each stage ends on a moving average of its weights (README "Weight average").
+# Self-learning round: fine-tuning 48 + 20 epochs, each stage ending on a moving average of its weights.
 round: {finetune_epochs_predict: 48, finetune_epochs_refine: 20, finetune_ema_decay: 0.98}
 # Annotation module (stages 1-7): camera poses from SLAM by default; lengths in metres.
 annotate: {camera_poses: slam, refine_camera_poses: 0}

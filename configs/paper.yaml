@@ -1,4 +1,4 @@
-# The paper's scale (DESIGN.md §7): stages of 389, 415 and 429 frames; meant for a GPU.
+# The paper's scale (docs/architecture.md §7): stages of 389, 415 and 429 frames; meant for a GPU.
 seed: 0
 workdir: outputs/paper
 sim:

@@ -139,7 +139,7 @@ class AnnotateConfig(Strict):
     icp_target_points: int = Field(
         20000, ge=100, description="local ICP's (stage 5) Open3D target: the first this many model samples (at most "
         "icp_model_points, exact normals); Open3D rebuilds the target's KD-tree every call, so a smaller target is "
-        "faster, but 4000 made stage-3 labels worse (AUC 97.9 -> 97.1)")
+        "faster and coarser")
     icp_facing_min_cos: float | None = Field(
         -0.3, ge=-1, le=1, description="local ICP's target keeps the model samples whose normal faces the camera "
         "at the initial pose with a cosine above this (None: the whole model)")
@@ -156,9 +156,8 @@ class AnnotateConfig(Strict):
     camera_poses: Literal["slam", "device"] = "slam"
     odometry_method: Literal["point_to_plane", "hybrid", "intensity"] = "hybrid"
     odometry_max_width: int = Field(
-        160, ge=32, description="odometry images are subsampled to at most this width: 160 suits the 320 x 288 "
-        "helmet sensor (the object pose graph removes the drift; at 320 the 389-frame stage's labels were worse, "
-        "97.4 % < 1 cm, and SLAM took 2.4x as long); VGA captures such as 7-Scenes track better at 320")
+        160, ge=32, description="odometry images are subsampled to at most this width (the object pose graph "
+        "removes the drift that a coarser image leaves; a wider one costs time in proportion)")
     odometry_iterations: tuple[int, ...] = Field((10, 6, 4), description="per pyramid level, coarse last")
     odometry_max_depth_m: float = Field(4.0, gt=0)
     odometry_max_motion_m: float = Field(0.3, gt=0, description="larger frame-to-frame motion: lost track")
@@ -197,8 +196,7 @@ class AnnotateConfig(Strict):
         3, ge=1, description="an object instance in fewer consensus views is a false detection, rejected")
     graph_min_fitness: float = Field(0.2, ge=0, le=1, description="instances below this skip the pose graph")
     graph_rounds: int = Field(
-        1, ge=1, description="pose-graph rounds (observations re-predicted each round); with projective "
-        "observations a second round gained 0.1 label AUC for 6 s per 400 frames")
+        1, ge=1, description="pose-graph rounds (observations re-predicted each round)")
     graph_reregister: bool = Field(False, description="Eq. 2 again on the re-fused cloud after the graph")
     object_pose_graph: bool = Field(True, description="refine cameras and objects jointly (objects as landmarks)")
     graph_seg_distance_m: float = Field(0.02, gt=0, description="points this close to the predicted model are observed")
@@ -235,9 +233,8 @@ class AnnotateConfig(Strict):
     visib_delta_m: float = Field(0.015, gt=0, description="BOP depth test tolerance for mask_visib")
     agree_tolerance_m: float = Field(0.02, gt=0, description="|observed - rendered| within this agrees")
     min_depth_inlier_fraction: float = Field(
-        0.9, ge=0, le=1, description="fewer agreeing visible px: rejected (labels within 1 cm: 0.97-0.99 at the 5th "
-        "percentile; 1-1.5 cm off: 0.91-0.97, kept, as the label AUC counts a rejected label as a miss; labels "
-        "2-6 cm off from a drifted camera: 0.66-0.87)")
+        0.9, ge=0, le=1, description="a label with a smaller share of its visible pixels within "
+        "agree_tolerance_m of the observed depth is rejected")
     max_view_disagreement_m: float = Field(
         0.01, gt=0, description="a label farther (ADD) than this from its view's own confident local ICP pose: "
         "rejected (the camera track drifted along the surface, where the depth check cannot see it)")
@@ -245,7 +242,7 @@ class AnnotateConfig(Strict):
         0.85, ge=0, le=1, description="local ICP poses at least this fit are confident enough to veto a label")
     min_confirmed_view_share: float = Field(
         0.75, ge=0, le=1, description="a global pose that fewer of its confident views confirm (after the pose "
-        "graph) gets the global-registration fall-back; confirmed labels: 0.92-0.98, a drifted track: 0.49")
+        "graph) gets the global-registration fall-back, and the better-confirmed pose is kept")
     view_check_min_views: int = Field(
         10, ge=1, description="the confirmed-view check needs at least this many confident views")
     max_see_through_fraction: float = Field(0.25, ge=0, le=1, description="more px seen behind the model: rejected")
@@ -323,11 +320,11 @@ class PoseModelConfig(Strict):
         "solved for the pose by ``refine_solver`` (the baseline always regresses)")
     refine_solver: Literal["point_to_plane", "point_to_point"] = Field(
         "point_to_plane", description="the correspondence refiner's pose solve: a weighted point-to-plane "
-        "Gauss-Newton step, or weighted Kabsch on the corrected correspondences (the older checkpoints' solve)")
+        "Gauss-Newton step, or weighted Kabsch on the corrected correspondences")
     loss_model_points: int = Field(100, ge=8, description="model points in the ADD loss")
     refine_model_points: int = Field(100000, ge=16, description="surface points (with normals) the "
                                      "correspondence refiner matches against; dense enough that their tangent planes "
-                                     "follow the curved surface (6144 on the default 0.8 m object left 8 mm of error)")
+                                     "follow a curved surface")
     confidence_w: float = Field(0.015, ge=0, description="DenseFusion confidence regulariser w")
     focal_gamma: float = Field(2.0, ge=0)
     w_pose: float = Field(1.0, ge=0, description="w1 on L_ct")
@@ -339,8 +336,8 @@ class PoseModelConfig(Strict):
         "from it, this many times (detector boxes are looser than the labelled boxes the net trains on; 0: off)")
     recrop_points: int | None = Field(
         None, ge=16, description="depth points per re-crop (None: ``max_points``); the re-crop starts "
-        "near the pose, so more points there cut the depth noise in the refined pose (1024 on the default "
-        "stages: +0.9-1.7 AUC on the rounds' test thirds) while the first pass keeps the training density")
+        "near the pose, so more points there average out more depth noise in the refined pose, while the first "
+        "pass keeps the training density")
 
 
 class TrainConfig(Strict):
@@ -431,8 +428,7 @@ class RoundConfig(Strict):
         0, ge=0, description="plain-ADD epochs before the confidence term when fine-tuning (the champion's "
         "confidence head is trained already)")
     finetune_detector: bool = Field(
-        False, description="also fine-tune the detector on the pseudo-labels (off: in bench_round, fine-tuning it on "
-        "2/3 of one 120-frame stage lowered the test box IoU from 0.91 to 0.75, and the pose AUC with it)")
+        False, description="also fine-tune the detector on the pseudo-labels (off: the champion's detector is kept)")
     min_gain: float = Field(0.0, ge=0, description="promote only if the test AUC rises by more than this")
     eval_max_frames: int | None = Field(None, gt=0, description="cap on test frames per scene (None: all)")
     eval_depth_icp: bool = Field(True, description="also score the poses after depth ICP refinement (icp_auc); "
