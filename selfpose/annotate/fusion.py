@@ -18,14 +18,15 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 import open3d as o3d
 from numpy.typing import NDArray
 
-from selfpose.annotate.collect import frame_rows, load_frame
+from selfpose.annotate.collect import Frame, frame_rows, load_frame
 from selfpose.annotate.global_registration import (
     clean_object_cloud,
     fuse_segmented_views,
@@ -133,8 +134,8 @@ def register_model(pcd: o3d.geometry.PointCloud, model: PreparedModel, T_world_o
     return invert_transform(res.T), res.fitness, res.inlier_rmse
 
 
-def register_from_scratch(preds: list[dict], masks: Mapping, cams: Mapping[int, NDArray], rows_f: Mapping,
-                          frame_cache: dict, model: PreparedModel, cfg: AnnotateConfig):
+def register_from_scratch(preds: list[dict], masks: Mapping, cams: Mapping[int, NDArray], frames: FrameCache,
+                          model: PreparedModel, cfg: AnnotateConfig):
     """Stage 6 without usable per-view poses: fuse the segmented points of every tracked view
     with a prediction, clean the cloud (floor, strays), register the model globally
     (selfpose.annotate.global_registration), then Eq. 2 on the points near the model.
@@ -144,7 +145,7 @@ def register_from_scratch(preds: list[dict], masks: Mapping, cams: Mapping[int, 
     views, per_view = [], []
     for p in preds:
         fid = int(p["frame_id"])
-        f = frame_cache.get(fid) or frame_cache.setdefault(fid, load_frame(rows_f[fid], cfg))
+        f = frames.get(fid)
         m = decode_mask(masks[(fid, int(p["inst_id"]))])
         views.append((f.depth, f.K, m, cams[fid]))
         per_view.append((fid, f, m))
@@ -218,6 +219,363 @@ def write_ply(path: str | Path, points: NDArray, colors: NDArray, normals: NDArr
     return atomic_write_bytes(path, header.encode() + rec.tobytes())
 
 
+@dataclass(frozen=True)
+class FusionInputs:
+    """What stage 6b reads, as records (from the frames, camera_poses, local_icp and
+    predictions tables; :func:`read_fusion_inputs`).
+
+    ``frames``: accepted frames table rows by frame_id. ``camera_rows``: every camera_poses
+    row. ``cams``: ``T_world_cam`` (4x4 float64, metres; camera frame -> world frame) of the
+    tracked frames. ``local_icp``: converged local ICP rows of tracked frames (``T_cam_obj``
+    as 16 row-major floats, metres). ``predictions``: frame_id, inst_id, obj_id, confidence,
+    mask_png of every prediction. ``device``: a tracked camera pose comes from the device."""
+
+    scene_id: str
+    frames: Mapping[int, dict]
+    camera_rows: Sequence[dict]
+    cams: Mapping[int, NDArray[np.float64]]
+    local_icp: Sequence[dict]
+    predictions: Sequence[dict]
+    device: bool
+
+    @property
+    def masks(self) -> dict[tuple[int, int], bytes]:
+        """PNG-encoded (H, W) masks by (frame_id, inst_id)."""
+        return {(int(p["frame_id"]), int(p["inst_id"])): p["mask_png"] for p in self.predictions}
+
+
+class FrameCache:
+    """Loaded frames by frame_id (a memo: loading a frame twice gives the same arrays)."""
+
+    def __init__(self, rows: Mapping[int, dict], cfg: AnnotateConfig) -> None:
+        self._rows, self._cfg, self._frames = rows, cfg, {}
+
+    def peek(self, fid: int, with_rgb: bool = True) -> Frame:
+        """The cached frame, or a freshly loaded one that is not kept (thread-safe)."""
+        return self._frames.get(fid) or load_frame(self._rows[fid], self._cfg, with_rgb=with_rgb)
+
+    def keep(self, fid: int, frame: Frame) -> None:
+        """Cache ``frame`` unless one is cached already (the calling thread only)."""
+        self._frames.setdefault(fid, frame)
+
+    def get(self, fid: int) -> Frame:
+        """The cached frame, loaded (with RGB) and kept on first use."""
+        return self._frames.get(fid) or self._frames.setdefault(fid, load_frame(self._rows[fid], self._cfg))
+
+
+ViewPoints = tuple[int, NDArray[np.float64], NDArray[np.float64]]
+"""One view's segmented points: (frame_id, (N, 3) camera-frame points in metres, (N, 3)
+RGB colours in [0, 1])."""
+
+
+@dataclass(frozen=True)
+class FusedInstance:
+    """The data behind one global_pose row: its object's model, the views' points that were
+    fused and the fused world-frame cloud (voxelised, metres)."""
+
+    model: PreparedModel
+    views_pts: list[ViewPoints]
+    cloud: o3d.geometry.PointCloud
+
+
+@dataclass(frozen=True)
+class FusionState:
+    """Stage 6b's state between steps; each step returns a new one and leaves its input as it
+    was. ``rows``: global_pose rows (instance ``i`` is ``rows[i]``). ``fused``: the data
+    behind each row, by instance. ``cams``: current ``T_world_cam`` (4x4, metres) by frame_id.
+    ``n_obs``: object observations of the last joint refinement (0: none ran)."""
+
+    rows: list[dict]
+    fused: dict[int, FusedInstance]
+    cams: dict[int, NDArray[np.float64]]
+    n_obs: int = 0
+    shares: dict[int, tuple[float, int]] = field(default_factory=dict)
+
+    def copy_rows(self) -> list[dict]:
+        """The rows as new dicts (their values are replaced, never mutated, by the steps)."""
+        return [dict(g) for g in self.rows]
+
+
+def pose_row(scene_id: str, instance: int, obj_id: int, T_first: NDArray, T_final: NDArray, n_views: int,
+             n_outlier_views: int, fitness: float, inlier_rmse: float, n_fused_points: int,
+             reject_reason: str = "") -> dict:
+    """One global_pose row; ``T_first``/``T_final`` are 4x4 ``T_world_obj`` (metres), the
+    first estimate and Eq. 2's; accepted when there is no ``reject_reason``."""
+    return {
+        "scene_id": scene_id, "instance": instance, "obj_id": obj_id,
+        "T_world_obj_first": transform_to_list(T_first), "T_world_obj": transform_to_list(T_final),
+        "n_views": n_views, "n_outlier_views": n_outlier_views, "fitness": fitness,
+        "inlier_rmse": inlier_rmse, "n_fused_points": n_fused_points, "accepted": reject_reason == "",
+        "reject_reason": reject_reason,
+    }
+
+
+def view_points(r: dict, model: PreparedModel, frames: FrameCache, masks: Mapping[tuple[int, int], bytes],
+                cfg: AnnotateConfig) -> tuple[int, NDArray, NDArray, Frame]:
+    """(frame_id, the view's masked depth points (N, 3, camera frame, metres) within
+    ``cfg.fusion_distance_m`` of the model at the local ICP pose ``r["T_cam_obj"]``, their
+    colours (N, 3) in [0, 1] (grey without RGB), the frame). Reads the cache only."""
+    fid = int(r["frame_id"])
+    f = frames.peek(fid)
+    P, pix = backproject_depth(f.depth, f.K, decode_mask(masks[(fid, int(r["inst_id"]))]))
+    d, _ = model.kdtree.query(transform_points(invert_transform(transform_from_list(r["T_cam_obj"])), P),
+                              distance_upper_bound=cfg.fusion_distance_m)
+    near = np.isfinite(d)
+    return fid, P[near], (f.rgb[pix[near, 0], pix[near, 1]] / 255.0 if f.rgb is not None
+                          else np.full((near.sum(), 3), 0.5)), f
+
+
+def consensus_instances(inp: FusionInputs, models: Mapping[int, PreparedModel], frames: FrameCache,
+                        cfg: AnnotateConfig) -> FusionState:
+    """Steps 1-4: the local ICP views' world estimates grouped into instances per object, each
+    instance's robust first estimate, the fused cloud of its inlier views and Eq. 2 from it.
+    An instance in fewer than ``cfg.min_instance_views`` views, or with too few fused points,
+    is rejected (its first estimate kept)."""
+    cams, masks = inp.cams, inp.masks
+    rows: list[dict] = []
+    fused: dict[int, FusedInstance] = {}
+    for oid in sorted({int(r["obj_id"]) for r in inp.local_icp}):
+        model = models[oid]
+        views = [r for r in inp.local_icp if int(r["obj_id"]) == oid]
+        Tw = [cams[int(r["frame_id"])] @ transform_from_list(r["T_cam_obj"]) for r in views]
+        groups = group_instances(Tw, model.model.diameter_m)
+        for g in sorted(set(groups)):
+            idx = [i for i, gi in enumerate(groups) if gi == g]
+            T_first, inl = robust_pose([Tw[i] for i in idx], cfg.outlier_rotation_deg, cfg.outlier_translation_m)
+            views_pts: list[ViewPoints] = []  # the inlier views' points, on cfg.workers threads, in view order
+            for fid, P, C, f in ordered_map(lambda r, model=model: view_points(r, model, frames, masks, cfg),
+                                            [views[i] for i, ok in zip(idx, inl, strict=True) if ok], cfg.workers):
+                frames.keep(fid, f)
+                views_pts.append((fid, P, C))
+            pcd = fuse_views(views_pts, cams, cfg)
+            n_pts = len(pcd.points)
+            reason, T_final, fit, rmse = "", T_first, 0.0, float("nan")
+            if int(inl.sum()) < cfg.min_instance_views:
+                reason = f"seen in {int(inl.sum())} views (< {cfg.min_instance_views}): a false detection"
+            elif n_pts < cfg.icp_min_points:
+                reason = f"too few fused points ({n_pts})"
+            else:
+                T_final, fit, rmse = register_model(pcd, model, T_first, cfg)
+            rows.append(pose_row(inp.scene_id, len(rows), oid, T_first, T_final, int(inl.sum()), int((~inl).sum()),
+                                 fit, rmse, n_pts, reason))
+            fused[len(rows) - 1] = FusedInstance(model, views_pts, pcd)
+    return FusionState(rows, fused, dict(cams))
+
+
+def best_prediction_per_view(predictions: Sequence[dict], obj_id: int, cams: Mapping[int, NDArray]) -> list[dict]:
+    """The most confident prediction of ``obj_id`` in each tracked view, in frame order."""
+    best: dict[int, dict] = {}
+    for p in predictions:
+        fid = int(p["frame_id"])
+        if int(p["obj_id"]) == obj_id and fid in cams and p["confidence"] > best.get(fid, {}).get("confidence", -1):
+            best[fid] = p
+    return [best[f] for f in sorted(best)]
+
+
+def consensus_is_strong(rows: Sequence[dict], obj_id: int, n_views: int, cfg: AnnotateConfig) -> bool:
+    """An accepted instance of ``obj_id`` fits (``cfg.global_min_fitness``) and is seen in at
+    least ``cfg.global_fallback_view_share`` of the ``n_views`` views with a prediction."""
+    return any(g["obj_id"] == obj_id and g["accepted"] and g["fitness"] >= cfg.global_min_fitness
+               and g["n_views"] >= cfg.global_fallback_view_share * n_views for g in rows)
+
+
+def with_global_fallback(state: FusionState, inp: FusionInputs, models: Mapping[int, PreparedModel],
+                         frames: FrameCache, cfg: AnnotateConfig, force: frozenset[int] = frozenset()
+                         ) -> FusionState:
+    """Global registration (:func:`register_from_scratch`, at the unrefined cameras
+    ``inp.cams``) for each object whose per-view consensus is weak, or that is in ``force``:
+    a new accepted instance replaces the object's accepted ones (rejected, with the reason)."""
+    rows, fused = state.copy_rows(), dict(state.fused)
+    masks = inp.masks
+    for oid in sorted({int(p["obj_id"]) for p in inp.predictions} & set(models)):
+        mine = best_prediction_per_view(inp.predictions, oid, inp.cams)
+        if not mine or (oid not in force and consensus_is_strong(rows, oid, len(mine), cfg)):
+            continue
+        got = register_from_scratch(mine, masks, inp.cams, frames, models[oid], cfg)
+        if got is None:
+            continue
+        T_first, T_final, fit, rmse, views_pts, pcd = got
+        why = "labels confirmed by too few views" if oid in force else "weak view consensus"
+        for i, g in enumerate(rows):  # the per-view consensus gives way to the global registration
+            if g["obj_id"] == oid and g["accepted"]:
+                rows[i] = {**g, "accepted": False, "reject_reason": f"replaced by global registration ({why})"}
+        rows.append(pose_row(inp.scene_id, len(rows), oid, T_first, T_final, len(views_pts),
+                             len(mine) - len(views_pts), fit, rmse, len(pcd.points)))
+        fused[len(rows) - 1] = FusedInstance(models[oid], views_pts, pcd)
+    return replace(state, rows=rows, fused=fused)
+
+
+def refine_jointly(state: FusionState, inp: FusionInputs, models: Mapping[int, PreparedModel],
+                   frames: FrameCache, cfg: AnnotateConfig) -> FusionState:
+    """Joint refinement of cameras and objects (the objects as landmarks,
+    :func:`selfpose.annotate.objectgraph.refine_with_objects`) from the tracked cameras
+    ``inp.cams``, then each refined instance fused again at the refined cameras with its
+    fitness (and with ``cfg.graph_reregister`` Eq. 2) there. Without the graph (disabled, no
+    instance fit for it, one camera) the cameras are ``inp.cams`` and ``n_obs`` 0."""
+    cams_refined: dict[int, NDArray] = dict(inp.cams)
+    graph_in = [(g["instance"], models[g["obj_id"]], transform_from_list(g["T_world_obj"]))
+                for g in state.rows if g["accepted"] and g["fitness"] >= cfg.graph_min_fitness]
+    if not (cfg.object_pose_graph and graph_in and len(inp.cams) > 1):
+        return replace(state, cams=cams_refined, n_obs=0)
+    loaded = ordered_map(lambda fid: frames.peek(fid, with_rgb=False), sorted(inp.cams), cfg.workers)
+    od, infos = prepare_odometry_frames(loaded, cfg), {}
+    priors: dict[int, list] = {}  # the converged local ICP poses: rescue starts independent of the track
+    for r in inp.local_icp:
+        priors.setdefault(int(r["frame_id"]), []).append(transform_from_list(r["T_cam_obj"]))
+    motion_weight = cfg.graph_motion_weight_device if inp.device else cfg.graph_motion_weight_slam
+    for k in range(cfg.graph_rounds):
+        cams_refined, objs, obs = refine_with_objects(loaded, cams_refined, graph_in, cfg, wide=k == 0,
+                                                      odometry_frames=od, motion_weight=motion_weight,
+                                                      motion_information_cache=infos, priors=priors)
+        graph_in = [(i, m, objs[i]) for i, m, _ in graph_in]
+    rows, fused = state.copy_rows(), dict(state.fused)
+    for g in rows:
+        if g["instance"] in objs:
+            inst = fused[g["instance"]]
+            model = inst.model
+            pcd = fuse_views(inst.views_pts, cams_refined, cfg)
+            if cfg.graph_reregister:
+                T, fit, rmse = register_model(pcd, model, objs[g["instance"]], cfg)
+            else:  # the graph's object node is consistent with the refined cameras: keep it
+                T = objs[g["instance"]]
+                fit, rmse = point_to_plane_quality(np.asarray(pcd.points), model.o3d_cloud, invert_transform(T),
+                                                   cfg.global_icp_thresholds_m[-1], model.kdtree)
+            fused[g["instance"]] = FusedInstance(model, inst.views_pts, pcd)
+            g.update(T_world_obj=transform_to_list(T), fitness=fit, inlier_rmse=rmse, n_fused_points=len(pcd.points))
+    return replace(state, rows=rows, fused=fused, cams=cams_refined, n_obs=len(obs))
+
+
+def view_shares(state: FusionState, inp: FusionInputs, models: Mapping[int, PreparedModel], cfg: AnnotateConfig,
+                skip: Mapping[int, object] | set[int] = frozenset()) -> dict[int, tuple[float, int]]:
+    """:func:`confirmed_view_share` at ``state.cams`` of each accepted instance not in ``skip``."""
+    return {g["instance"]: confirmed_view_share(g, inp.local_icp, state.cams, models[g["obj_id"]], cfg)
+            for g in state.rows if g["accepted"] and g["instance"] not in skip}
+
+
+def weakly_confirmed_objects(state: FusionState, cfg: AnnotateConfig) -> set[int]:
+    """Objects with an accepted instance that at least ``cfg.view_check_min_views`` confident
+    views check and fewer than ``cfg.min_confirmed_view_share`` of them confirm."""
+    return {g["obj_id"] for g in state.rows if g["accepted"]
+            and state.shares[g["instance"]][1] >= cfg.view_check_min_views
+            and state.shares[g["instance"]][0] < cfg.min_confirmed_view_share}
+
+
+def retry_weakly_confirmed(state: FusionState, inp: FusionInputs, models: Mapping[int, PreparedModel],
+                           frames: FrameCache, cfg: AnnotateConfig) -> FusionState:
+    """A global pose that too few of its views' own confident local ICP poses confirm (the
+    track drifted): the global registration gets a chance for its object, then the joint
+    refinement runs again. The new state is kept only if, for every such object, its new
+    instances' best share beats its old accepted instances' best; otherwise ``state``."""
+    weak = weakly_confirmed_objects(state, cfg)
+    if not (cfg.global_registration_fallback and weak):
+        return state
+    tried = refine_jointly(with_global_fallback(state, inp, models, frames, cfg, frozenset(weak)),
+                           inp, models, frames, cfg)
+    new = view_shares(tried, inp, models, cfg, skip=state.shares)
+    old_best = {oid: max(state.shares[g["instance"]][0] for g in state.rows if g["accepted"] and g["obj_id"] == oid)
+                for oid in weak}
+    new_best = {oid: max((new[g["instance"]][0] for g in tried.rows if g["instance"] in new and g["obj_id"] == oid),
+                         default=-1.0) for oid in weak}
+    if all(new_best[oid] > old_best[oid] for oid in weak):
+        return replace(tried, shares=state.shares | new)
+    return state  # the global registration is confirmed no better: the consensus stays
+
+
+def final_pose_rows(state: FusionState, cfg: AnnotateConfig) -> list[dict]:
+    """The global_pose rows: each checked instance's ``confirmed_view_share`` and
+    ``n_confident_views``; an accepted instance below ``cfg.global_min_fitness`` rejected."""
+    rows = state.copy_rows()
+    for g in rows:
+        if g["instance"] in state.shares:
+            share, n_conf = state.shares[g["instance"]]
+            g.update(confirmed_view_share=share, n_confident_views=n_conf)
+    for g in rows:
+        if g["accepted"] and g["fitness"] < cfg.global_min_fitness:
+            g["accepted"] = False
+            g["reject_reason"] = f"global ICP failed: fitness {g['fitness']:.2f} < {cfg.global_min_fitness}"
+    return rows
+
+
+def fused_cloud_arrays(state: FusionState, cfg: AnnotateConfig
+                       ) -> tuple[NDArray[np.float64], NDArray[np.uint8], NDArray[np.float64]]:
+    """The fused clouds of every instance (in row order) in the world frame: points (N, 3)
+    metres, colours (N, 3) uint8, unit normals (N, 3) oriented towards the mean position of
+    the instance's cameras (``state.cams``)."""
+    cloud_p, cloud_c, cloud_n = [], [], []
+    for g in state.rows:
+        inst = state.fused[g["instance"]]
+        pcd = inst.cloud
+        if len(pcd.points):
+            pn = estimate_cloud_normals(pcd, cfg)
+            cams_c = np.mean([state.cams[fid][:3, 3] for fid, _, _ in inst.views_pts], axis=0)
+            pn[np.einsum("nd,nd->n", pn, cams_c - np.asarray(pcd.points)) < 0] *= -1
+            cloud_p.append(np.asarray(pcd.points))
+            cloud_c.append(np.asarray(pcd.colors))
+            cloud_n.append(pn)
+    P = np.concatenate(cloud_p) if cloud_p else np.zeros((0, 3))
+    C = (np.concatenate(cloud_c) * 255).round().astype(np.uint8) if cloud_c else np.zeros((0, 3), np.uint8)
+    N = np.concatenate(cloud_n) if cloud_n else np.zeros((0, 3))
+    return P, C, N
+
+
+def refined_camera_rows(inp: FusionInputs, state: FusionState, cfg: AnnotateConfig) -> list[dict]:
+    """The camera_poses rows with ``state.cams`` as ``T_world_cam`` (the source gets
+    ``+objects`` where the object pose graph refined them)."""
+    rows = [dict(c) for c in inp.camera_rows]
+    for c in rows:
+        fid = int(c["frame_id"])
+        if fid in state.cams:
+            c["T_world_cam"] = transform_to_list(state.cams[fid])
+            if cfg.object_pose_graph and state.n_obs:
+                c["source"] = f"{c['source']}+objects"
+    return rows
+
+
+@dataclass(frozen=True)
+class FusionResult:
+    """Stage 6b's output records: global_pose and camera_poses_refined rows, the fused cloud
+    (world frame: points (N, 3) metres, colours (N, 3) uint8, normals (N, 3)), object
+    observations of the joint refinement and frames with a converged view."""
+
+    pose_rows: list[dict]
+    camera_rows: list[dict]
+    points: NDArray[np.float64]
+    colors: NDArray[np.uint8]
+    normals: NDArray[np.float64]
+    n_obs: int
+    n_frames: int
+
+
+def fuse_scene(inp: FusionInputs, models: Mapping[int, PreparedModel], cfg: AnnotateConfig) -> FusionResult:
+    """Stage 6b over records: consensus instances, the global-registration fall-back for weak
+    consensus, the joint refinement, the confirmed-view check (with its retry), the final
+    acceptance and the fused cloud."""
+    frames = FrameCache(inp.frames, cfg)
+    state = consensus_instances(inp, models, frames, cfg)
+    if cfg.global_registration_fallback:
+        state = with_global_fallback(state, inp, models, frames, cfg)
+    state = refine_jointly(state, inp, models, frames, cfg)
+    state = replace(state, shares=view_shares(state, inp, models, cfg))
+    state = retry_weakly_confirmed(state, inp, models, frames, cfg)
+    P, C, N = fused_cloud_arrays(state, cfg)
+    return FusionResult(final_pose_rows(state, cfg), refined_camera_rows(inp, state, cfg), P, C, N, state.n_obs,
+                        len({int(r["frame_id"]) for r in inp.local_icp}))
+
+
+def read_fusion_inputs(frames_path: str | Path, predictions_path: str | Path, local_icp_path: str | Path,
+                       camera_poses_path: str | Path) -> FusionInputs:
+    """Stage 6b's input tables as :class:`FusionInputs`."""
+    rows_f = {int(r["frame_id"]): r for r in frame_rows(frames_path)}
+    cam_rows = read_table(camera_poses_path, CAMERA_POSES).to_pylist()
+    cams = {int(c["frame_id"]): transform_from_list(c["T_world_cam"]) for c in cam_rows if c["tracked"]}
+    loc = [r for r in read_table(local_icp_path, LOCAL_ICP).to_pylist()
+           if r["converged"] and int(r["frame_id"]) in cams]
+    preds = read_table(predictions_path, PREDICTIONS).select(
+        ["frame_id", "inst_id", "obj_id", "confidence", "mask_png"]).to_pylist()
+    return FusionInputs(next(iter(rows_f.values()))["scene_id"] if rows_f else "", rows_f, cam_rows, cams, loc,
+                        preds, any(c["tracked"] and c["source"].startswith("device") for c in cam_rows))
+
+
 @open3d_single_threaded()
 def run_fusion(
     frames_path: str | Path,
@@ -229,192 +587,22 @@ def run_fusion(
     cfg: AnnotateConfig,
     models: Mapping[int, PreparedModel],
 ) -> StageRecord:
-    """Stage 6b: fused_cloud and global_pose tables, ``out_dir/fused_cloud.ply``. Open3D runs
+    """Stage 6b's adapter: reads the tables, :func:`fuse_scene`, writes the fused_cloud,
+    global_pose and camera_poses_refined tables and ``out_dir/fused_cloud.ply``. Open3D runs
     single-threaded (per-frame work on ``cfg.workers`` threads): the results do not depend on
     thread timing."""
     t0 = time.perf_counter()
-    rows_f = {int(r["frame_id"]): r for r in frame_rows(frames_path)}
-    cam_rows = read_table(camera_poses_path, CAMERA_POSES).to_pylist()
-    cams = {int(c["frame_id"]): transform_from_list(c["T_world_cam"]) for c in cam_rows if c["tracked"]}
-    device = any(c["tracked"] and c["source"].startswith("device") for c in cam_rows)
-    motion_weight = cfg.graph_motion_weight_device if device else cfg.graph_motion_weight_slam
-    loc = [r for r in read_table(local_icp_path, LOCAL_ICP).to_pylist()
-           if r["converged"] and int(r["frame_id"]) in cams]
-    preds = read_table(predictions_path, PREDICTIONS).select(
-        ["frame_id", "inst_id", "obj_id", "confidence", "mask_png"]).to_pylist()
-    masks = {(int(p["frame_id"]), int(p["inst_id"])): p["mask_png"] for p in preds}
-    scene_id = next(iter(rows_f.values()))["scene_id"] if rows_f else ""
-    pose_rows, cloud_p, cloud_c, cloud_n = [], [], [], []
-    frame_cache: dict = {}
-    per_instance: dict[int, tuple] = {}
-    instance = 0
-    for oid in sorted({int(r["obj_id"]) for r in loc}):
-        model = models[oid]
-        views = [r for r in loc if int(r["obj_id"]) == oid]
-        Tw = [cams[int(r["frame_id"])] @ transform_from_list(r["T_cam_obj"]) for r in views]
-        groups = group_instances(Tw, model.model.diameter_m)
-        for g in sorted(set(groups)):
-            idx = [i for i, gi in enumerate(groups) if gi == g]
-            T_first, inl = robust_pose([Tw[i] for i in idx], cfg.outlier_rotation_deg, cfg.outlier_translation_m)
-            def view_points(r: dict, model: PreparedModel = model) -> tuple[int, NDArray, NDArray, object]:
-                """(frame_id, the view's depth points near the model at its local pose, their colours, frame)."""
-                fid = int(r["frame_id"])
-                f = frame_cache.get(fid) or load_frame(rows_f[fid], cfg)
-                P, pix = backproject_depth(f.depth, f.K, decode_mask(masks[(fid, int(r["inst_id"]))]))
-                d, _ = model.kdtree.query(transform_points(invert_transform(transform_from_list(r["T_cam_obj"])), P),
-                                          distance_upper_bound=cfg.fusion_distance_m)
-                near = np.isfinite(d)
-                return fid, P[near], (f.rgb[pix[near, 0], pix[near, 1]] / 255.0 if f.rgb is not None
-                                      else np.full((near.sum(), 3), 0.5)), f
-
-            views_pts = []  # the inlier views' points, on cfg.workers threads, in view order
-            for fid, P, C, f in ordered_map(view_points, [views[i] for i, ok in zip(idx, inl, strict=True) if ok],
-                                            cfg.workers):
-                frame_cache.setdefault(fid, f)
-                views_pts.append((fid, P, C))
-            pcd = fuse_views(views_pts, cams, cfg)
-            n_pts = len(pcd.points)
-            reason, T_final, fit, rmse = "", T_first, 0.0, float("nan")
-            if int(inl.sum()) < cfg.min_instance_views:
-                reason = f"seen in {int(inl.sum())} views (< {cfg.min_instance_views}): a false detection"
-            elif n_pts < cfg.icp_min_points:
-                reason = f"too few fused points ({n_pts})"
-            else:
-                T_final, fit, rmse = register_model(pcd, model, T_first, cfg)
-            pose_rows.append({
-                "scene_id": scene_id, "instance": instance, "obj_id": oid,
-                "T_world_obj_first": transform_to_list(T_first), "T_world_obj": transform_to_list(T_final),
-                "n_views": int(inl.sum()), "n_outlier_views": int((~inl).sum()), "fitness": fit,
-                "inlier_rmse": rmse, "n_fused_points": n_pts, "accepted": reason == "", "reject_reason": reason,
-            })
-            per_instance[instance] = (model, views_pts, pcd)
-            instance += 1
-    def fall_back(force: set[int]) -> None:
-        """Global registration for each object whose per-view consensus is weak (or in ``force``):
-        it replaces the object's accepted instances (pose_rows and per_instance updated)."""
-        nonlocal instance
-        for oid in sorted({int(p["obj_id"]) for p in preds} & set(models)):
-            best: dict[int, dict] = {}  # the most confident prediction of the object per tracked view
-            for p in preds:
-                fid = int(p["frame_id"])
-                if int(p["obj_id"]) == oid and fid in cams and p["confidence"] > best.get(fid, {}).get("confidence", -1):
-                    best[fid] = p
-            mine = [best[f] for f in sorted(best)]
-            if not mine or (oid not in force and any(
-                    g["obj_id"] == oid and g["accepted"] and g["fitness"] >= cfg.global_min_fitness
-                    and g["n_views"] >= cfg.global_fallback_view_share * len(mine) for g in pose_rows)):
-                continue
-            got = register_from_scratch(mine, masks, cams, rows_f, frame_cache, models[oid], cfg)
-            if got is None:
-                continue
-            T_first, T_final, fit, rmse, views_pts, pcd = got
-            why = "labels confirmed by too few views" if oid in force else "weak view consensus"
-            for g in pose_rows:  # the per-view consensus gives way to the global registration
-                if g["obj_id"] == oid and g["accepted"]:
-                    g.update(accepted=False, reject_reason=f"replaced by global registration ({why})")
-            pose_rows.append({
-                "scene_id": scene_id, "instance": instance, "obj_id": oid,
-                "T_world_obj_first": transform_to_list(T_first), "T_world_obj": transform_to_list(T_final),
-                "n_views": len(views_pts), "n_outlier_views": len(mine) - len(views_pts), "fitness": fit,
-                "inlier_rmse": rmse, "n_fused_points": len(pcd.points), "accepted": True, "reject_reason": "",
-            })
-            per_instance[instance] = (models[oid], views_pts, pcd)
-            instance += 1
-
-    def refine_jointly() -> tuple[dict[int, NDArray], int]:
-        """Joint refinement of cameras and objects from the tracked cameras, then the final
-        fusion and Eq. 2 with the refined cameras (pose_rows and per_instance updated):
-        (refined T_world_cam per frame, number of object observations)."""
-        cams_refined, n_obs = dict(cams), 0
-        graph_in = [(g["instance"], models[g["obj_id"]], transform_from_list(g["T_world_obj"]))
-                    for g in pose_rows if g["accepted"] and g["fitness"] >= cfg.graph_min_fitness]
-        if not (cfg.object_pose_graph and graph_in and len(cams) > 1):
-            return cams_refined, n_obs
-        frames = ordered_map(lambda fid: frame_cache.get(fid) or load_frame(rows_f[fid], cfg, with_rgb=False),
-                             sorted(cams), cfg.workers)
-        od, infos = prepare_odometry_frames(frames, cfg), {}
-        priors: dict[int, list] = {}  # the converged local ICP poses: rescue starts independent of the track
-        for r in loc:
-            priors.setdefault(int(r["frame_id"]), []).append(transform_from_list(r["T_cam_obj"]))
-        for k in range(cfg.graph_rounds):
-            cams_refined, objs, obs = refine_with_objects(frames, cams_refined, graph_in, cfg, wide=k == 0,
-                                                          odometry_frames=od, motion_weight=motion_weight,
-                                                          motion_information_cache=infos, priors=priors)
-            graph_in = [(i, m, objs[i]) for i, m, _ in graph_in]
-        for g in pose_rows:
-            if g["instance"] in objs:
-                model, views_pts, _ = per_instance[g["instance"]]
-                pcd = fuse_views(views_pts, cams_refined, cfg)
-                if cfg.graph_reregister:
-                    T, fit, rmse = register_model(pcd, model, objs[g["instance"]], cfg)
-                else:  # the graph's object node is consistent with the refined cameras: keep it
-                    T = objs[g["instance"]]
-                    fit, rmse = point_to_plane_quality(np.asarray(pcd.points), model.o3d_cloud, invert_transform(T),
-                                                       cfg.global_icp_thresholds_m[-1], model.kdtree)
-                per_instance[g["instance"]] = (model, views_pts, pcd)
-                g.update(T_world_obj=transform_to_list(T), fitness=fit, inlier_rmse=rmse, n_fused_points=len(pcd.points))
-        return cams_refined, len(obs)
-
-    if cfg.global_registration_fallback:
-        fall_back(set())
-    cams_refined, n_obs = refine_jointly()
-    # A global pose that too few of its views' own confident local ICP poses confirm (the
-    # track drifted): the global registration gets a chance; the better-confirmed one is kept.
-    shares = {g["instance"]: confirmed_view_share(g, loc, cams_refined, models[g["obj_id"]], cfg)
-              for g in pose_rows if g["accepted"]}
-    weak = {g["obj_id"] for g in pose_rows if g["accepted"] and shares[g["instance"]][1] >= cfg.view_check_min_views
-            and shares[g["instance"]][0] < cfg.min_confirmed_view_share}
-    if cfg.global_registration_fallback and weak:
-        saved = ([dict(g) for g in pose_rows], dict(per_instance), instance, cams_refined, n_obs)
-        fall_back(weak)
-        cams_refined, n_obs = refine_jointly()
-        new = {g["instance"]: confirmed_view_share(g, loc, cams_refined, models[g["obj_id"]], cfg)
-               for g in pose_rows if g["accepted"] and g["instance"] not in shares}
-        old_best = {oid: max(shares[g["instance"]][0] for g in saved[0] if g["accepted"] and g["obj_id"] == oid)
-                    for oid in weak}
-        new_best = {oid: max((new[g["instance"]][0] for g in pose_rows if g["instance"] in new and g["obj_id"] == oid),
-                             default=-1.0) for oid in weak}
-        if all(new_best[oid] > old_best[oid] for oid in weak):
-            shares |= new
-        else:  # the global registration is confirmed no better: the consensus stays
-            rows_before, inst_before, instance, cams_refined, n_obs = saved
-            pose_rows[:] = rows_before
-            per_instance.clear()
-            per_instance.update(inst_before)
-    for g in pose_rows:
-        if g["instance"] in shares:
-            share, n_conf = shares[g["instance"]]
-            g.update(confirmed_view_share=share, n_confident_views=n_conf)
-    for g in pose_rows:
-        if g["accepted"] and g["fitness"] < cfg.global_min_fitness:
-            g["accepted"] = False
-            g["reject_reason"] = f"global ICP failed: fitness {g['fitness']:.2f} < {cfg.global_min_fitness}"
-        model, views_pts, pcd = per_instance[g["instance"]]
-        if len(pcd.points):
-            pn = estimate_cloud_normals(pcd, cfg)
-            cams_c = np.mean([cams_refined[fid][:3, 3] for fid, _, _ in views_pts], axis=0)
-            pn[np.einsum("nd,nd->n", pn, cams_c - np.asarray(pcd.points)) < 0] *= -1
-            cloud_p.append(np.asarray(pcd.points))
-            cloud_c.append(np.asarray(pcd.colors))
-            cloud_n.append(pn)
-    for c in cam_rows:
-        fid = int(c["frame_id"])
-        if fid in cams_refined:
-            c["T_world_cam"] = transform_to_list(cams_refined[fid])
-            if cfg.object_pose_graph and n_obs:
-                c["source"] = f"{c['source']}+objects"
-    ref_cr = write_table(store_root, "camera_poses_refined", to_table(cam_rows, CAMERA_POSES))
-    P = np.concatenate(cloud_p) if cloud_p else np.zeros((0, 3))
-    C = (np.concatenate(cloud_c) * 255).round().astype(np.uint8) if cloud_c else np.zeros((0, 3), np.uint8)
-    N = np.concatenate(cloud_n) if cloud_n else np.zeros((0, 3))
+    res = fuse_scene(read_fusion_inputs(frames_path, predictions_path, local_icp_path, camera_poses_path),
+                     models, cfg)
+    ref_cr = write_table(store_root, "camera_poses_refined", to_table(res.camera_rows, CAMERA_POSES))
+    P, C, N = res.points, res.colors, res.normals
     cloud = {c: P[:, i].astype(np.float32) for i, c in enumerate("xyz")}
     cloud |= {c: C[:, i] for i, c in enumerate("rgb")}
     cloud |= {c: N[:, i].astype(np.float32) for i, c in enumerate(("nx", "ny", "nz"))}
     ref_c = write_table(store_root, "fused_cloud", to_table(cloud, FUSED_CLOUD))
-    ref_g = write_table(store_root, "global_pose", to_table(pose_rows, GLOBAL_POSE))
+    ref_g = write_table(store_root, "global_pose", to_table(res.pose_rows, GLOBAL_POSE))
     ply = write_ply(Path(out_dir) / "fused_cloud.ply", P, C, N)
     return StageRecord("fusion", {"fused_cloud": ref_c, "global_pose": ref_g, "camera_poses_refined": ref_cr},
-                       time.perf_counter() - t0,
-                       len({int(r["frame_id"]) for r in loc}),
-                       {"n_instances": len(pose_rows), "n_fused_points": len(P), "ply": str(ply),
-                        "n_object_observations": n_obs})
+                       time.perf_counter() - t0, res.n_frames,
+                       {"n_instances": len(res.pose_rows), "n_fused_points": len(P), "ply": str(ply),
+                        "n_object_observations": res.n_obs})
