@@ -60,13 +60,14 @@ def preload(*modules: str) -> None:
 # Each verb module registers its commands on ``app`` when imported.
 from selfpose.cli import (  # noqa: E402
     annotate,
+    capture_import,
     overlay,
     selflearn,
     synth,
     train,
 )
 
-__all__ = ["annotate", "overlay", "selflearn", "synth", "train", "app", "main", "preload"]
+__all__ = ["annotate", "capture_import", "overlay", "selflearn", "synth", "train", "app", "main", "preload"]
 
 
 def main() -> None:
