@@ -12,7 +12,7 @@ export DO_NOT_TRACK ?= 1
 .PHONY: setup run test bench lint clean
 
 $(STAMP): pyproject.toml requirements.lock
-	@dpkg -s libusb-1.0-0 >/dev/null 2>&1 || { apt-get update -qq && apt-get install -y -qq libusb-1.0-0; }
+	@{ dpkg -s libusb-1.0-0 >/dev/null 2>&1 && test -x /usr/bin/chromium; } || { apt-get update -qq && apt-get install -y -qq libusb-1.0-0 chromium; }
 	test -x $(PY) || python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade "pip>=24"
 	$(PY) -m pip install -q torch==2.13.0

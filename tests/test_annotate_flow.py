@@ -66,7 +66,8 @@ def test_flow_labels_match_ground_truth_and_rerun_hits_the_cache(prefect_server,
     atomic_write_json(sel, {"3": False})
     s3 = _run(scene, out, selection=str(sel))
     assert set(s3["cached_stages"]) == {"collect", "detect_boxes", "initial_pose", "camera_poses"}
-    assert s3["accuracy"]["n_labelled"] == 20  # frame 3 is labelled from the global pose all the same
+    assert s3["accuracy"]["n_labelled"] == 19  # a manual false withholds frame 3's label too (stage 7)
+    assert bop.read_scene_gt(out / "scene_gt.json")[3] == []
 
 
 def test_bad_frames_are_rejected_with_reasons_never_labelled_wrong(prefect_server, scene, tmp_path):

@@ -29,6 +29,7 @@ from selfpose.annotate.collect import frame_rows, load_frame
 from selfpose.annotate.modelset import PreparedModel
 from selfpose.annotate.records import StageRecord
 from selfpose.annotate.registration import ordered_map
+from selfpose.annotate.select import manual_override
 from selfpose.camera import camera_rays
 from selfpose.config import AnnotateConfig
 from selfpose.geometry import (
@@ -126,9 +127,12 @@ def run_labels(
     out_dir: str | Path,
     cfg: AnnotateConfig,
     models: Mapping[int, PreparedModel],
+    manual: Mapping[int, bool | dict[int, bool]] | None = None,
 ) -> StageRecord:
     """Stage 7: the labels table and the BOP labels in ``out_dir`` (scene_gt.json,
-    scene_gt_info.json, mask/, mask_visib/, scene_camera.json with the camera poses used)."""
+    scene_gt_info.json, mask/, mask_visib/, scene_camera.json with the camera poses used).
+    ``manual``: the stage-4 override file (:func:`selfpose.annotate.select.read_selection_file`);
+    a label it drops (``false``) is rejected as ``manual: dropped``, with its quality fields."""
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
     rows_f = frame_rows(frames_path)
@@ -188,6 +192,8 @@ def run_labels(
             row["bbox_obj"] = [float(v) for v in mask_bbox(chk["mask"])]
             row["bbox_visib"] = [float(v) for v in mask_bbox(chk["mask_visib"])]
             reason = reject_reason(chk, cfg, row["local_icp_fitness"], row["multiview_agreement_m"])
+            if manual_override(manual, fid, int(g["obj_id"])) is False:
+                reason = "manual: dropped" + (f" ({reason})" if reason else "")
             row["reject_reason"] = reason
             if not reason:
                 gt_id = len(gts)

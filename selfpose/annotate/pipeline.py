@@ -72,7 +72,7 @@ def run_annotation(
     from selfpose.annotate.initial_pose import run_initial_pose
     from selfpose.annotate.labels import run_labels
     from selfpose.annotate.modelset import prepare_models
-    from selfpose.annotate.select import run_select
+    from selfpose.annotate.select import read_selection_file, run_select
     from selfpose.annotate.slam import run_camera_poses
     from selfpose.annotate.summary import build_summary, write_timings
     from selfpose.io.bop import read_scene_gt
@@ -103,12 +103,15 @@ def run_annotation(
     r6b = step("fusion", 7 / 8, run_fusion(frames, preds, r5.ref("local_icp").path,
                                             r6a.ref("camera_poses").path, st, out, cfg, models))
     r7 = step("labels", 1.0, run_labels(frames, r6b.ref("camera_poses_refined").path, r6b.ref("global_pose").path,
-                                         r5.ref("local_icp").path, st, out, cfg, models))
+                                         r5.ref("local_icp").path, st, out, cfg, models,
+                                         read_selection_file(inputs.selection) if inputs.selection else None))
     timings = write_timings(st, recs)
     summary = build_summary(recs, r7.ref("labels").path, inputs.scene_dir, models,
                             {"tables": {k: v.to_json() for r in recs for k, v in r.tables.items()}
                              | {"timings": timings.to_json()},
                              "wall_seconds": round(time.perf_counter() - t_start, 3),
-                             "camera_poses": r6a.extra.get("source")})
+                             "camera_poses": r6a.extra.get("source"),
+                             "scene_dir": str(Path(inputs.scene_dir).resolve()),
+                             "models_dir": str(Path(inputs.models_dir).resolve())})
     atomic_write_json(out / "summary.json", summary)
     return summary

@@ -2,12 +2,15 @@
 override file (``--selection``); every decision is recorded with its reason.
 
 Override file: JSON ``{"<frame_id>": true | false | {"<obj_id>": true | false}}``; ``true``
-keeps a prediction the automatic rule rejected, ``false`` drops one it kept.
+keeps a prediction the automatic rule rejected, ``false`` drops one it kept. Stage 7 reads
+the same file: a ``false`` there also withholds that frame's (object's) label, as
+``selfpose review`` writes it for a person's rejections.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping
 from pathlib import Path
 
 from selfpose.annotate.records import StageRecord
@@ -39,6 +42,13 @@ def read_selection_file(path: str | Path) -> dict[int, bool | dict[int, bool]]:
     return out
 
 
+def manual_override(override: Mapping[int, bool | dict[int, bool]] | None, frame_id: int, obj_id: int
+                    ) -> bool | None:
+    """The override file's decision for one object in one frame (None: no decision)."""
+    o = (override or {}).get(int(frame_id))
+    return o.get(int(obj_id)) if isinstance(o, dict) else o
+
+
 def auto_decision(pred: dict, cfg: AnnotateConfig) -> tuple[bool, str]:
     """(selected, reason) of the automatic rule for one predictions row."""
     if pred["mask_px"] == 0:
@@ -60,9 +70,7 @@ def select_predictions(
     out = []
     for p in preds:
         keep, reason = auto_decision(p, cfg)
-        o = (override or {}).get(int(p["frame_id"]))
-        if isinstance(o, dict):
-            o = o.get(int(p["obj_id"]))
+        o = manual_override(override, p["frame_id"], p["obj_id"])
         if o is not None:
             if o and p["mask_px"] == 0:
                 reason = "manual: keep overruled, mask is empty"

@@ -62,12 +62,13 @@ from selfpose.cli import (  # noqa: E402
     annotate,
     capture_import,
     overlay,
+    review,
     selflearn,
     synth,
     train,
 )
 
-__all__ = ["annotate", "capture_import", "overlay", "selflearn", "synth", "train", "app", "main", "preload"]
+__all__ = ["annotate", "capture_import", "overlay", "review", "selflearn", "synth", "train", "app", "main", "preload"]
 
 
 def main() -> None:

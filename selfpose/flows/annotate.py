@@ -108,12 +108,13 @@ def annotate_flow(
     r6b = run(fusion_task, frames=frames, predictions=preds, local_icp=loc, camera_poses=cams, store_root=st,
               out_dir=out, cfg=cfg, models_dir=models_dir)
     r7 = run(labels_task, frames=frames, camera_poses=r6b.tables["camera_poses_refined"].to_json(), global_pose=r6b.tables["global_pose"].to_json(),
-             local_icp=loc, store_root=st, out_dir=out, cfg=cfg, models_dir=models_dir)
+             local_icp=loc, store_root=st, out_dir=out, cfg=cfg, models_dir=models_dir,
+             selection_file=str(inputs.selection) if inputs.selection else None)
     res, _ = run_task(summary_task, lambda r: [r["summary"]["tables"]["timings"]["path"]], refresh_cache,
                       records=[r.to_json() for r in records], labels=r7.tables["labels"].to_json(),
                       scene_dir=scene_dir, models_dir=models_dir, store_root=st, extra={"camera_poses": source},
                       seed=cfg.seed)
-    summary = {**res["summary"], "cached_stages": cached}
+    summary = {**res["summary"], "cached_stages": cached, "scene_dir": scene_dir, "models_dir": models_dir}
     atomic_write_json(Path(out) / "summary.json", summary)
     create_markdown_artifact(res["markdown"], key=f"annotate-summary-{_slug(Path(scene_dir).name)}",
                              description="annotation summary")

@@ -121,12 +121,14 @@ def fusion_task(frames: dict, predictions: dict, local_icp: dict, camera_poses: 
 
 @task(name="annotate-7-labels", **STAGE)
 def labels_task(frames: dict, camera_poses: dict, global_pose: dict, local_icp: dict, store_root: str,
-                out_dir: str, cfg: AnnotateConfig, models_dir: str) -> dict:
-    """Stage 7: per-view labels (Eq. 3) and the BOP label files."""
-    from selfpose.annotate import labels
+                out_dir: str, cfg: AnnotateConfig, models_dir: str, selection_file: str | None = None) -> dict:
+    """Stage 7: per-view labels (Eq. 3) and the BOP label files; the manual selection file's
+    ``false`` entries withhold their labels."""
+    from selfpose.annotate import labels, select
 
+    manual = select.read_selection_file(selection_file) if selection_file else None
     return labels.run_labels(frames["path"], camera_poses["path"], global_pose["path"], local_icp["path"],
-                             store_root, out_dir, cfg, _models(models_dir, cfg)).to_json()
+                             store_root, out_dir, cfg, _models(models_dir, cfg), manual).to_json()
 
 
 @task(name="annotate-summary", cache_key_fn=content_cache_key(dirs={"scene_dir", "models_dir"}), persist_result=True, retries=0)
