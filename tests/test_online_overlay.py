@@ -26,6 +26,8 @@ from selfpose.io.models import ObjectModel, load_model
 from selfpose.online.api import OverlaySession
 from selfpose.online.guidance import guidance_from_dict, load_guidance
 from selfpose.online.overlay import (
+    HIDDEN_RGB,
+    MARKER_RGB,
     draw_overlay,
     guidance_pixel_errors,
     project_guidance,
@@ -78,6 +80,53 @@ def test_depth_test_hides_points_behind_the_model(robot: ObjectModel) -> None:
     proj = project_guidance(spec, T, K, depth)
     assert proj.visible.tolist() == [True, False, True, False]
     assert visible_against_depth(np.array([[50.0, 40.0]]), np.array([1.0]), depth).tolist() == [True]
+
+
+# Robot 1.5 m ahead, seen from its front: object (x, y, z) -> camera (-y, -z, 1.5 - x).
+FRONT = make_transform(np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]]), [0.0, 0.0, 1.5])
+
+
+def _blobs(img: np.ndarray, rgb: tuple[int, int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Centroids (n, 2) (x, y) and areas (n,) of the 8-connected pixel sets of exactly colour ``rgb``."""
+    m = np.all(img == np.asarray(rgb, np.uint8), axis=2).astype(np.uint8)
+    n, _, stats, centroids = cv2.connectedComponentsWithStats(m, connectivity=8)
+    order = np.lexsort((centroids[1:, 1], centroids[1:, 0]))
+    return centroids[1:][order], stats[1:, cv2.CC_STAT_AREA][order]
+
+
+@pytest.mark.parametrize(("crop", "scale"), [(None, 2.0), ((10, 5, 90, 65), 3.0)])
+def test_drawn_markers_land_where_the_pose_projects_them(robot: ObjectModel, crop, scale) -> None:
+    """The filled markers' centres in the drawn image are the guidance points projected by
+    hand through K at the pose (within half a drawn pixel); a marker hidden behind the
+    robot is drawn as a hollow ring at its projection, not as a filled marker."""
+    # Camera points by hand: left (0.5, 0.3, 0) -> (-0.3, 0, 1.0) -> (50 - 30, 40) = (20, 40);
+    # upper (0.5, -0.2, 0.2) -> (0.2, -0.2, 1.0) -> (70, 20); above (0.3, 0, 0.3) -> (0, -0.3, 1.2)
+    # -> (50, 15): all in front of the robot or beside it. rear (-0.305, 0, -0.035), the rear
+    # bumper, -> (0, 0.035, 1.805) -> (50, 41.94): behind the robot's body, hidden.
+    visible = {"left": [0.5, 0.3, 0.0], "upper": [0.5, -0.2, 0.2], "above": [0.3, 0.0, 0.3]}
+    src_uv = np.array([[20.0, 40.0], [50.0, 15.0], [70.0, 20.0]])  # sorted by u as _blobs sorts
+    u0, v0 = (0, 0) if crop is None else crop[:2]
+    expected = (src_uv - [u0, v0] + 0.5) * scale - 0.5  # pixel centres of the magnified view
+    rgb = np.full((80, 100, 3), 90, np.uint8)
+    img = draw_overlay(rgb, _spec({**visible, "rear": [-0.305, 0.0, -0.035]}), robot, FRONT, K, scale=scale,
+                       crop=crop)
+    w_out = 100 if crop is None else crop[2] - crop[0]
+    assert img.shape[1] == round(w_out * scale)
+    centres, areas = _blobs(img, MARKER_RGB)
+    assert len(centres) == 3, centres  # the three visible markers, filled; the hidden one is not
+    np.testing.assert_allclose(centres, expected, atol=0.5 + 1e-9)
+    assert (areas >= 0.8 * np.pi * (1.2 * scale) ** 2).all()  # filled discs, not outlines
+    # The hidden marker: what it adds to the image is a ring centred on its projection.
+    without = draw_overlay(rgb, _spec(visible), robot, FRONT, K, scale=scale, crop=crop)
+    ring = np.abs(img.astype(int) - without.astype(int)).sum(axis=2) > 0
+    ys, xs = np.nonzero(ring)
+    centre = (np.array([50.0, 40.0 + 100 * 0.035 / 1.805]) - [u0, v0] + 0.5) * scale - 0.5
+    np.testing.assert_allclose([xs.mean(), ys.mean()], centre, atol=1.0)
+    assert not ring[int(round(centre[1])), int(round(centre[0]))]  # hollow
+    assert np.hypot(xs - centre[0], ys - centre[1]).max() < 3 * 1.5 * 1.2 * scale
+    assert not np.all(img[ring] == np.asarray(MARKER_RGB, np.uint8), axis=1).any()
+    grey = np.abs(img[ring].astype(int) - np.asarray(HIDDEN_RGB)).max(axis=1) <= 10  # anti-aliased grey line
+    assert grey.sum() >= 5
 
 
 def test_draw_overlay_marks_the_robot_and_leaves_background(robot: ObjectModel) -> None:
@@ -144,8 +193,6 @@ def test_overlay_cli_writes_parquet_mp4_png(tmp_path: Path, robot: ObjectModel) 
 
 
 def test_overlay_cli_bad_guidance_is_exit_2(tmp_path: Path) -> None:
-    from selfpose.cli.app import main
-
     bad = tmp_path / "g.yaml"
     bad.write_text("obj_id: 1\nparts: {tyre: {label: t, anchor: [0, 0]}}\n")
     import subprocess
@@ -157,5 +204,7 @@ def test_overlay_cli_bad_guidance_is_exit_2(tmp_path: Path) -> None:
         capture_output=True, text=True,
     )
     assert p.returncode == 2
-    assert "parts.tyre.anchor" in p.stderr and str(bad) in p.stderr
-    assert main is not None
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1, p.stderr  # one line naming the file and the key
+    assert "parts.tyre.anchor" in lines[0] and str(bad) in lines[0]
+    assert not (tmp_path / "o").exists()  # refused before anything was written

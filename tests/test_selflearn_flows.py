@@ -82,16 +82,30 @@ def _stage(bootstrapped: dict, tiny_yaml: Path, name: str) -> Path:
     return dataset / "scenes" / name
 
 
+def _init_poses(scene: Path, out: Path, move) -> Path:
+    """The scene's ground truth, each pose replaced by ``move(T_cam_obj)``: the initial poses
+    (scene_gt.json format) of a labelling round."""
+    from selfpose.io import bop
+
+    gt = bop.read_scene_gt(scene / "scene_gt.json")
+    return bop.write_scene_gt(out, {f: [bop.GtInstance(i.obj_id, move(i.T_cam_obj)) for i in insts]
+                                    for f, insts in gt.items()})
+
+
 def _perturbed_init_poses(scene: Path, out: Path) -> Path:
     """The scene's ground truth moved by 15 deg / 2 cm: initial poses of a labelling round."""
     from selfpose.geometry import perturb_pose
-    from selfpose.io import bop
 
     rng = np.random.default_rng(0)
-    gt = bop.read_scene_gt(scene / "scene_gt.json")
-    moved = {f: [bop.GtInstance(i.obj_id, perturb_pose(i.T_cam_obj, rng, 15.0, 0.02)) for i in insts]
-             for f, insts in gt.items()}
-    return bop.write_scene_gt(out, moved)
+    return _init_poses(scene, out, lambda T: perturb_pose(T, rng, 15.0, 0.02))
+
+
+def _eval_auc(metrics_path: str) -> tuple[int, float]:
+    """(n, AUC) recomputed from the per-instance errors an evaluation recorded."""
+    from selfpose.metrics import vocap_auc
+
+    recs = json.loads(Path(metrics_path).read_text())["records"]["posecnn"]
+    return len(recs), vocap_auc([r["error_m"] for r in recs])
 
 
 def test_round_end_to_end(bootstrapped: dict, tiny_yaml: Path, tmp_path: Path) -> None:
@@ -107,23 +121,35 @@ def test_round_end_to_end(bootstrapped: dict, tiny_yaml: Path, tmp_path: Path) -
     pose_name = registry.model_name("pose", [1])
     det_name = registry.model_name("detector", [1])
     start = {n: registry.get_alias(n).version for n in (pose_name, det_name)}
-    s = self_learning_round([str(scene)], models, "champion", cfg_path, str(out), init_poses=[init])
-    assert s["n_labelled"] >= 3
-    assert s["split"]["n_train"] >= 2 and s["split"]["n_test"] >= 1
+    s = self_learning_round([str(scene)], models, "champion", cfg_path, str(out), camera_poses="device",
+                            init_poses=[init])
+    ann = json.loads((out / "annotations" / "stage1" / "summary.json").read_text())
+    # ICP pulled the 15 deg / 2 cm initial poses onto the object: every frame labelled, within 1 cm
+    assert s["n_labelled"] == ann["frames_labelled"] == 12
+    assert ann["accuracy"]["median_add_m"] < 0.01
+    assert s["split"]["n_train"] == 8 and s["split"]["n_test"] == 4
     assert s["split"]["test_labels"] == "ground_truth"
-    assert 0.0 <= s["auc_before"] <= 100.0 and 0.0 <= s["auc_after"] <= 100.0
-    assert 0.0 <= s["icp_auc_before"] <= 100.0 and 0.0 <= s["icp_auc_after"] <= 100.0  # depth-ICP scores beside
+    # the AUCs are those of the errors each evaluation recorded on the 4 test frames
+    for when in ("before", "after"):
+        ev = out / f"eval_{when}" / "metrics.json"
+        n, auc = _eval_auc(str(ev))
+        assert n == 4 and auc == pytest.approx(s[f"auc_{when}"], abs=1e-9)
+        assert json.loads(ev.read_text())["checkpoint"] == (
+            s["champion"]["pose_checkpoint"] if when == "before" else str(out / "finetune" / "pose.pt"))
+    assert s["icp_auc_before"] is not None and s["icp_auc_after"] is not None  # depth-ICP scores beside
     saved = json.loads((out / "summary.json").read_text())
     assert saved["decision"] == s["decision"]
+    # the decision is the promotion rule applied to those AUCs, and the alias follows it
+    rule = registry.decide_promotion(s["auc_before"], s["auc_after"], _min_gain(tiny_yaml))
+    assert s["decision"] == {"promote": rule.promote, "reason": rule.reason}
     champ = registry.get_alias(pose_name)
     new_version = s["registered"][0]["version"]
-    if s["auc_after"] > s["auc_before"]:
-        assert s["decision"]["promote"] and champ.version == new_version
-    else:
-        assert not s["decision"]["promote"] and champ.version == start[pose_name] != new_version
+    assert new_version != start[pose_name]
+    assert champ.version == (new_version if rule.promote else start[pose_name])
     c = registry.client()
     tags = c.get_model_version(pose_name, str(new_version)).tags
-    assert tags["promotion"] in ("promoted", "refused") and tags["promotion_reason"] == s["decision"]["reason"]
+    assert tags["promotion"] == ("promoted" if rule.promote else "refused")
+    assert tags["promotion_reason"] == s["decision"]["reason"]
     parent = c.get_run(s["mlflow_parent_run_id"])
     assert parent.data.tags["prefect.flow_run_id"] == s["prefect_flow_run_id"]
     assert parent.data.tags["prefect.flow_run_url"].startswith("http")  # the UI link, not "None/..."
@@ -141,7 +167,8 @@ def test_round_end_to_end(bootstrapped: dict, tiny_yaml: Path, tmp_path: Path) -
     # step comes from the cache, the same label table is written, nothing new is registered.
     for n, v in start.items():
         registry.set_alias(n, v)
-    again = self_learning_round([str(scene)], models, "champion", cfg_path, str(out), init_poses=[init])
+    again = self_learning_round([str(scene)], models, "champion", cfg_path, str(out), camera_poses="device",
+                                init_poses=[init])
     assert again["label_versions"] == s["label_versions"]
     assert again["auc_after"] == s["auc_after"]
     assert again["registered"][0]["version"] == new_version and again["registered"][0]["reused"]
@@ -149,22 +176,85 @@ def test_round_end_to_end(bootstrapped: dict, tiny_yaml: Path, tmp_path: Path) -
     assert len(ann["cached_stages"]) == 8
 
 
+def _min_gain(tiny_yaml: Path) -> float:
+    from selfpose.config import load_config
+
+    return load_config(tiny_yaml).round.min_gain
+
+
+def _registered_versions(name: str) -> set[int]:
+    return {int(v.version) for v in registry.client().search_model_versions(f"name = '{name}'")}
+
+
 def test_round_with_too_few_labels_keeps_the_champion(bootstrapped: dict, tiny_yaml: Path, tmp_path: Path) -> None:
-    """The tiny champion cannot label the scene: the round ends with a refusal and its reasons."""
+    """Initial poses 0.5 m beside the object: every label disagrees with the observed depth,
+    so the annotation labels nothing and the round ends on the no-labels path: refused, its
+    reasons recorded, nothing fine-tuned or registered, the champion alias where it was."""
     from selfpose.flows.self_learning_round import self_learning_round
+    from selfpose.geometry import make_transform
 
     scene = _stage(bootstrapped, tiny_yaml, "stage2")
-    pose_name = registry.model_name("pose", [1])
-    before = registry.get_alias(pose_name).version
+    init = _init_poses(scene, tmp_path / "init.json", lambda T: make_transform(T[:3, :3], T[:3, 3] + [0.5, 0, 0]))
+    pose_name, det_name = registry.model_name("pose", [1]), registry.model_name("detector", [1])
+    before = {n: registry.get_alias(n).version for n in (pose_name, det_name)}
+    versions = {n: _registered_versions(n) for n in before}
+    out = tmp_path / "r2"
     s = self_learning_round([str(scene)], str(Path(bootstrapped["dataset"]) / "models"), "champion",
-                            str(tiny_yaml), str(tmp_path / "r2"))
-    if s["n_labelled"] >= 3:
-        pytest.skip("the tiny champion labelled this scene; the refusal path is not reached")
-    assert s["auc_after"] is None and not s["decision"]["promote"]
-    assert "too few to fine-tune" in s["decision"]["reason"]
-    assert registry.get_alias(pose_name).version == before
+                            str(tiny_yaml), str(out), camera_poses="device", init_poses=[str(init)])
+    ann = json.loads((out / "annotations" / "stage2" / "summary.json").read_text())
+    rejects = ann["label_quality"]["reject_reasons"]
+    assert ann["frames_labelled"] == 0 and sum(rejects.values()) == 12  # all 12 instances rejected
+    assert s["n_labelled"] == 0 and s["split"] is None and s["registered"] == []
+    assert s["auc_before"] is None and s["auc_after"] is None
+    top = ", ".join(f"{r} ({n})" for r, n in sorted(rejects.items(), key=lambda kv: -kv[1])[:3])
+    reason = (f"the annotation labelled only 0 frame(s) with the 'champion' models, too few to fine-tune; "
+              f"rejections: {top}")
+    assert s["decision"] == {"promote": False, "reason": reason}
+    assert json.loads((out / "summary.json").read_text())["decision"] == s["decision"]
+    assert not (out / "finetune").exists() and not (out / "eval_before").exists()
+    assert {n: registry.get_alias(n).version for n in before} == before
+    assert {n: _registered_versions(n) for n in before} == versions
     run = registry.client().get_run(s["mlflow_parent_run_id"])
-    assert run.data.tags["promotion"] == "refused"
+    assert run.data.tags["promotion"] == "refused" and run.data.tags["promotion_reason"] == reason
+    assert run.data.metrics["n_labelled"] == 0
+
+
+def test_round_on_wrong_labels_is_refused(bootstrapped: dict, tiny_yaml: Path, tmp_path: Path) -> None:
+    """Initial poses turned 180 deg about the object's vertical axis: the robot is nearly
+    symmetric under that turn, so ICP and the gates accept them, and the round fine-tunes on
+    labels about 0.45 m (ADD) wrong. Tested against ground truth the new version is no
+    better than the champion: it is registered, tagged refused, and the alias stays."""
+    from selfpose.flows.self_learning_round import self_learning_round
+    from selfpose.geometry import axis_angle_to_matrix, make_transform
+
+    scene = _stage(bootstrapped, tiny_yaml, "stage2")
+    flip = make_transform(axis_angle_to_matrix([0.0, 0.0, np.pi]), [0.0, 0.0, 0.0])
+    init = _init_poses(scene, tmp_path / "init.json", lambda T: T @ flip)
+    pose_name, det_name = registry.model_name("pose", [1]), registry.model_name("detector", [1])
+    before = {n: registry.get_alias(n).version for n in (pose_name, det_name)}
+    out = tmp_path / "r3"
+    s = self_learning_round([str(scene)], str(Path(bootstrapped["dataset"]) / "models"), "champion",
+                            str(tiny_yaml), str(out), camera_poses="device", init_poses=[str(init)])
+    ann = json.loads((out / "annotations" / "stage2" / "summary.json").read_text())
+    assert s["n_labelled"] == ann["frames_labelled"] >= 9  # the wrong labels passed the gates ...
+    assert ann["accuracy"]["median_add_m"] > 0.3 and ann["accuracy"]["share_add_below_2cm"] == 0.0  # ... wrong
+    assert s["split"]["test_labels"] == "ground_truth"
+    for when in ("before", "after"):
+        n, auc = _eval_auc(str(out / f"eval_{when}" / "metrics.json"))
+        assert n == s["split"]["n_test"] and auc == pytest.approx(s[f"auc_{when}"], abs=1e-9)
+    assert s["auc_after"] <= s["auc_before"]
+    b, a = s["auc_before"], s["auc_after"]
+    reason = f"test AUC did not improve enough: {b:.2f} -> {a:.2f} ({a - b:+.2f} <= {_min_gain(tiny_yaml):.2f})"
+    assert s["decision"] == {"promote": False, "reason": reason}
+    new = s["registered"][0]
+    assert new["name"] == pose_name and not new["reused"] and int(new["version"]) != before[pose_name]
+    tags = registry.client().get_model_version(pose_name, str(new["version"])).tags
+    assert tags["promotion"] == "refused" and tags["promotion_reason"] == reason
+    for extra in s["registered"][1:]:  # a fine-tuned detector, if the config fine-tunes it, is refused too
+        assert registry.client().get_model_version(extra["name"], str(extra["version"])).tags["promotion"] == "refused"
+    assert {n: registry.get_alias(n).version for n in before} == before
+    run = registry.client().get_run(s["mlflow_parent_run_id"])
+    assert run.data.tags["promotion"] == "refused" and run.data.tags["promotion_reason"] == reason
 
 
 def test_deleted_outputs_are_recomputed_not_trusted_from_the_cache(bootstrapped: dict, tiny_yaml: Path) -> None:
@@ -181,8 +271,8 @@ def test_deleted_outputs_are_recomputed_not_trusted_from_the_cache(bootstrapped:
 
 
 def test_finetune_config_takes_the_rounds_epochs_lr_and_weight_average() -> None:
-    from selfpose.flows.self_learning_round import finetune_config
     from selfpose.config import named_config
+    from selfpose.flows.self_learning_round import finetune_config
 
     cfg = named_config("default")
     ft = finetune_config(cfg).pose.train
