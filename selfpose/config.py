@@ -266,6 +266,65 @@ class AnnotateConfig(Strict):
         return self
 
 
+class CompositeStageConfig(Strict):
+    """One stage composited into a real capture: which of its frames, in which order, where
+    the object stands and how it is lit."""
+
+    name: str
+    first_frame: int = Field(ge=0, description="position in the capture's frame list (0: its first) of the stage's first frame")
+    n_frames: int = Field(gt=0)
+    reverse: bool = Field(False, description="walk the capture backwards from first_frame")
+    seed: int = Field(0, description="placement (position, yaw) and noise draws")
+    surface: int = Field(0, ge=0, description="which horizontal patch holds the object, by how well the stage's "
+                         "views see a placement on it (0: the best)")
+    exposure: float = Field(1.0, gt=0, description="gain on the whole composited colour image: the stage's light level")
+    appearance: AppearanceConfig = AppearanceConfig()
+
+
+class CompositeConfig(Strict):
+    """Captured stages composited into a real RGB-D capture (``selfpose synth --backgrounds``):
+    the capture gives the camera path, colour, depth noise and clutter; the models are
+    rendered standing on a real horizontal surface; lengths in metres."""
+
+    downscale: int = Field(2, ge=1, le=4, description="real frames shrink by this factor, K scaled (2: 640x480 -> 320x240)")
+    object_scale: float = Field(1.0, gt=0, description="models are scaled by this and written so to DATASET/models "
+                                "(diameter too); 1: true size")
+    depth_scale_m: float = Field(0.001, gt=0, description="metres per written depth PNG unit")
+    fusion_every: int = Field(5, ge=1, description="every this-th capture frame is fused into the scene cloud")
+    fusion_stride_px: int = Field(4, ge=1, description="pixel stride of the fused depth")
+    fusion_voxel_m: float = Field(0.02, gt=0, description="voxel of the fused scene cloud")
+    fusion_max_depth_m: float = Field(3.0, gt=0, description="depth beyond this is not fused")
+    plane_distance_m: float = Field(0.015, gt=0, description="RANSAC inlier distance of the support planes")
+    max_planes: int = Field(8, ge=1, description="planar patches searched for")
+    plane_min_points: int = Field(200, ge=3, description="smaller patches are ignored")
+    plane_cluster_m: float = Field(0.05, gt=0, description="patch connectivity radius (DBSCAN)")
+    max_tilt_deg: float = Field(15.0, ge=0, le=90, description="support patches: normal within this of the estimated up")
+    cell_m: float = Field(0.02, gt=0, description="grid cell of the free-area search on a patch")
+    clearance_m: float = Field(0.02, gt=0, description="points less high above the patch are surface, higher ones clutter")
+    placement_views: int = Field(40, ge=1, description="views of a stage sampled to score placements")
+    placement_slack: float = Field(0.1, ge=0, le=1, description="placement drawn among those within this share of the "
+                                   "best-seen one (and away from earlier stages' placements)")
+    view_margin_px: float = Field(4.0, ge=0, description="a well-seen placement lies this far inside the image")
+    occlusion_tolerance_m: float = Field(0.02, gt=0, description="real depth nearer than the rendered object by more "
+                                         "than this hides it (missing real depth never does)")
+    fit_noise: bool = Field(True, description="fit the noise model's axial_base_m to the real depth on the support plane")
+    noise_band_m: float = Field(0.03, gt=0, description="real points this close to the support plane measure its noise")
+    grey_reference: float = Field(0.35, gt=0, le=1, description="mean linear brightness of the surroundings that counts "
+                                  "as light 1 for the rendered object")
+    color_balance: float = Field(0.5, ge=0, le=1, description="share of the surroundings' colour cast given to the object")
+    light_ring_px: int = Field(12, ge=1, description="the light is estimated in this ring around the object's box")
+    stages: list[CompositeStageConfig] = Field(
+        default_factory=lambda: [
+            CompositeStageConfig(name="stage1", first_frame=0, n_frames=389, seed=1, exposure=0.7,
+                                 appearance=AppearanceConfig(light_intensity=0.6)),
+            CompositeStageConfig(name="stage2", first_frame=85, n_frames=415, seed=2, exposure=1.3,
+                                 appearance=AppearanceConfig(light_intensity=1.4, hue_shift_deg=-6.0)),
+            CompositeStageConfig(name="stage3", first_frame=499, n_frames=429, reverse=True, seed=3,
+                                 appearance=AppearanceConfig(light_intensity=0.9, hue_shift_deg=8.0, specular=0.2)),
+        ]
+    )
+
+
 class SimConfig(Strict):
     """Everything the simulator (``selfpose synth``) needs."""
 
@@ -279,6 +338,7 @@ class SimConfig(Strict):
             StageConfig(name="stage3", n_frames=429, seed=3, appearance=AppearanceConfig(light_intensity=0.9)),
         ]
     )
+    composite: CompositeConfig = CompositeConfig()
     physics_steps: int = Field(1500, gt=0, description="MuJoCo steps (2 ms) to let objects settle")
     write_workers: int = Field(2, ge=1, description="threads writing PNGs")
 

@@ -24,8 +24,17 @@ def synth(
         None, "--contact-sheet", help="also write the contact sheet PNG here (always DATASET/contact_sheet.png)"
     ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="show progress bars"),
+    backgrounds: Path | None = typer.Option(
+        None, "--backgrounds", help="real RGB-D capture (BOP scene with camera poses, or a raw 7-Scenes folder): "
+        "the stages (sim.composite.stages) are composited into its frames instead of simulated"
+    ),
 ) -> None:
-    """Simulate the dataset: DATASET/models, DATASET/scenes/{sim_NNNN,stageK}, DATASET/tables/frames."""
+    """Simulate the dataset: DATASET/models, DATASET/scenes/{sim_NNNN,stageK}, DATASET/tables/frames.
+
+    With --backgrounds, the stages are the capture's frames with the models rendered into
+    them on a real surface (sim.composite; models scaled by sim.composite.object_scale)."""
+    if backgrounds is not None:
+        return _composite(out, config, models, stages, train, contact_sheet_path, progress, backgrounds)
     from threadpoolctl import threadpool_limits
 
     from selfpose.io.files import atomic_write_bytes
@@ -53,3 +62,33 @@ def synth(
         f"wrote {frames.num_rows} frames in {len(scene_ids)} scenes to {out} "
         f"({seconds:.1f} s, {frames.num_rows / max(seconds, 1e-9):.1f} frames/s); frames table {ref.path}"
     )
+
+
+def _composite(out: Path, config: Path | None, models: Path | None, stages: bool, train: bool,
+               contact_sheet_path: Path | None, progress: bool, backgrounds: Path) -> None:
+    """``synth --backgrounds``: training scenes simulated, stages composited into the capture."""
+    from threadpoolctl import threadpool_limits
+
+    from selfpose.io.files import atomic_write_bytes
+    from selfpose.sim.backgrounds import open_sequence
+    from selfpose.sim.composite import composite_contact_sheet, generate_composite_dataset
+
+    cfg = load_config(config)
+    open_sequence(backgrounds)  # validate the capture before anything is generated
+    if not stages:
+        cfg = cfg.model_copy(update={"sim": cfg.sim.model_copy(
+            update={"composite": cfg.sim.composite.model_copy(update={"stages": []})})})
+    t0 = time.perf_counter()
+    with threadpool_limits(1, "blas"):
+        ref = generate_composite_dataset(cfg, out, backgrounds, models, train=train, show_progress=progress)
+    seconds = time.perf_counter() - t0
+    import pyarrow.parquet as pq
+
+    frames = pq.read_table(ref.path)
+    dirs = [out / "scenes" / st.name for st in cfg.sim.composite.stages]
+    if dirs:
+        composite_contact_sheet(dirs, out / "contact_sheet.png")
+        if contact_sheet_path is not None:
+            atomic_write_bytes(contact_sheet_path, (out / "contact_sheet.png").read_bytes())
+    typer.echo(f"wrote {frames.num_rows} frames ({len(dirs)} composited stages) to {out} in {seconds:.1f} s; "
+               f"frames table {ref.path}")
