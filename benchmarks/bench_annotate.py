@@ -19,10 +19,10 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.common import markdown, write_results
+from selfpose.annotate.camera_track import read_reference_trajectory, track_accuracy
 from selfpose.annotate.collect import frame_rows, load_frame, run_collect
 from selfpose.annotate.pipeline import AnnotateInputs, run_annotation
 from selfpose.annotate.slam import estimate_camera_poses, frame_to_frame_track
-from selfpose.annotate.track import read_reference_trajectory, track_accuracy
 from selfpose.config import SimConfig, load_config
 from selfpose.geometry import perturb_pose
 from selfpose.io import bop

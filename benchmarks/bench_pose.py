@@ -1,4 +1,4 @@
-"""Learned models on the synthetic captured stages (DESIGN.md §7, paper §3.3 / Table 3).
+"""Learned models on the synthetic captured stages (docs/architecture.md §7, paper §3.3 / Table 3).
 
 - 6DPoseCNN vs the DenseFusion-style baseline, both trained on the same 80 % of the
   captured-stage frames (GT labels) and tested on the other 20 % (the paper: about 986 /
@@ -11,7 +11,7 @@
 
 ``python -m benchmarks.bench_pose [--dataset DIR] [--config FILE] [--max-frames N] [--epochs E R]``.
 Without ``--dataset`` the protocol's dataset is simulated first: the config's training
-scenes, and the captured stages of DESIGN.md §7 that ``bench_annotate`` uses
+scenes, and the captured stages of docs/architecture.md §7 that ``bench_annotate`` uses
 (``SimConfig().stages``: 389 / 415 / 429 frames), 986 train / 247 test frames. Without
 ``--config`` and ``--epochs`` the refiner trains 40 epochs (``default.yaml`` has 12, for
 the main job's minutes). Writes
@@ -32,6 +32,7 @@ import torch
 from benchmarks.common import RESULTS_DIR, markdown, write_results
 from selfpose.config import load_config
 from selfpose.io.models import load_models
+from selfpose.pose.checkpoint import POSE_FORMAT, PoseSystem, load_checkpoint
 from selfpose.pose.data import (
     PoseCropDataset,
     build_crop_items,
@@ -49,14 +50,11 @@ from selfpose.pose.evaluate import (
 )
 from selfpose.pose.inference import PoseEstimator
 from selfpose.pose.train import (
-    POSE_FORMAT,
-    PoseSystem,
     _predict_step,
-    load_checkpoint,
-    split_frames,
     train_detector,
     train_pose,
 )
+from selfpose.split import hold_out_frames
 
 PROTOCOL_REFINE_EPOCHS = 40
 
@@ -154,10 +152,10 @@ def main(argv: list[str] | None = None) -> None:
     sims = [s for s in scenes if s.startswith("sim_")]
     models = load_models(ds / "models")
     stage_frames = list(read_bop_frames(ds, stages, args.max_frames))
-    train_f, test_f = split_frames(stage_frames, 0.2, cfg.seed)
-    fit_f, val_f = split_frames(train_f, pc.train.val_fraction, cfg.seed + 1)
+    train_f, test_f = hold_out_frames(stage_frames, 0.2, cfg.seed)
+    fit_f, val_f = hold_out_frames(train_f, pc.train.val_fraction, cfg.seed + 1)
     sim_frames = list(read_bop_frames(ds, sims, args.max_frames))
-    sim_fit, sim_val = split_frames(sim_frames, pc.train.val_fraction, cfg.seed + 1)
+    sim_fit, sim_val = hold_out_frames(sim_frames, pc.train.val_fraction, cfg.seed + 1)
     print(f"stages {stages}: {len(train_f)} train / {len(test_f)} test frames; sim {sims}: {len(sim_frames)}", flush=True)
     out_dir = RESULTS_DIR / "pose"
     refiner = DepthRefiner.from_models_dir(ds / "models", cfg.annotate)

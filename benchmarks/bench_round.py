@@ -1,7 +1,7 @@
 """Self-learning rounds benchmark (issue 5): the paper's Tables 1-2 and the round's
 reproducibility and resumability, all through the real flows (Prefect + MLflow).
 
-Protocol (DESIGN.md §7), on ``$SELFPOSE_BENCH_CONFIG`` (default ``configs/default.yaml``):
+Protocol (docs/architecture.md §7), on ``$SELFPOSE_BENCH_CONFIG`` (default ``configs/default.yaml``):
 bootstrap on the simulation (round 0); round 1 annotates the second captured stage with the
 champion, fine-tunes on 2/3 of its pseudo-labels and tests on the other 1/3 against ground
 truth; round 2 does the same on the third stage, starting from round 1's champion.

@@ -1,4 +1,4 @@
-"""Pinhole camera (OpenCV convention, DESIGN.md §2): back-projection, projection, rays.
+"""Pinhole camera (OpenCV convention, docs/architecture.md §2): back-projection, projection, rays.
 
 Pixel (u, v) is the point (u, v) that K maps to: a pixel's centre has integer
 coordinates. Depth is z along the optical axis, metres.

@@ -1,4 +1,4 @@
-"""Errors for bad input: each names the file and the problem in one line (DESIGN.md §5)."""
+"""Errors for bad input: each names the file and the problem in one line (docs/architecture.md §5)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""SE(3) helpers in the ``T_a_b`` convention (DESIGN.md §2).
+"""SE(3) helpers in the ``T_a_b`` convention (docs/architecture.md §2).
 
 ``T_a_b`` is a (4, 4) float64 homogeneous transform that maps points of frame
 b into frame a: ``x_a = T_a_b @ x_b``. Rotations are (3, 3) float64, unit
@@ -151,7 +151,7 @@ def perturb_pose(
 
 
 def transform_to_list(T: ArrayLike) -> list[float]:
-    """Row-major list of 16 floats (the Parquet encoding of a transform, DESIGN.md §2)."""
+    """Row-major list of 16 floats (the Parquet encoding of a transform, docs/architecture.md §2)."""
     return [float(v) for v in np.asarray(T, dtype=np.float64).reshape(16)]
 
 

@@ -1,4 +1,4 @@
-"""Pose, box, mask and trajectory metrics (fixed definitions, DESIGN.md §6).
+"""Pose, box, mask and trajectory metrics (fixed definitions, docs/architecture.md §6).
 
 One metric per function, bop_toolkit style. Poses are (4, 4) float64 ``T_cam_obj``;
 model points are (N, 3) metres in the object frame; distances are metres.

@@ -1,6 +1,6 @@
 """CPU ray-cast rendering with Open3D's RaycastingScene, rays built from K.
 
-Rays go through pixel centres (u, v) the OpenCV/BOP way (DESIGN.md §2), not through
+Rays go through pixel centres (u, v) the OpenCV/BOP way (docs/architecture.md §2), not through
 (u + 0.5, v + 0.5) as ``create_rays_pinhole`` does. Each ray's camera-frame direction
 has z = 1, so the hit parameter ``t`` is the depth z in metres.
 """

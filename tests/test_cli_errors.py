@@ -1,5 +1,5 @@
 """The ``selfpose`` command line: every registered verb answers --help; usage errors and
-bad input end with one line on stderr and exit status 2 (DESIGN.md §5).
+bad input end with one line on stderr and exit status 2 (docs/architecture.md §5).
 
 Verbs are read from the typer app at test time, so verbs added later are covered too.
 """

@@ -1,4 +1,4 @@
-"""``selfpose import`` (DESIGN.md §5): captures in the layouts sensors and data sets ship
+"""``selfpose import`` (docs/architecture.md §5): captures in the layouts sensors and data sets ship
 become BOP scenes.
 
 Real data: the 7-Scenes kitchen frames 500-999 in ../shared/data (skipped where absent); a

@@ -1,4 +1,4 @@
-"""Metrics of DESIGN.md §6 against values worked out by hand, plus hypothesis properties."""
+"""Metrics of docs/architecture.md §6 against values worked out by hand, plus hypothesis properties."""
 
 from __future__ import annotations
 

@@ -12,7 +12,7 @@ from selfpose.geometry import perturb_pose
 from selfpose.io import bop
 from selfpose.metrics import add
 from selfpose.pose.depth_refine import DepthRefiner
-from selfpose.pose.inference import Prediction
+from selfpose.pose.inference import PoseEstimate
 
 CFG = AnnotateConfig(icp_model_points=8000)
 
@@ -37,7 +37,7 @@ def test_icp_brings_a_pose_10_degrees_off_within_1_cm(scene):
     for fid in sorted(bop.read_scene_camera(scene.scene_dir))[:3]:
         K, depth, gt, mask = _frame(scene, fid)
         T0 = perturb_pose(gt.T_cam_obj, rng, 10.0, 0.02)
-        out, why = refiner.refine(Prediction(1, T0, 0.9, mask, [0, 0, 1, 1]), depth, K)
+        out, why = refiner.refine(PoseEstimate(1, T0, 0.9, mask, [0, 0, 1, 1]), depth, K)
         assert why == ""
         assert add(T0, gt.T_cam_obj, pts) > 0.02
         assert add(out.T_cam_obj, gt.T_cam_obj, pts) < 0.01  # one 160x144 view at 1.5 m
@@ -46,9 +46,9 @@ def test_icp_brings_a_pose_10_degrees_off_within_1_cm(scene):
 def test_an_empty_mask_keeps_the_network_pose_with_the_reason(scene):
     refiner = DepthRefiner(prepare_models(scene.models_dir, CFG.icp_model_points), CFG)
     K, depth, gt, mask = _frame(scene, sorted(bop.read_scene_camera(scene.scene_dir))[0])
-    pred = Prediction(1, gt.T_cam_obj, 0.9, np.zeros_like(mask), [0, 0, 1, 1])
+    pred = PoseEstimate(1, gt.T_cam_obj, 0.9, np.zeros_like(mask), [0, 0, 1, 1])
     out, why = refiner.refine(pred, depth, K)
     assert "too few" in why
     assert np.array_equal(out.T_cam_obj, gt.T_cam_obj)
-    other, why2 = refiner.refine(Prediction(7, gt.T_cam_obj, 0.9, mask, [0, 0, 1, 1]), depth, K)
+    other, why2 = refiner.refine(PoseEstimate(7, gt.T_cam_obj, 0.9, mask, [0, 0, 1, 1]), depth, K)
     assert "no model" in why2 and other is not None

@@ -7,15 +7,11 @@ import torch
 
 from selfpose.config import DetectorConfig, named_config
 from selfpose.metrics import box_iou
+from selfpose.pose.checkpoint import detector_from_checkpoint, load_checkpoint
 from selfpose.pose.data import build_detection_items
 from selfpose.pose.detector import average_precision, detector_targets
 from selfpose.pose.toydata import render_toy_frames
-from selfpose.pose.train import (
-    detector_from_checkpoint,
-    evaluate_detector,
-    load_checkpoint,
-    train_detector,
-)
+from selfpose.pose.train import evaluate_detector, train_detector
 
 torch.set_num_threads(1)
 
@@ -49,4 +45,4 @@ def test_detector_finds_the_object_in_held_out_frames(tmp_path):
     from selfpose.pose.detector import decode_detections, prepare_images
 
     dets = decode_detections(det(prepare_images([test[0].rgb])), cfg, [1], 1.0)[0]
-    assert dets and dets[0].obj_id == 1 and box_iou(dets[0].box, test[0].instances[0].box) > 0.5
+    assert dets and dets[0].obj_id == 1 and box_iou(dets[0].bbox, test[0].instances[0].box) > 0.5

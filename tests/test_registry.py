@@ -11,7 +11,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from selfpose import registry
-from selfpose.split import split_frames
+from selfpose.split import split_train_test
 
 
 def test_decide_promotion_refuses_a_worse_or_equal_model() -> None:
@@ -53,9 +53,9 @@ def test_checkpoint_register_and_alias_round_trip(mlflow_uri: str) -> None:
 @pytest.mark.parametrize("n", [1, 2, 3, 10, 31])
 def test_split_is_two_thirds_seeded_and_disjoint(n: int) -> None:
     keys = [("s", i) for i in range(n)]
-    train, test = split_frames(keys, seed=3)
+    train, test = split_train_test(keys, seed=3)
     assert len(train) == round(n * 2 / 3) and not set(train) & set(test)
     assert sorted(train + test) == keys
-    assert split_frames(list(reversed(keys)), seed=3) == (train, test)
+    assert split_train_test(list(reversed(keys)), seed=3) == (train, test)
     if n >= 10:
-        assert split_frames(keys, seed=4) != (train, test)
+        assert split_train_test(keys, seed=4) != (train, test)

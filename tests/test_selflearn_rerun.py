@@ -31,6 +31,14 @@ def test_round_flow_module_does_not_load_torch() -> None:
     assert _loaded_after("import selfpose.flows.self_learning_round", ("torch", "matplotlib", "mujoco")) == []
 
 
+def test_inference_evaluation_and_depth_refinement_never_import_training() -> None:
+    """Checkpoints load through selfpose.pose.checkpoint: none of these loads selfpose.pose.train."""
+    for m in ("selfpose.pose.inference", "selfpose.pose.evaluate", "selfpose.pose.depth_refine",
+              "selfpose.selflearn.champion"):
+        assert _loaded_after(f"import {m}", ("selfpose.pose.train",)) == [], m
+    assert _loaded_after("import selfpose.pose.inference", ("selfpose.pose.checkpoint",)) == ["selfpose.pose.checkpoint"]
+
+
 def test_scene_token_follows_the_json_files_and_the_image_sizes(tmp_path: Path) -> None:
     from selfpose.tasks.caching import scene_token
 
@@ -50,9 +58,9 @@ def test_champion_checkpoint_is_copied_as_logged_and_left_alone_when_unchanged(m
     import torch
 
     from selfpose import registry
-    from selfpose.selflearn import tracking
+    from selfpose.selflearn import mlflow_log
 
-    run = tracking.start_run("test-rerun", "ckpt")
+    run = mlflow_log.start_run("test-rerun", "ckpt")
     ckpt = {"state_dict": {"w": torch.arange(6.0)}, "config": {"a": 1}}
     uri = registry.log_checkpoint(run, ckpt, "pose_checkpoint")
     dst = registry.download_checkpoint(uri, tmp_path / "pose.pt")
@@ -64,38 +72,38 @@ def test_champion_checkpoint_is_copied_as_logged_and_left_alone_when_unchanged(m
 
 def test_cached_step_links_to_the_run_that_logged_its_artifacts(mlflow_uri: str, tmp_path: Path) -> None:
     from selfpose.registry import client
-    from selfpose.selflearn import tracking
+    from selfpose.selflearn import mlflow_log
 
     f = tmp_path / "metrics.json"
     f.write_text('{"auc": 50.0}')
-    first = tracking.start_run("test-rerun", "evaluate")
-    assert tracking.log_step_artifacts(first, [str(f)], cached=False) == first
+    first = mlflow_log.start_run("test-rerun", "evaluate")
+    assert mlflow_log.log_step_artifacts(first, [str(f)], cached=False) == first
     c = client()
     assert [a.path for a in c.list_artifacts(first)] == ["metrics.json"]
 
-    again = tracking.start_run("test-rerun", "evaluate")  # the same step, its result from the cache
-    assert tracking.log_step_artifacts(again, [str(f)], cached=True) == first
+    again = mlflow_log.start_run("test-rerun", "evaluate")  # the same step, its result from the cache
+    assert mlflow_log.log_step_artifacts(again, [str(f)], cached=True) == first
     tags = c.get_run(again).data.tags
-    assert tags[tracking.CACHED_TAG] == "true" and tags[tracking.ARTIFACTS_RUN_TAG] == first
-    assert tags[tracking.ARTIFACTS_URI_TAG] == c.get_run(first).info.artifact_uri
-    assert first in tags[tracking.NOTE_TAG]
+    assert tags[mlflow_log.CACHED_TAG] == "true" and tags[mlflow_log.ARTIFACTS_RUN_TAG] == first
+    assert tags[mlflow_log.ARTIFACTS_URI_TAG] == c.get_run(first).info.artifact_uri
+    assert first in tags[mlflow_log.NOTE_TAG]
     assert c.list_artifacts(again) == []
 
     f.write_text('{"auc": 51.0}')  # written anew (the step ran again): uploaded, not linked
     os.utime(f, ns=(f.stat().st_atime_ns, f.stat().st_mtime_ns + 1_000_000))
-    third = tracking.start_run("test-rerun", "evaluate")
-    assert tracking.log_step_artifacts(third, [str(f)], cached=True) == third
+    third = mlflow_log.start_run("test-rerun", "evaluate")
+    assert mlflow_log.log_step_artifacts(third, [str(f)], cached=True) == third
     assert [a.path for a in c.list_artifacts(third)] == ["metrics.json"]
 
 
 def test_history_goes_in_one_batch_with_its_steps(mlflow_uri: str) -> None:
     from selfpose.registry import client
-    from selfpose.selflearn import tracking
+    from selfpose.selflearn import mlflow_log
 
-    run = tracking.start_run("test-rerun", "fine-tune")
+    run = mlflow_log.start_run("test-rerun", "fine-tune")
     history = {"posecnn": [{"epoch": e, "stage": "predict", "train_loss": 1.0 / (e + 1)} for e in range(3)]
                + [{"epoch": 0, "stage": "refine", "train_loss": 0.1}]}
-    tracking.log_run(run, metrics={"seconds": 2.0}, history=history)
+    mlflow_log.log_run(run, metrics={"seconds": 2.0}, history=history)
     hist = client().get_metric_history(run, "posecnn.train_loss")
     assert sorted((m.step, round(m.value, 4)) for m in hist) == [(0, 1.0), (1, 0.5), (2, 0.3333), (1000, 0.1)]
     assert client().get_run(run).data.metrics["seconds"] == 2.0

@@ -1,5 +1,6 @@
-"""The seven stages in order, without Prefect (the Prefect flow in ``selfpose/flows/annotate.py``
-calls the same ``run_*`` functions one task each)."""
+"""The seven stages in order, without Prefect: the plain runner of the stage graph
+(:data:`selfpose.annotate.stages.STAGES`, which the Prefect flow in ``selfpose/flows/annotate.py``
+runs as one cached task per stage)."""
 
 from __future__ import annotations
 
@@ -65,15 +66,9 @@ def run_annotation(
     """Stages 1-7 on one scene; writes labels, tables, fused cloud and summary.json into
     ``inputs.out_dir`` and returns the summary dict."""
     # the stages' modules (Open3D, SciPy, the renderer) load here, not with AnnotateInputs
-    from selfpose.annotate.boxes import run_boxes
-    from selfpose.annotate.collect import run_collect
-    from selfpose.annotate.fusion import run_fusion
-    from selfpose.annotate.icp import run_local_icp
-    from selfpose.annotate.initial_pose import run_initial_pose
-    from selfpose.annotate.labels import run_labels
     from selfpose.annotate.modelset import prepare_models
-    from selfpose.annotate.select import read_selection_file, run_select
-    from selfpose.annotate.slam import run_camera_poses
+    from selfpose.annotate.select import read_selection_file
+    from selfpose.annotate.stages import STAGES, StageContext, run_stage
     from selfpose.annotate.summary import build_summary, write_timings
     from selfpose.io.bop import read_scene_gt
 
@@ -82,35 +77,25 @@ def run_annotation(
     out, st = Path(inputs.out_dir), store_root(inputs.out_dir)
     models = prepare_models(inputs.models_dir, cfg.icp_model_points, cfg.seed)
     init = read_scene_gt(inputs.init_poses) if inputs.init_poses is not None else None
+    ctx = StageContext(cfg, st, out, inputs.scene_dir, inputs.boxes, inputs.selection, inputs.camera_poses,
+                       {"models": lambda: models, "init_poses": lambda: init, "detector": lambda: inputs.detector,
+                        "predictor": lambda: inputs.predictor,
+                        "manual": lambda: read_selection_file(inputs.selection) if inputs.selection else None})
     recs: list[StageRecord] = []
-
-    def step(name: str, frac: float, rec: StageRecord) -> StageRecord:
+    tables: dict[str, Path] = {}
+    for i, stage in enumerate(STAGES):
+        rec = run_stage(stage, ctx, tables)
         recs.append(rec)
+        tables |= {name: ref.path for name, ref in rec.tables.items()}
         if progress is not None:
-            progress(name, frac)
-        return rec
-
-    r1 = step("collect", 1 / 8, run_collect(inputs.scene_dir, st, cfg))
-    frames = r1.ref("frames").path
-    r2 = step("detect_boxes", 2 / 8, run_boxes(frames, st, cfg, models, boxes_file=inputs.boxes,
-                                                init_poses=init, detector=inputs.detector))
-    r3 = step("initial_pose", 3 / 8, run_initial_pose(frames, r2.ref("detections").path, st, cfg, models,
-                                                       init_poses=init, predictor=inputs.predictor))
-    preds = r3.ref("predictions").path
-    r4 = step("select", 4 / 8, run_select(preds, st, cfg, inputs.selection))
-    r5 = step("local_icp", 5 / 8, run_local_icp(frames, preds, r4.ref("selection").path, st, cfg, models))
-    r6a = step("camera_poses", 6 / 8, run_camera_poses(frames, st, cfg, inputs.camera_poses))
-    r6b = step("fusion", 7 / 8, run_fusion(frames, preds, r5.ref("local_icp").path,
-                                            r6a.ref("camera_poses").path, st, out, cfg, models))
-    r7 = step("labels", 1.0, run_labels(frames, r6b.ref("camera_poses_refined").path, r6b.ref("global_pose").path,
-                                         r5.ref("local_icp").path, st, out, cfg, models,
-                                         read_selection_file(inputs.selection) if inputs.selection else None))
+            progress(stage.name, (i + 1) / len(STAGES))
+    by_stage = {r.stage: r for r in recs}
     timings = write_timings(st, recs)
-    summary = build_summary(recs, r7.ref("labels").path, inputs.scene_dir, models,
+    summary = build_summary(recs, tables["labels"], inputs.scene_dir, models,
                             {"tables": {k: v.to_json() for r in recs for k, v in r.tables.items()}
                              | {"timings": timings.to_json()},
                              "wall_seconds": round(time.perf_counter() - t_start, 3),
-                             "camera_poses": r6a.extra.get("source"),
+                             "camera_poses": by_stage["camera_poses"].extra.get("source"),
                              "scene_dir": str(Path(inputs.scene_dir).resolve()),
                              "models_dir": str(Path(inputs.models_dir).resolve())})
     atomic_write_json(out / "summary.json", summary)

@@ -29,10 +29,10 @@ class Detection:
 
 
 @dataclass
-class Prediction:
+class PoseHypothesis:
     """One object pose hypothesis in a frame.
 
-    T_cam_obj: (4, 4) float64, metres, object -> camera (DESIGN.md §2).
+    T_cam_obj: (4, 4) float64, metres, object -> camera (docs/architecture.md §2).
     confidence: [0, 1].
     mask: (H, W) bool segmentation of the object's visible pixels, or None (then the stage
         derives it from the model rendered at ``T_cam_obj`` and the observed depth).
@@ -69,6 +69,6 @@ class PosePredictor(Protocol):
         depth_m: NDArray[np.float32],
         K: NDArray[np.float64],
         detections: Sequence[Detection] = (),
-    ) -> list[Prediction]:
+    ) -> list[PoseHypothesis]:
         """Pose hypotheses, at most one per detected instance."""
         ...

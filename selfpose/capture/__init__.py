@@ -1,5 +1,5 @@
 """Capture import (``selfpose import``): a recording in the layout a sensor or a data set
-ships becomes a BOP scene (DESIGN.md §3, §5).
+ships becomes a BOP scene (docs/architecture.md §3, §5).
 
 One module per source format (:mod:`.sevenscenes`, :mod:`.tum`, :mod:`.realsense`,
 :mod:`.azure`, :mod:`.folder`), each giving a :class:`~selfpose.capture.frames.Capture`;

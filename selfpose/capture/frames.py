@@ -4,7 +4,7 @@ frames, each a :class:`Frame` or a :class:`SkipFrame` with the reason it cannot 
 Frames: colour (Hc, Wc, 3) uint8 RGB in the colour camera; depth (H, W) uint16 in the
 capture's raw units (``depth_scale_m`` metres per unit, 0 = no reading) in the depth
 camera, whose K is the scene's; camera poses ``T_world_cam`` (4, 4) float64, metres,
-mapping depth-camera points into the world (DESIGN.md §2).
+mapping depth-camera points into the world (docs/architecture.md §2).
 """
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """Colour registered to depth: each depth pixel gets the colour the colour camera saw at
-the same 3-D point (OpenCV pinhole convention, DESIGN.md §2).
+the same 3-D point (OpenCV pinhole convention, docs/architecture.md §2).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Writing an opened :class:`~selfpose.capture.frames.Capture` as a BOP scene (DESIGN.md §3):
+"""Writing an opened :class:`~selfpose.capture.frames.Capture` as a BOP scene (docs/architecture.md §3):
 ``rgb/NNNNNN.png`` (or ``.jpg``), ``depth/NNNNNN.png`` (uint16, the capture's units),
 ``scene_camera.json`` (``cam_K`` row-wise, ``depth_scale`` mm per unit, ``cam_R_w2c``/
 ``cam_t_w2c`` in mm where the frame has a device pose) and ``import_report.json`` (what was

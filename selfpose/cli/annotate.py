@@ -1,5 +1,5 @@
 """``selfpose annotate``, ``selfpose track-camera`` and ``selfpose batch-annotate``
-(DESIGN.md §5): the annotation module as Prefect flow runs."""
+(docs/architecture.md §5): the annotation module as Prefect flow runs."""
 
 from __future__ import annotations
 

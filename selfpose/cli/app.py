@@ -1,7 +1,7 @@
 """``selfpose`` entry point: one typer app, one verb per module in this package.
 
 Bad input (:class:`selfpose.errors.InputError`) is printed as one line on stderr and
-the process exits with status 2 (DESIGN.md §5).
+the process exits with status 2 (docs/architecture.md §5).
 """
 
 from __future__ import annotations

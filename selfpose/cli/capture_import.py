@@ -1,4 +1,4 @@
-"""``selfpose import`` (DESIGN.md §5): a capture in the layout a sensor or a data set ships
+"""``selfpose import`` (docs/architecture.md §5): a capture in the layout a sensor or a data set ships
 becomes a BOP scene."""
 
 from __future__ import annotations

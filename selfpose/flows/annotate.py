@@ -1,4 +1,5 @@
-"""Prefect flow: annotate one BOP scene (stages 1-7 as cached tasks, DESIGN.md §1).
+"""Prefect flow: annotate one BOP scene (the stage graph of :mod:`selfpose.annotate.stages`,
+stages 1-7, as cached tasks; docs/architecture.md §1).
 
 Artifacts: a progress artifact updated after every stage that ran (a stage reused from the
 cache moves it with the next one, or at the end), and at the end a markdown artifact (the
@@ -20,19 +21,10 @@ from prefect.artifacts import (
 )
 
 from selfpose.annotate.records import StageRecord
+from selfpose.annotate.stages import STAGES
 from selfpose.config import AnnotateConfig, load_config
 from selfpose.io.files import atomic_write_json
-from selfpose.tasks.annotate import (
-    boxes_task,
-    camera_poses_task,
-    collect_task,
-    fusion_task,
-    initial_pose_task,
-    labels_task,
-    local_icp_task,
-    select_task,
-    summary_task,
-)
+from selfpose.tasks.annotate import STAGE_TASKS, summary_task
 from selfpose.tasks.caching import run_task
 
 
@@ -77,41 +69,25 @@ def annotate_flow(
                                            description=f"annotation of {scene_dir}")
     records: list[StageRecord] = []
     cached: list[str] = []
-    n_steps = 8
-
-    def run(t, **kw) -> StageRecord:
-        result, was_cached = run_task(t, lambda r: [v["path"] for v in r["tables"].values()], refresh_cache, **kw)
+    settings = {"scene_dir": scene_dir, "out_dir": out, "models_dir": models_dir,
+                "boxes_file": str(inputs.boxes) if inputs.boxes else None,
+                "init_poses_file": str(inputs.init_poses) if inputs.init_poses else None,
+                "selection_file": str(inputs.selection) if inputs.selection else None,
+                "pose_checkpoint": pose_checkpoint, "detector_checkpoint": detector_checkpoint, "source": source}
+    tables: dict[str, dict] = {}
+    for stage in STAGES:
+        result, was_cached = run_task(STAGE_TASKS[stage.name], lambda r: [v["path"] for v in r["tables"].values()],
+                                      refresh_cache, **{n: tables[n] for n in stage.inputs}, store_root=st, cfg=cfg,
+                                      **{k: settings[k] for k in stage.settings})
         rec = StageRecord.from_json(result)
         if was_cached:  # done at once: the progress moves with the next stage that runs, or at the end
             cached.append(rec.stage)
         records.append(rec)
-        if not was_cached or len(records) == n_steps:
-            update_progress_artifact(progress_id, progress=100.0 * len(records) / n_steps)
-        return rec
-
-    r1 = run(collect_task, scene_dir=scene_dir, store_root=st, cfg=cfg)
-    frames = r1.tables["frames"].to_json()
-    ip = str(inputs.init_poses) if inputs.init_poses else None
-    learned = {"pose_checkpoint": pose_checkpoint, "detector_checkpoint": detector_checkpoint}
-    r2 = run(boxes_task, frames=frames, store_root=st, cfg=cfg, models_dir=models_dir,
-             boxes_file=str(inputs.boxes) if inputs.boxes else None, init_poses_file=ip, **learned)
-    r3 = run(initial_pose_task, frames=frames, detections=r2.tables["detections"].to_json(), store_root=st,
-             cfg=cfg, models_dir=models_dir, init_poses_file=ip, **learned)
-    preds = r3.tables["predictions"].to_json()
-    r4 = run(select_task, predictions=preds, store_root=st, cfg=cfg,
-             selection_file=str(inputs.selection) if inputs.selection else None)
-    r5 = run(local_icp_task, frames=frames, predictions=preds, selection=r4.tables["selection"].to_json(),
-             store_root=st, cfg=cfg, models_dir=models_dir)
-    loc = r5.tables["local_icp"].to_json()
-    r6a = run(camera_poses_task, frames=frames, store_root=st, cfg=cfg, source=source)
-    cams = r6a.tables["camera_poses"].to_json()
-    r6b = run(fusion_task, frames=frames, predictions=preds, local_icp=loc, camera_poses=cams, store_root=st,
-              out_dir=out, cfg=cfg, models_dir=models_dir)
-    r7 = run(labels_task, frames=frames, camera_poses=r6b.tables["camera_poses_refined"].to_json(), global_pose=r6b.tables["global_pose"].to_json(),
-             local_icp=loc, store_root=st, out_dir=out, cfg=cfg, models_dir=models_dir,
-             selection_file=str(inputs.selection) if inputs.selection else None)
+        tables |= {name: ref.to_json() for name, ref in rec.tables.items()}
+        if not was_cached or len(records) == len(STAGES):
+            update_progress_artifact(progress_id, progress=100.0 * len(records) / len(STAGES))
     res, _ = run_task(summary_task, lambda r: [r["summary"]["tables"]["timings"]["path"]], refresh_cache,
-                      records=[r.to_json() for r in records], labels=r7.tables["labels"].to_json(),
+                      records=[r.to_json() for r in records], labels=tables["labels"],
                       scene_dir=scene_dir, models_dir=models_dir, store_root=st, extra={"camera_poses": source},
                       seed=cfg.seed)
     summary = {**res["summary"], "cached_stages": cached, "scene_dir": scene_dir, "models_dir": models_dir}

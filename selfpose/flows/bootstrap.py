@@ -13,12 +13,12 @@ from typing import Any
 
 from prefect import flow
 
-from selfpose.flows.links import link_runs
 from selfpose.config import load_config
+from selfpose.flows.links import link_runs
 from selfpose.io.files import atomic_write_json
 from selfpose.io.models import load_models_info
 from selfpose.registry import model_name
-from selfpose.selflearn.tracking import git_commit, log_run, start_run
+from selfpose.selflearn.mlflow_log import git_commit, log_run, start_run
 from selfpose.tasks.selflearn import (
     call,
     call_cached,

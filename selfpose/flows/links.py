@@ -8,7 +8,7 @@ from prefect.runtime import flow_run
 from prefect.settings import get_current_settings
 from prefect.utilities.urls import url_for
 
-from selfpose.selflearn.tracking import run_url, set_tags
+from selfpose.selflearn.mlflow_log import run_url, set_tags
 
 
 def flow_run_ui_url(flow_run_id: str) -> str:

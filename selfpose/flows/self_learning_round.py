@@ -11,7 +11,7 @@ the same parameters) without redoing the finished stages. MLflow: one parent run
 nested runs per step, run ids passed explicitly, logged from the flow itself (no task per
 log call). A step whose result came from the cache logs its params and metrics again and
 is tagged ``selfpose.cached``; its artifacts are not uploaded again but linked to the run
-that logged them (``selfpose.artifacts_run_id``, selflearn.tracking.log_step_artifacts).
+that logged them (``selfpose.artifacts_run_id``, selflearn.mlflow_log.log_step_artifacts).
 """
 
 from __future__ import annotations
@@ -25,13 +25,13 @@ from prefect import flow
 from prefect.artifacts import create_markdown_artifact
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from selfpose.flows.annotate import annotate_flow
-from selfpose.flows.links import link_runs
 from selfpose.config import SelfposeConfig, format_validation_error, load_config
 from selfpose.errors import InputError
+from selfpose.flows.annotate import annotate_flow
+from selfpose.flows.links import link_runs
 from selfpose.io.files import atomic_write_json
 from selfpose.io.models import load_models_info
-from selfpose.selflearn.tracking import git_commit, log_run, start_run
+from selfpose.selflearn.mlflow_log import git_commit, log_run, start_run
 from selfpose.tasks.selflearn import (
     call_cached,
     champion_task,

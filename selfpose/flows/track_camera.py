@@ -8,18 +8,18 @@ from typing import Any
 from prefect import flow
 from prefect.artifacts import create_markdown_artifact
 
-from selfpose.annotate.pipeline import store_root
-from selfpose.annotate.records import StageRecord
-from selfpose.annotate.track import (
+from selfpose.annotate.camera_track import (
     camera_track_from_table,
     read_reference_trajectory,
     track_accuracy,
     write_tracked_scene_camera,
 )
+from selfpose.annotate.pipeline import store_root
+from selfpose.annotate.records import StageRecord
 from selfpose.config import AnnotateConfig, load_config
 from selfpose.errors import InputError
 from selfpose.io.files import atomic_write_json
-from selfpose.tasks.annotate import camera_poses_task, collect_task
+from selfpose.tasks.annotate import STAGE_TASKS
 
 
 @flow(name="track-camera", validate_parameters=False)
@@ -31,9 +31,9 @@ def track_camera_flow(scene_dir: str, out_dir: str, config_path: str | None = No
     if not Path(scene_dir).is_dir():
         raise InputError(scene_dir, "scene directory not found")
     st = str(store_root(out_dir))
-    r1 = StageRecord.from_json(collect_task(scene_dir=str(Path(scene_dir).resolve()), store_root=st, cfg=cfg))
-    r6 = StageRecord.from_json(camera_poses_task(frames=r1.tables["frames"].to_json(), store_root=st, cfg=cfg,
-                                                 source=source))
+    r1 = StageRecord.from_json(STAGE_TASKS["collect"](scene_dir=str(Path(scene_dir).resolve()), store_root=st, cfg=cfg))
+    r6 = StageRecord.from_json(STAGE_TASKS["camera_poses"](frames=r1.tables["frames"].to_json(), store_root=st,
+                                                           cfg=cfg, source=source))
     track = camera_track_from_table(r6.tables["camera_poses"].path)
     write_tracked_scene_camera(r1.tables["frames"].path, track, out_dir, cfg)
     ref = read_reference_trajectory(scene_dir)

@@ -1,4 +1,4 @@
-"""BOP scene reader/writer (DESIGN.md §3).
+"""BOP scene reader/writer (docs/architecture.md §3).
 
 A scene folder holds ``rgb/NNNNNN.png``, ``depth/NNNNNN.png``, ``scene_camera.json``
 and optionally ``scene_gt.json``, ``scene_gt_info.json``, ``mask/`` and

@@ -1,6 +1,6 @@
 """Object models: BOP ``models/obj_NNNNNN.ply`` (millimetres on disk) and ``models_info.json``.
 
-In memory everything is metres (DESIGN.md §2): :func:`load_model` divides by 1000,
+In memory everything is metres (docs/architecture.md §2): :func:`load_model` divides by 1000,
 :func:`save_model` multiplies back.
 """
 

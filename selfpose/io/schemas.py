@@ -1,6 +1,6 @@
-"""Explicit Arrow schemas of the tables every stage writes (DESIGN.md §4).
+"""Explicit Arrow schemas of the tables every stage writes (docs/architecture.md §4).
 
-Transforms are fixed-size lists of 16 float64, row-major (DESIGN.md §2); boxes are
+Transforms are fixed-size lists of 16 float64, row-major (docs/architecture.md §2); boxes are
 [x, y, w, h] pixels as 4 float64.
 """
 

@@ -1,4 +1,4 @@
-"""Versioned Parquet artifact store (DESIGN.md §4).
+"""Versioned Parquet artifact store (docs/architecture.md §4).
 
 A table version is the sha256 of its content (schema + rows, Arrow IPC bytes), so
 equal content gives the same version and a version is never overwritten. Tables

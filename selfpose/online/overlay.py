@@ -2,7 +2,7 @@
 
 Given the object pose ``T_cam_obj`` (4, 4) and intrinsics K (3, 3), the guidance of
 :mod:`selfpose.online.guidance` (object-frame points, metres) is projected with the
-pinhole model (pixel centres at integer (u, v), DESIGN.md §2). The model is rendered at
+pinhole model (pixel centres at integer (u, v), docs/architecture.md §2). The model is rendered at
 the pose (:func:`selfpose.render.render_object_depth`) for its silhouette, its depth
 edges (a wireframe-like outline) and a depth test: a guidance point whose depth lies
 behind the rendered model surface at its pixel is hidden by the object itself and is

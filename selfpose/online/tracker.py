@@ -35,7 +35,8 @@ _REG = o3d.pipelines.registration
 
 @runtime_checkable
 class PosePrediction(Protocol):
-    """What a per-frame estimator returns per instance (``selfpose.pose`` Prediction fits)."""
+    """What a per-frame estimator returns per instance (``selfpose.pose.inference.PoseEstimate`` and
+    ``selfpose.online.registration.RegistrationPrediction`` fit)."""
 
     obj_id: int
     T_cam_obj: NDArray[np.float64]
@@ -169,7 +170,7 @@ def render_model_depth_at(
     geom: ModelGeometry, T_cam_obj: ArrayLike, K: ArrayLike, u: NDArray[np.int64], v: NDArray[np.int64]
 ) -> NDArray[np.float32]:
     """Model depth (metres along the optical axis, 0 = background) at pixels (u, v) (N,),
-    ray-cast in the object frame through pixel centres (DESIGN.md §2)."""
+    ray-cast in the object frame through pixel centres (docs/architecture.md §2)."""
     T_obj_cam = invert_transform(T_cam_obj)
     K = np.asarray(K, dtype=np.float64)
     d_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones(len(u))], axis=1)

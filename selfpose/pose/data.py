@@ -1,4 +1,4 @@
-"""Training and test data of the learned models, read from BOP scenes (DESIGN.md §3).
+"""Training and test data of the learned models, read from BOP scenes (docs/architecture.md §3).
 
 A :class:`Frame` is one RGB-D image with its GT instances. Pose samples are crops: the
 box (GT visible box, jittered in training, or a detector box) grown to a square, the RGB

@@ -19,12 +19,12 @@ from numpy.typing import NDArray
 from selfpose.annotate.icp import local_icp
 from selfpose.annotate.modelset import PreparedModel, prepare_models
 from selfpose.config import AnnotateConfig
-from selfpose.pose.inference import Prediction
+from selfpose.pose.inference import PoseEstimate
 
 
 @dataclass
 class DepthRefiner:
-    """ICP refinement of :class:`~selfpose.pose.inference.Prediction` poses.
+    """ICP refinement of :class:`~selfpose.pose.inference.PoseEstimate` poses.
 
     ``models``: prepared models (surface samples with normals, object frame, metres) by
     obj_id; ``cfg``: the ICP settings (``icp_*`` fields of the annotate config)."""
@@ -39,8 +39,8 @@ class DepthRefiner:
         return cls(prepare_models(models_dir, cfg.icp_model_points, cfg.seed), cfg)
 
     def refine(
-        self, pred: Prediction, depth_m: NDArray[np.float32], K: NDArray[np.float64]
-    ) -> tuple[Prediction, str]:
+        self, pred: PoseEstimate, depth_m: NDArray[np.float32], K: NDArray[np.float64]
+    ) -> tuple[PoseEstimate, str]:
         """(refined prediction, "" or why the network pose was kept).
 
         depth_m (H, W) float32 metres (0 = missing); K (3, 3). The mask is the prediction's."""

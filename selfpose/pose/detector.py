@@ -26,12 +26,12 @@ SUPPORTED_STRIDES = (8, 16)
 @dataclass
 class Detection:
     """One detected object: class index (into the detector's obj_ids), obj_id, score in (0, 1),
-    box [x, y, w, h] in pixels of the input image."""
+    bbox [x, y, w, h] in pixels of the input image."""
 
     class_index: int
     obj_id: int
     score: float
-    box: list[float]
+    bbox: list[float]
 
 
 class Detector(nn.Module):
@@ -237,12 +237,12 @@ def average_precision(
             n_gt += len(g)
             dc = [d for d in d_img if d.class_index == c]
             for b in g:
-                ious.append(max((box_iou(d.box, b) for d in dc), default=0.0))
+                ious.append(max((box_iou(d.bbox, b) for d in dc), default=0.0))
             used = [False] * len(g)
             for d in dc:
                 best, bi = 0.0, -1
                 for j, b in enumerate(g):
-                    iou = box_iou(d.box, b)
+                    iou = box_iou(d.bbox, b)
                     if iou > best and not used[j]:
                         best, bi = iou, j
                 tp = best >= iou_threshold

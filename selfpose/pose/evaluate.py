@@ -1,4 +1,4 @@
-"""Evaluation of the learned models with the fixed metrics (DESIGN.md §6) and the
+"""Evaluation of the learned models with the fixed metrics (docs/architecture.md §6) and the
 paper's plots: accuracy-threshold curves (Fig. 6) and loss curves (Fig. 4).
 
 A GT instance with no prediction of its object counts as missed (error = inf, which
@@ -112,12 +112,12 @@ def evaluate_pose(
                 rec.update(error_m=float("inf"), rot_err_deg=float("nan"), trans_err_m=float("nan"),
                            confidence=0.0, box_iou=0.0)
             else:
-                k, p = max(cand, key=lambda kp: metrics.box_iou(kp[1].box, inst.box) + 1e-3 * kp[1].score)
+                k, p = max(cand, key=lambda kp: metrics.box_iou(kp[1].bbox, inst.box) + 1e-3 * kp[1].score)
                 used.add(k)
                 rec.update(error_m=metrics.pose_error(p.T_cam_obj, inst.T_cam_obj, pts[inst.obj_id], sym),
                            rot_err_deg=metrics.rotation_error_deg(p.T_cam_obj, inst.T_cam_obj),
                            trans_err_m=metrics.translation_error(p.T_cam_obj, inst.T_cam_obj),
-                           confidence=p.confidence, box_iou=metrics.box_iou(p.box, inst.box))
+                           confidence=p.confidence, box_iou=metrics.box_iou(p.bbox, inst.box))
             if depth_refiner is not None:
                 if cand:
                     q, why = depth_refiner.refine(p, f.depth_m, f.K)

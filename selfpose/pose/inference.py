@@ -19,9 +19,7 @@ from scipy.ndimage import distance_transform_edt
 from selfpose.camera import project_points
 from selfpose.errors import InputError
 from selfpose.geometry import transform_points
-from selfpose.pose.data import Crop, make_crop
-from selfpose.pose.detector import Detection, Detector, decode_detections, prepare_images
-from selfpose.pose.train import (
+from selfpose.pose.checkpoint import (
     DETECTOR_FORMAT,
     POSE_FORMAT,
     PoseSystem,
@@ -29,20 +27,22 @@ from selfpose.pose.train import (
     load_checkpoint,
     pose_system_from_checkpoint,
 )
+from selfpose.pose.data import Crop, make_crop
+from selfpose.pose.detector import Detection, Detector, decode_detections, prepare_images
 
 
 @dataclass
-class Prediction:
+class PoseEstimate:
     """One object in a frame: ``T_cam_obj`` (4, 4) float64 m; confidence in (0, 1) (the pose
     head's); mask (H, W) bool (points segmented as target, filled to their pixel
-    neighbourhood); box [x, y, w, h] pixels (the detector's or the given one); score: the
+    neighbourhood); bbox [x, y, w, h] pixels (the detector's or the given one); score: the
     detector's score (1.0 for given boxes)."""
 
     obj_id: int
     T_cam_obj: NDArray[np.float64]
     confidence: float
     mask: NDArray[np.bool_]
-    box: list[float]
+    bbox: list[float]
     score: float = 1.0
 
 
@@ -181,7 +181,7 @@ class PoseEstimator:
         self, rgb: ArrayLike, depth_m: ArrayLike, K: ArrayLike,
         boxes: list[tuple[int, list[float]]] | None = None, refine: bool = True,
         masks: list[NDArray[np.bool_]] | None = None,
-    ) -> list[Prediction]:
+    ) -> list[PoseEstimate]:
         """Poses of the objects in one frame.
 
         rgb (H, W, 3) uint8; depth_m (H, W) float32 metres (0 = missing); K (3, 3).
@@ -189,13 +189,13 @@ class PoseEstimator:
         ``use_refiner``). ``boxes``: [(obj_id, [x, y, w, h])] to use instead of the detector. ``masks``: one
         (H, W) bool object mask per box, used by the DenseFusion-style baseline (which has
         no segmentation head; without masks it gates the box by depth), ignored by
-        6DPoseCNN. Crops with no depth point are dropped. One :class:`Prediction` per kept box."""
+        6DPoseCNN. Crops with no depth point are dropped. One :class:`PoseEstimate` per kept box."""
         rgb, depth, K = np.asarray(rgb), np.asarray(depth_m, dtype=np.float32), np.asarray(K, dtype=np.float64)
         _check_frame(rgb, depth, K)
         if masks is not None and (boxes is None or len(masks) != len(boxes)):
             raise InputError("masks", "give one mask per given box")
         if boxes is None:
-            cand = [(d.obj_id, d.box, d.score, None) for d in self.detect(rgb)]
+            cand = [(d.obj_id, d.bbox, d.score, None) for d in self.detect(rgb)]
         else:
             ms = masks if masks is not None else [None] * len(boxes)
             cand = [(int(o), list(map(float, b)), 1.0, m) for (o, b), m in zip(boxes, ms, strict=True)
@@ -214,13 +214,13 @@ class PoseEstimator:
         for i, (o, b, s) in enumerate(keep):
             n = len(crops[i].points)
             target = est["target"][i, :n].cpu().numpy()
-            preds.append(Prediction(o, est["T"][i].double().cpu().numpy(), float(est["conf"][i]),
+            preds.append(PoseEstimate(o, est["T"][i].double().cpu().numpy(), float(est["conf"][i]),
                                     self._mask_image(crops[i], target, depth), b, s))
         if self.system.kind == "posecnn" and refine and self.use_refiner:
             preds = [self._recrop(rgb, depth, K, p) for p in preds]
         return preds
 
-    def _recrop(self, rgb: NDArray, depth: NDArray, K: NDArray, pred: Prediction) -> Prediction:
+    def _recrop(self, rgb: NDArray, depth: NDArray, K: NDArray, pred: PoseEstimate) -> PoseEstimate:
         """``mcfg.recrop_iterations`` times: crop around the model projected at the current
         estimate (a box as tight as the labelled boxes the net trained on), with
         ``mcfg.recrop_points`` depth points, and run the segmentation and the refiner from
@@ -235,7 +235,7 @@ class PoseEstimator:
             q = self.refine(rgb, depth, K, pred.obj_id, pred.T_cam_obj, box=box, points=self.mcfg.recrop_points)
             if q is None:
                 break
-            pred = Prediction(pred.obj_id, q.T_cam_obj, q.confidence, q.mask, pred.box, pred.score)
+            pred = PoseEstimate(pred.obj_id, q.T_cam_obj, q.confidence, q.mask, pred.bbox, pred.score)
         return pred
 
     def box_from_pose(self, obj_id: int, T_cam_obj: ArrayLike, K: ArrayLike, shape: tuple[int, int]) -> list[float]:
@@ -256,7 +256,7 @@ class PoseEstimator:
     def refine(
         self, rgb: ArrayLike, depth_m: ArrayLike, K: ArrayLike, obj_id: int, T_init: ArrayLike,
         box: list[float] | None = None, iterations: int | None = None, points: int | None = None,
-    ) -> Prediction | None:
+    ) -> PoseEstimate | None:
         """Refine a given initial pose (tracking): crop around ``box`` (default: the model
         projected with T_init) with up to ``points`` depth points (default ``max_points``),
         segment with the pose net, run the refiner from T_init. None when the crop has no
@@ -278,4 +278,4 @@ class PoseEstimator:
         n = self.mcfg.refine_iterations if iterations is None else iterations
         T = self.system.refiner.iterate(batch["points"], out.colour, target, T0, batch["obj_index"], n)[-1] if n else T0
         t_np = target[0].cpu().numpy()
-        return Prediction(obj_id, T[0].double().cpu().numpy(), float(conf[0]), self._mask_image(crop, t_np, depth), box)
+        return PoseEstimate(obj_id, T[0].double().cpu().numpy(), float(conf[0]), self._mask_image(crop, t_np, depth), box)

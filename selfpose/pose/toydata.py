@@ -4,7 +4,7 @@ A coloured composite box object (a robot-like body, deck and wheels, asymmetric)
 floor, seen by random cameras around it, rendered with :class:`selfpose.render.SceneRenderer`
 and shaded by ``ambient + max(0, n . light)`` times the face colour. Frames can be held in
 memory (:func:`render_toy_frames`) or written as a BOP dataset (:func:`write_toy_dataset`)
-in the layout of DESIGN.md (models/, scenes/<scene_id>/ with GT, masks, gt_info).
+in the layout of docs/architecture.md §3 (models/, scenes/<scene_id>/ with GT, masks, gt_info).
 """
 
 from __future__ import annotations

@@ -7,19 +7,18 @@ augmentation a function of (seed, epoch). Variable point counts are handled by
 pad-and-mask (see :mod:`selfpose.pose.data`), so batches of crops with different
 point counts run as one step.
 
-Checkpoints are ``torch.save`` dicts: state_dicts, the model/train configs, obj_ids,
-data hashes, the history and the optimiser state (and the weight average, with
-``ema_decay``); the last one (``*.last.pt``) lets a run resume after an interruption at the
+Checkpoints (:mod:`selfpose.pose.checkpoint`) are ``torch.save`` dicts: state_dicts, the
+model/train configs, obj_ids, data hashes, the history and the optimiser state (and the
+weight average, with ``ema_decay``); the last one (``*.last.pt``) lets a run resume after an interruption at the
 next epoch. Each finished epoch is reported through an optional callback (MLflow logging
 hooks in there).
 """
 
 from __future__ import annotations
 
-import io
 import random
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -31,10 +30,15 @@ from torch.utils.data import DataLoader
 
 from selfpose.config import DetectorConfig, PoseModelConfig, TrainConfig
 from selfpose.errors import InputError
-from selfpose.io.files import atomic_write_bytes
-from selfpose.io.models import ObjectModel, surface_points
+from selfpose.io.models import ObjectModel
+from selfpose.pose.checkpoint import (
+    DETECTOR_FORMAT,
+    POSE_FORMAT,
+    PoseSystem,
+    load_checkpoint,
+    save_checkpoint,
+)
 from selfpose.pose.data import CropItem, DetectionItem, PoseCropDataset, collate_pose
-from selfpose.pose.densefusion import DenseFusionNet
 from selfpose.pose.detector import (
     Detection,
     Detector,
@@ -46,15 +50,10 @@ from selfpose.pose.detector import (
 from selfpose.pose.layers import masked_mean, perturb_poses
 from selfpose.pose.losses import pose_distance, pose_loss
 from selfpose.pose.posecnn import (
-    CorrespondenceRefiner,
-    PoseCNN6D,
-    PoseRefiner,
     select_pose,
     to_object_frame,
 )
-
-POSE_FORMAT = "selfpose-pose-v1"
-DETECTOR_FORMAT = "selfpose-detector-v1"
+from selfpose.split import hold_out_frames
 
 
 @dataclass
@@ -83,73 +82,6 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % (2**32))
     torch.manual_seed(seed)
-
-
-class PoseSystem(nn.Module):
-    """A pose net (6DPoseCNN or the DenseFusion-style baseline) and its refiner."""
-
-    def __init__(self, kind: str, mcfg: PoseModelConfig, obj_ids: list[int]) -> None:
-        super().__init__()
-        if kind not in ("posecnn", "densefusion"):
-            raise ValueError(f"unknown pose model kind {kind!r}")
-        self.kind, self.mcfg, self.obj_ids = kind, mcfg, list(obj_ids)
-        cls = PoseCNN6D if kind == "posecnn" else DenseFusionNet
-        self.net = cls(mcfg, len(obj_ids))
-        if kind == "posecnn" and mcfg.refiner == "correspondence":
-            self.refiner = CorrespondenceRefiner(mcfg.rgb_channels, mcfg.refine_dims, len(obj_ids),
-                                                 mcfg.refine_model_points, mcfg.refine_solver)
-        else:
-            self.refiner = PoseRefiner(mcfg.rgb_channels, mcfg.refine_dims, len(obj_ids))
-
-    def set_models(self, models: Mapping[int, ObjectModel]) -> None:
-        """Give a correspondence refiner its objects' surfaces (seeded samples with normals)."""
-        if isinstance(self.refiner, CorrespondenceRefiner):
-            for k, o in enumerate(self.obj_ids):
-                pts, nrm = surface_points(models[o], self.mcfg.refine_model_points, seed=o)
-                self.refiner.set_model(k, torch.from_numpy(pts), torch.from_numpy(nrm))
-
-    @torch.no_grad()
-    def estimate(self, batch: dict[str, torch.Tensor], refine: bool = True) -> dict[str, torch.Tensor]:
-        """Poses for a collated batch: T (B, 4, 4) (refined when ``refine``), T_init, conf (B,),
-        target (B, N) bool points labelled target."""
-        out = self.net(batch["rgb"], batch["points"], batch["pix"], batch["mask"], batch["obj_index"])
-        T0, conf, target = select_pose(out, batch["mask"], self.mcfg.seg_threshold, self.mcfg.pose_top_k)
-        T = T0
-        if refine and self.mcfg.refine_iterations > 0:
-            T = self.refiner.iterate(batch["points"], out.colour, target, T0, batch["obj_index"],
-                                     self.mcfg.refine_iterations)[-1]
-        return {"T": T, "T_init": T0, "conf": conf, "target": target}
-
-
-def _save(path: Path, obj: dict[str, Any]) -> Path:
-    buf = io.BytesIO()
-    torch.save(obj, buf)
-    return atomic_write_bytes(path, buf.getvalue())
-
-
-def load_checkpoint(path: str | Path, expected_format: str) -> dict[str, Any]:
-    """Load a checkpoint dict (CPU) and check its format; InputError otherwise."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "checkpoint not found")
-    try:
-        ck = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as err:  # noqa: BLE001 - any unpickling failure is bad input
-        raise InputError(path, f"not a readable torch checkpoint ({type(err).__name__})") from None
-    if not isinstance(ck, dict) or ck.get("format") != expected_format:
-        raise InputError(path, f"not a {expected_format} checkpoint")
-    return ck
-
-
-def pose_system_from_checkpoint(ck: dict[str, Any]) -> PoseSystem:
-    """Rebuild a :class:`PoseSystem` from a loaded pose checkpoint dict."""
-    # checkpoints written before the correspondence refiner have a regression refiner, and
-    # those before the point-to-plane solve a Kabsch one
-    mc = {"refiner": "regression", "refine_solver": "point_to_point", **ck["model_config"]}
-    sys_ = PoseSystem(ck["kind"], PoseModelConfig.model_validate(mc), ck["obj_ids"])
-    sys_.net.load_state_dict(ck["net"])
-    sys_.refiner.load_state_dict(ck["refiner"])
-    return sys_.eval()
 
 
 @torch.no_grad()
@@ -320,7 +252,7 @@ def train_pose(
             metrics = evaluate_crops(system, val_ds) if val_ds is not None else {}
             rep = EpochReport(kind, stage, epoch, total / max(n_seen, 1), metrics, secs, n_seen / max(secs, 1e-9))
             history.append(rep.to_dict())
-            _save(last_path, {**meta, "net": system.net.state_dict(), "refiner": system.refiner.state_dict(),
+            save_checkpoint(last_path, {**meta, "net": system.net.state_dict(), "refiner": system.refiner.state_dict(),
                               "optimizer": opt.state_dict(), "stage_index": si, "epoch": epoch,
                               "history": history, "torch_rng": torch.get_rng_state(),
                               "weight_average": avg.state_dict() if avg is not None else None})
@@ -329,7 +261,7 @@ def train_pose(
         start_epoch, opt_state, avg_state = 0, None, None
     for p in system.net.parameters():
         p.requires_grad_(True)
-    _save(out_path, {**meta, "net": system.net.state_dict(), "refiner": system.refiner.state_dict(),
+    save_checkpoint(out_path, {**meta, "net": system.net.state_dict(), "refiner": system.refiner.state_dict(),
                      "history": history, "use_refiner": refiner_helps(history)})
     return out_path
 
@@ -379,13 +311,6 @@ def _refine_step(system: PoseSystem, batch: dict[str, torch.Tensor], perturb_deg
             loss = loss + masked_mean((model_xyz - truth).norm(dim=-1), on, dim=(0, 1))
         losses.append(loss)
     return torch.stack(losses).mean()
-
-
-def detector_from_checkpoint(ck: dict[str, Any]) -> Detector:
-    """Rebuild a :class:`Detector` from a loaded detector checkpoint dict."""
-    det = Detector(DetectorConfig.model_validate(ck["config"]), ck["obj_ids"])
-    det.load_state_dict(ck["state_dict"])
-    return det.eval()
 
 
 @torch.no_grad()
@@ -465,11 +390,11 @@ def train_detector(
         metrics = evaluate_detector(det, val_items) if val_items else {}
         rep = EpochReport("detector", "detect", epoch, total / max(n_seen, 1), metrics, secs, n_seen / max(secs, 1e-9))
         history.append(rep.to_dict())
-        _save(last_path, {**meta, "state_dict": det.state_dict(), "optimizer": opt.state_dict(),
+        save_checkpoint(last_path, {**meta, "state_dict": det.state_dict(), "optimizer": opt.state_dict(),
                           "epoch": epoch, "history": history})
         if callback is not None:
             callback(rep)
-    _save(out_path, {**meta, "state_dict": det.state_dict(), "history": history})
+    save_checkpoint(out_path, {**meta, "state_dict": det.state_dict(), "history": history})
     return out_path
 
 
@@ -483,15 +408,6 @@ class TrainResult:
     n_train_frames: int
     n_val_frames: int
     seconds: float
-
-
-def split_frames(frames: list, val_fraction: float, seed: int) -> tuple[list, list]:
-    """Seeded random split of frames into (train, val); val gets round(n * val_fraction), at least 1 if n > 1."""
-    n = len(frames)
-    n_val = min(max(1 if n > 1 and val_fraction > 0 else 0, round(n * val_fraction)), max(n - 1, 0))
-    order = np.random.default_rng(seed).permutation(n)
-    val = set(order[:n_val].tolist())
-    return [f for i, f in enumerate(frames) if i not in val], [f for i, f in enumerate(frames) if i in val]
 
 
 def train_from_dataset(
@@ -531,7 +447,7 @@ def train_from_dataset(
     if val_scenes:
         train_frames, val_frames = frames, list(read_bop_frames(dataset_dir, val_scenes, pc.train.max_train_frames))
     else:
-        train_frames, val_frames = split_frames(frames, pc.train.val_fraction, pc.train.seed)
+        train_frames, val_frames = hold_out_frames(frames, pc.train.val_fraction, pc.train.seed)
     hashes = dataset_digest(dataset_dir, list(scenes) + list(val_scenes or []))
     obj_ids = sorted({i.obj_id for f in train_frames for i in f.instances if i.obj_id in models})
     if not obj_ids:

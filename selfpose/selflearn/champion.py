@@ -71,14 +71,14 @@ class LearnedAnnotator:
         """Detector boxes of one frame, as annotation detections."""
         from selfpose.annotate.protocols import Detection
 
-        return [Detection(d.obj_id, [float(v) for v in d.box], float(d.score)) for d in self.estimator.detect(rgb)]
+        return [Detection(d.obj_id, [float(v) for v in d.bbox], float(d.score)) for d in self.estimator.detect(rgb)]
 
     def predict(self, rgb, depth_m, K, detections=()):  # noqa: ANN001
         """Pose, confidence, mask and box per detection (the detector runs if none are given)."""
-        from selfpose.annotate.protocols import Prediction
+        from selfpose.annotate.protocols import PoseHypothesis
 
         boxes = [(d.obj_id, list(d.bbox)) for d in detections] if detections else None
         return [
-            Prediction(p.obj_id, p.T_cam_obj, float(p.confidence) * float(p.score), p.mask, list(p.box))
+            PoseHypothesis(p.obj_id, p.T_cam_obj, float(p.confidence) * float(p.score), p.mask, list(p.bbox))
             for p in self.estimator.predict(rgb, depth_m, K, boxes=boxes)
         ]

@@ -8,7 +8,7 @@ reads directly, without copying images:
 - ``ROUND/pseudo/models`` -> the models folder;
 - ``ROUND/pseudo/scenes/<scene>_train``: the pseudo-labels of the train frames;
 - ``ROUND/pseudo/scenes/<scene>_test``: the test frames, labelled with the scene's ground
-  truth when it has ``scene_gt.json`` (the benchmark protocol, DESIGN.md §7), else with the
+  truth when it has ``scene_gt.json`` (the benchmark protocol, docs/architecture.md §7), else with the
   pseudo-labels.
 
 Images and masks are symbolic links to the captured scene and to the annotation output.
@@ -26,7 +26,7 @@ import pyarrow as pa
 from selfpose.errors import InputError
 from selfpose.io.files import atomic_write_json, read_json
 from selfpose.io.store import TableRef, to_table, write_table
-from selfpose.split import split_frames
+from selfpose.split import split_train_test
 
 SPLIT = pa.schema([("scene_id", pa.string()), ("frame_id", pa.int64()), ("split", pa.string())])
 
@@ -100,7 +100,7 @@ def build_pseudo_dataset(
     keys = [(s.scene_id, f) for s in scenes for f in labelled_frames(s.labels_dir)]
     if len(keys) < 3:
         raise InputError(round_dir, f"only {len(keys)} pseudo-labelled frames: a round needs at least 3")
-    train, test = split_frames(keys, train_fraction, seed)
+    train, test = split_train_test(keys, train_fraction, seed)
     ds = round_dir / "pseudo"
     (ds / "scenes").mkdir(parents=True, exist_ok=True)
     _link(Path(models_dir).resolve(), ds / "models")

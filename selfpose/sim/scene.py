@@ -5,7 +5,7 @@ where MuJoCo dropped them, inside a textured room (floor at z = 0, walls), lit b
 directional key light. It is ray-cast once per view; the target-alone silhouette (BOP
 ``mask``) is ray-cast only inside the target's projected box.
 
-Dataset layout written (DESIGN.md "Dataset layout"): ``DATASET/models/``,
+Dataset layout written (BOP scenes, docs/architecture.md §3): ``DATASET/models/``,
 ``DATASET/scenes/<scene_id>/`` (BOP scene; ``groundtruth_camera_poses.json`` for stages)
 and ``DATASET/tables/frames/<version>.parquet`` (absolute image paths).
 """

@@ -1,7 +1,8 @@
-"""Prefect tasks of the annotation module: one per stage, each a thin wrapper over the
-library's ``run_*`` function (selfpose.annotate). Tasks take paths, table references
-(``{"name", "version", "path"}`` dicts) and the config section, and return a
-:class:`~selfpose.annotate.records.StageRecord` as a JSON dict, never arrays.
+"""Prefect tasks of the annotation module: one per stage of the declared stage graph
+(:data:`selfpose.annotate.stages.STAGES`), built from its declaration (:func:`stage_task`).
+Tasks take paths, table references (``{"name", "version", "path"}`` dicts) and the config
+section, and return a :class:`~selfpose.annotate.records.StageRecord` as a JSON dict,
+never arrays.
 
 Caching: the key of a stage is the sha256 of its name, the annotate code, the config
 section's digest and its inputs' content: the scene tree digest (collect), the versions of
@@ -12,9 +13,14 @@ reruns only the stages downstream of it. The run directory is part of the key, t
 
 from __future__ import annotations
 
-from prefect import task
+import inspect
+from pathlib import Path
+from typing import Any
+
+from prefect import Task, task
 
 from selfpose.annotate.records import StageRecord
+from selfpose.annotate.stages import SETTINGS, STAGES, Stage, StageContext, run_stage
 from selfpose.config import AnnotateConfig
 from selfpose.tasks.caching import content_cache_key
 
@@ -50,85 +56,57 @@ def _learned(pose_checkpoint: str | None, detector_checkpoint: str | None):
 STAGE = dict(cache_key_fn=stage_cache_key, persist_result=True, retries=0)
 
 
-@task(name="annotate-1-collect", **STAGE)
-def collect_task(scene_dir: str, store_root: str, cfg: AnnotateConfig) -> dict:
-    """Stage 1: frames table of the scene."""
-    from selfpose.annotate import collect
+def task_context(params: dict[str, Any]) -> StageContext:
+    """The :class:`StageContext` of a stage task from its parameters: models prepared from
+    ``models_dir``, initial poses read from ``init_poses_file``, the trained detector (when
+    neither initial poses nor a boxes file is given) and predictor (when no initial poses are
+    given) from the checkpoints, the manual override from ``selection_file``; each only when
+    the stage asks for it."""
+    cfg: AnnotateConfig = params["cfg"]
+    p = {k: params.get(k) for k in SETTINGS}
 
-    return collect.run_collect(scene_dir, store_root, cfg).to_json()
+    def path(k: str) -> Path | None:
+        return Path(p[k]) if p[k] else None
 
+    def manual():
+        from selfpose.annotate.select import read_selection_file
 
-@task(name="annotate-2-boxes", **STAGE)
-def boxes_task(frames: dict, store_root: str, cfg: AnnotateConfig, models_dir: str,
-               boxes_file: str | None = None, init_poses_file: str | None = None,
-               pose_checkpoint: str | None = None, detector_checkpoint: str | None = None) -> dict:
-    """Stage 2: detections from a boxes file, the trained detector or the initial poses."""
-    from selfpose.annotate import boxes
+        return read_selection_file(p["selection_file"]) if p["selection_file"] else None
 
-    learned = None if init_poses_file or boxes_file else _learned(pose_checkpoint, detector_checkpoint)
-    return boxes.run_boxes(frames["path"], store_root, cfg, _models(models_dir, cfg), boxes_file=boxes_file,
-                           init_poses=_init(init_poses_file), detector=learned).to_json()
-
-
-@task(name="annotate-3-initial-pose", **STAGE)
-def initial_pose_task(frames: dict, detections: dict, store_root: str, cfg: AnnotateConfig, models_dir: str,
-                      init_poses_file: str | None = None, pose_checkpoint: str | None = None,
-                      detector_checkpoint: str | None = None) -> dict:
-    """Stage 3: initial poses and masks (given, or from the trained 6DPoseCNN)."""
-    from selfpose.annotate import initial_pose
-
-    learned = None if init_poses_file else _learned(pose_checkpoint, detector_checkpoint)
-    return initial_pose.run_initial_pose(frames["path"], detections["path"], store_root, cfg,
-                                         _models(models_dir, cfg), init_poses=_init(init_poses_file),
-                                         predictor=learned).to_json()
+    resources = {
+        "models": lambda: _models(p["models_dir"], cfg),
+        "init_poses": lambda: _init(p["init_poses_file"]),
+        "detector": lambda: None if p["init_poses_file"] or p["boxes_file"]
+        else _learned(p["pose_checkpoint"], p["detector_checkpoint"]),
+        "predictor": lambda: None if p["init_poses_file"] else _learned(p["pose_checkpoint"], p["detector_checkpoint"]),
+        "manual": manual,
+    }
+    return StageContext(cfg, Path(params["store_root"]), path("out_dir"), path("scene_dir"), path("boxes_file"),
+                        path("selection_file"), p["source"], resources)
 
 
-@task(name="annotate-4-select", **STAGE)
-def select_task(predictions: dict, store_root: str, cfg: AnnotateConfig, selection_file: str | None = None) -> dict:
-    """Stage 4: automatic selection with the manual override."""
-    from selfpose.annotate import select
+def stage_task(stage: Stage) -> Task:
+    """The Prefect task of ``stage``, named ``stage.task_name``. Its parameters: the input
+    tables by name (``{"name", "version", "path"}`` dicts), ``store_root``, ``cfg`` and the
+    stage's settings (default None); it returns the stage's record as a JSON dict."""
 
-    return select.run_select(predictions["path"], store_root, cfg, selection_file).to_json()
+    def fn(**params: Any) -> dict:
+        tables = {name: params[name]["path"] for name in stage.inputs}
+        return run_stage(stage, task_context(params), tables).to_json()
 
-
-@task(name="annotate-5-local-icp", **STAGE)
-def local_icp_task(frames: dict, predictions: dict, selection: dict, store_root: str, cfg: AnnotateConfig,
-                   models_dir: str) -> dict:
-    """Stage 5: local ICP (Eq. 1)."""
-    from selfpose.annotate import icp
-
-    return icp.run_local_icp(frames["path"], predictions["path"], selection["path"], store_root, cfg,
-                             _models(models_dir, cfg)).to_json()
-
-
-@task(name="annotate-6a-camera-poses", **STAGE)
-def camera_poses_task(frames: dict, store_root: str, cfg: AnnotateConfig, source: str) -> dict:
-    """Stage 6a: camera poses (device or SLAM), refined against the scene map."""
-    from selfpose.annotate import slam
-
-    return slam.run_camera_poses(frames["path"], store_root, cfg, source).to_json()
+    P = inspect.Parameter
+    fn.__signature__ = inspect.Signature(  # type: ignore[attr-defined]
+        [P(n, P.KEYWORD_ONLY, annotation=dict) for n in stage.inputs]
+        + [P("store_root", P.KEYWORD_ONLY, annotation=str), P("cfg", P.KEYWORD_ONLY, annotation=AnnotateConfig)]
+        + [P(n, P.KEYWORD_ONLY, default=None, annotation=str | None) for n in stage.settings],
+        return_annotation=dict)
+    fn.__name__ = fn.__qualname__ = f"{stage.name}_task"
+    fn.__doc__ = stage.doc
+    return task(name=stage.task_name, **STAGE)(fn)
 
 
-@task(name="annotate-6b-fusion", **STAGE)
-def fusion_task(frames: dict, predictions: dict, local_icp: dict, camera_poses: dict, store_root: str,
-                out_dir: str, cfg: AnnotateConfig, models_dir: str) -> dict:
-    """Stage 6b: fused cloud and global pose (Eq. 2)."""
-    from selfpose.annotate import fusion
-
-    return fusion.run_fusion(frames["path"], predictions["path"], local_icp["path"], camera_poses["path"],
-                             store_root, out_dir, cfg, _models(models_dir, cfg)).to_json()
-
-
-@task(name="annotate-7-labels", **STAGE)
-def labels_task(frames: dict, camera_poses: dict, global_pose: dict, local_icp: dict, store_root: str,
-                out_dir: str, cfg: AnnotateConfig, models_dir: str, selection_file: str | None = None) -> dict:
-    """Stage 7: per-view labels (Eq. 3) and the BOP label files; the manual selection file's
-    ``false`` entries withhold their labels."""
-    from selfpose.annotate import labels, select
-
-    manual = select.read_selection_file(selection_file) if selection_file else None
-    return labels.run_labels(frames["path"], camera_poses["path"], global_pose["path"], local_icp["path"],
-                             store_root, out_dir, cfg, _models(models_dir, cfg), manual).to_json()
+STAGE_TASKS: dict[str, Task] = {s.name: stage_task(s) for s in STAGES}
+"""One cached task per stage of :data:`~selfpose.annotate.stages.STAGES`, by stage name."""
 
 
 @task(name="annotate-summary", cache_key_fn=content_cache_key(dirs={"scene_dir", "models_dir"}), persist_result=True, retries=0)

@@ -4,7 +4,7 @@ build the pseudo-labelled dataset, and the MLflow registry side (champion, regis
 Heavy tasks are cached on input content (tasks.caching) with persisted results, so a
 re-run of a finished round, or a resumed one, redoes nothing that finished. The registry
 tasks (resolve the champion, register, promote) are never cached. Logging into MLflow runs
-is no task: the flows call :mod:`selfpose.selflearn.tracking` directly, by explicit run id
+is no task: the flows call :mod:`selfpose.selflearn.mlflow_log` directly, by explicit run id
 (each task run costs the Prefect server about 25 ms of CPU, and a round logs 18 times).
 """
 
@@ -20,7 +20,7 @@ from prefect.context import TaskRunContext
 from selfpose import registry
 from selfpose.config import SelfposeConfig
 from selfpose.io.files import file_digest
-from selfpose.selflearn import tracking
+from selfpose.selflearn import mlflow_log
 from selfpose.selflearn.pseudo import AnnotatedScene, build_pseudo_dataset
 from selfpose.tasks.caching import content_cache_key, scene_token
 
@@ -146,7 +146,7 @@ def promote_task(versions: list[dict], champion_auc: float | None, candidate_auc
         registry.tag_version(ref, {"promotion": "promoted" if d.promote else "refused", "promotion_reason": d.reason})
         if d.promote:
             registry.set_alias(v["name"], int(v["version"]))
-    tracking.set_tags(run_id, {"promotion": "promoted" if d.promote else "refused", "promotion_reason": d.reason})
+    mlflow_log.set_tags(run_id, {"promotion": "promoted" if d.promote else "refused", "promotion_reason": d.reason})
     return {"promote": d.promote, "reason": d.reason}
 
 
