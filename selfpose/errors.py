@@ -15,3 +15,6 @@ class InputError(Exception):
         self.source = str(source)
         self.problem = problem
         super().__init__(f"{self.source}: {problem}")
+
+    def __reduce__(self):  # picklable with its two arguments: it crosses processes (Dask workers, Prefect results)
+        return type(self), (self.source, self.problem)

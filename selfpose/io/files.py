@@ -21,17 +21,45 @@ from numpy.typing import NDArray
 from selfpose.errors import InputError
 
 
+class WriteError(InputError, OSError):
+    """A file could not be written (a full disk, a file size limit, no permission): names the
+    file and the reason in one line. Nothing was written to the file and what it held before
+    is kept. An :class:`InputError` (the command line prints it and exits 2) and an OSError."""
+
+    def __init__(self, path: str | Path, err: OSError) -> None:
+        super().__init__(path, f"could not write the file: {err.strerror or err} (errno {err.errno}); "
+                               "nothing was written to it and what was there before is kept")
+        self.errno, self.strerror, self.filename = err.errno, err.strerror, str(path)
+
+    def __str__(self) -> str:
+        return f"{self.source}: {self.problem}"
+
+    def __reduce__(self):  # picklable (Prefect results, Dask workers) despite the two-argument __init__
+        return _write_error, (self.filename, self.errno, self.strerror)
+
+
+def _write_error(path: str, errno: int | None, strerror: str | None) -> WriteError:
+    return WriteError(path, OSError(errno, strerror))
+
+
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
-    """Write ``data`` to ``path`` atomically (temp file + ``os.replace``); returns the path."""
+    """Write ``data`` to ``path`` atomically (temp file + ``os.replace``); returns the path.
+
+    A failed write (e.g. the disk is full) removes the temporary file and raises
+    :class:`WriteError` naming ``path``; a file already at ``path`` is left as it was."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    tmp = None
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
         with os.fdopen(fd, "wb") as f:
             f.write(data)
         os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+    except BaseException as err:
+        if tmp is not None:
+            Path(tmp).unlink(missing_ok=True)
+        if isinstance(err, OSError) and not isinstance(err, WriteError):
+            raise WriteError(path, err) from err
         raise
     return path
 

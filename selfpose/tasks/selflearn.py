@@ -11,6 +11,8 @@ is no task: the flows call :mod:`selfpose.selflearn.mlflow_log` directly, by exp
 from __future__ import annotations
 
 import hashlib
+import os
+import signal
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +27,17 @@ from selfpose.selflearn.pseudo import AnnotatedScene, build_pseudo_dataset
 from selfpose.tasks.caching import content_cache_key, scene_token
 
 HEAVY = dict(persist_result=True, retries=0)
+
+
+def fault_point(step: str) -> None:
+    """Test hook of the fault tests (tests/test_faults_round_kill.py): when the environment
+    variable ``SELFPOSE_FAULT_AT`` names ``step``, the process kills itself here with SIGKILL,
+    as a crash or a ``kill -9`` at exactly that point would. Unset (outside those tests) it
+    does nothing. Steps: ``register:uploaded`` (a checkpoint's artifacts are logged, its
+    version not created yet) and ``register:registered`` (the version exists, the champion
+    alias has not moved yet)."""
+    if os.environ.get("SELFPOSE_FAULT_AT") == step:
+        os.kill(os.getpid(), signal.SIGKILL)
 
 
 def _scenes_key(base):
@@ -131,7 +144,9 @@ def register_task(kind: str, obj_ids: list[int], run_id: str, checkpoint: str, d
 
     ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
     uri = registry.log_checkpoint(run_id, ck, f"{kind}_checkpoint")
+    fault_point("register:uploaded")
     ref = registry.register_version(name, uri, run_id, {"checkpoint_digest": digest, **(tags or {})})
+    fault_point("register:registered")
     return {"name": name, "version": ref.version, "source": ref.source, "reused": False}
 
 
