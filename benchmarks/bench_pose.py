@@ -3,19 +3,30 @@
 - 6DPoseCNN vs the DenseFusion-style baseline, both trained on the same 80 % of the
   captured-stage frames (GT labels) and tested on the other 20 % (the paper: about 986 /
   247 frames at full scale): ADD(-S) < 2 cm and AUC, with detector boxes and GT boxes.
+  Both get the same detector boxes, their own learned segmentation at train and test time
+  (6DPoseCNN's head; the baseline's separate segmentation net), the same re-crop, and
+  their refiner (6DPoseCNN's model-aware correspondence refiner; DenseFusion's iterative
+  residual-pose refiner).
+- One row per model and variant, so each component's part shows: no refiner (the net's
+  first pass), refiner (with the re-crop; forced on, whatever the validation chose:
+  ``use_refiner_val``), and each with depth ICP (the "+ICP" of PoseCNN / DenseFusion:
+  :class:`selfpose.pose.depth_refine.DepthRefiner` on the model's own mask; ``icp_accepted``:
+  the share of poses ICP replaced). The baseline told the GT visible masks (an oracle, GT
+  boxes) is a row apart.
 - Domain gap: a model trained on the physics simulation alone, tested on the same frames.
-- Each model's poses also after depth ICP refinement (``*_icp`` columns, the "+ICP" of
-  PoseCNN / DenseFusion: :class:`selfpose.pose.depth_refine.DepthRefiner`).
 - Inference latency, detector + pose + refiner, one object, 320x288 (median ms).
 - Training throughput (samples/s) and pad-and-mask batches vs batch-1 gradient accumulation.
 
-``python -m benchmarks.bench_pose [--dataset DIR] [--config FILE] [--max-frames N] [--epochs E R]``.
+``python -m benchmarks.bench_pose [--dataset DIR] [--config FILE] [--max-frames N] [--epochs E R]
+[--segment-epochs S] [--config-stages]``.
 Without ``--dataset`` the protocol's dataset is simulated first: the config's training
 scenes, and the captured stages of docs/architecture.md §7 that ``bench_annotate`` uses
-(``SimConfig().stages``: 389 / 415 / 429 frames), 986 train / 247 test frames. Without
+(``SimConfig().stages``: 389 / 415 / 429 frames), 986 train / 247 test frames;
+``--config-stages`` simulates the config's own stages instead (a smoke run:
+``--config configs/tiny.yaml --config-stages --epochs 2 1 --segment-epochs 1 --name pose_smoke``). Without
 ``--config`` and ``--epochs`` the refiner trains 40 epochs (``default.yaml`` has 12, for
 the main job's minutes). Writes
-``results/pose.{json,md}`` and the accuracy/loss plots under ``results/pose/``.
+``results/NAME.{json,md}`` and the accuracy/loss plots under ``results/NAME/`` (``--name``, default ``pose``).
 """
 
 from __future__ import annotations
@@ -57,6 +68,11 @@ from selfpose.pose.train import (
 from selfpose.split import hold_out_frames
 
 PROTOCOL_REFINE_EPOCHS = 40
+
+
+# the variants each model is scored in: (name, refiner and re-crop, depth ICP)
+VARIANTS = (("no refiner", False, False), ("no refiner + ICP", False, True),
+            ("refiner", True, False), ("refiner + ICP", True, True))
 
 
 def _train_models(name, train_frames, val_frames, models, pc, out: Path, baseline: bool, detector: bool):
@@ -126,15 +142,24 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--config", type=Path, default=None, help="default configs/default.yaml")
     ap.add_argument("--max-frames", type=int, default=None, help="frames per scene (smaller scale)")
     ap.add_argument("--epochs", type=int, nargs=2, default=None, metavar=("PREDICT", "REFINE"))
+    ap.add_argument("--segment-epochs", type=int, default=None,
+                    help="the baseline segmentation net's epochs (default: the config's epochs_segment)")
+    ap.add_argument("--config-stages", action="store_true",
+                    help="without --dataset: simulate the config's stages, not the protocol's (smoke runs)")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--name", default="pose", help="results/NAME.{json,md} and results/NAME/ (smoke runs: "
+                    "another name, so the protocol's results stay)")
     ap.add_argument("--keep", type=Path, default=None, help="keep the trained checkpoints in this folder")
     args = ap.parse_args([] if argv is None else argv)  # run_all calls main(): its own argv is not ours
     cfg = load_config(args.config)
     if args.epochs is None and args.config is None:
         args.epochs = [cfg.pose.train.epochs_predict, PROTOCOL_REFINE_EPOCHS]
-    if args.epochs:
+    upd = {"epochs_predict": args.epochs[0], "epochs_refine": args.epochs[1]} if args.epochs else {}
+    if args.segment_epochs is not None:
+        upd["epochs_segment"] = args.segment_epochs
+    if upd:
         cfg = cfg.model_copy(update={"pose": cfg.pose.model_copy(update={"train": cfg.pose.train.model_copy(
-            update={"epochs_predict": args.epochs[0], "epochs_refine": args.epochs[1]})})})
+            update=upd)})})
     pc = cfg.pose
     torch.set_num_threads(args.threads)
     tmp = tempfile.TemporaryDirectory(prefix="bench_pose_")
@@ -145,7 +170,8 @@ def main(argv: list[str] | None = None) -> None:
         from selfpose.sim.scene import generate_dataset
 
         ds = work / "dataset"
-        protocol = cfg.model_copy(update={"sim": cfg.sim.model_copy(update={"stages": SimConfig().stages})})
+        protocol = cfg if args.config_stages else \
+            cfg.model_copy(update={"sim": cfg.sim.model_copy(update={"stages": SimConfig().stages})})
         generate_dataset(protocol, ds, None, train=True, stages=True, show_progress=False)
     scenes = list_scenes(ds)
     stages = [s for s in scenes if not s.startswith("sim_")]
@@ -157,14 +183,14 @@ def main(argv: list[str] | None = None) -> None:
     sim_frames = list(read_bop_frames(ds, sims, args.max_frames))
     sim_fit, sim_val = hold_out_frames(sim_frames, pc.train.val_fraction, cfg.seed + 1)
     print(f"stages {stages}: {len(train_f)} train / {len(test_f)} test frames; sim {sims}: {len(sim_frames)}", flush=True)
-    out_dir = RESULTS_DIR / "pose"
+    out_dir = RESULTS_DIR / args.name
     refiner = DepthRefiner.from_models_dir(ds / "models", cfg.annotate)
     runs = {
         "6DPoseCNN": (fit_f, val_f, False, True),
         "DenseFusion-style": (fit_f, val_f, True, False),
         "6DPoseCNN sim-only": (sim_fit, sim_val, False, True),
     }
-    records, curves, hists, estimators = [], {}, {}, {}
+    records, curves, hists, estimators, info = [], {}, {}, {}, {}
     for name, (fr, va, baseline, det) in runs.items():
         wd = work / name.replace(" ", "_")
         pose_path, det_path, t_det, t_pose, n_crops = _train_models(name, fr, va, models, pc, wd, baseline, det)
@@ -175,44 +201,72 @@ def main(argv: list[str] | None = None) -> None:
         hist = load_checkpoint(pose_path, POSE_FORMAT)["history"]
         hists[name] = hist
         thr = [r["samples_per_s"] for r in hist if r["stage"] == "predict"]
-        rec = {"model": name, "train_frames": len(fr), "train_crops": n_crops, "test_frames": len(test_f),
-               "train_pose_s": t_pose, "train_detector_s": t_det,
-               "train_samples_per_s": float(np.median(thr)) if thr else 0.0}
-        for boxes in ("detector", "gt"):
-            res = evaluate_pose(est, test_f, models, use_gt_boxes=boxes == "gt", depth_refiner=refiner)
-            s = res.summary()
-            rec.update({f"acc2cm_{boxes}": 100 * s["acc_2cm"], f"auc_{boxes}": s["auc"],
-                        f"mean_cm_{boxes}": 100 * s["mean_m"], f"missed_{boxes}": s["missed"],
-                        f"acc2cm_{boxes}_icp": 100 * s["icp_acc_2cm"], f"auc_{boxes}_icp": s["icp_auc"]})
-            curves[f"{name} ({boxes} boxes)"] = res.errors
-            if boxes == "detector":
-                curves[f"{name} + depth ICP (detector boxes)"] = res.errors_icp
-        if baseline:  # the baseline told the GT visible mask (an oracle segmentation)
-            res = evaluate_pose(est, test_f, models, use_gt_masks=True)
-            s = res.summary()
-            rec.update({"acc2cm_gt_mask": 100 * s["acc_2cm"], "auc_gt_mask": s["auc"],
-                        "mean_cm_gt_mask": 100 * s["mean_m"]})
-            curves[f"{name} (GT masks)"] = res.errors
+        seg = [r["metrics"]["seg_acc"] for r in hist if "seg_acc" in r.get("metrics", {})]
+        base = {"model": name, "train_frames": len(fr), "train_crops": n_crops, "test_frames": len(test_f),
+                "train_pose_s": t_pose, "train_detector_s": t_det, "use_refiner_val": est.use_refiner,
+                "val_seg_acc": seg[-1] if seg else None,
+                "train_samples_per_s": float(np.median(thr)) if thr else 0.0}
         if det:
             d = evaluate_detection(est, test_f)
-            rec.update({"box_ap50": d["ap50"], "box_mean_iou": d["mean_iou"]})
-        records.append(rec)
-        print(rec, flush=True)
-    records[0].update(_latency(estimators["6DPoseCNN"], test_f))
-    records[0].update(_batching(fit_f, models, pc))
-    records[0]["auc_gain_vs_baseline"] = records[0]["auc_detector"] - records[1]["auc_detector"]
-    records[2]["domain_gap_auc"] = records[0]["auc_detector"] - records[2]["auc_detector"]
+            base.update({"box_ap50": d["ap50"], "box_mean_iou": d["mean_iou"]})
+        info[name] = base
+        use_val = est.use_refiner
+        rows = {v[0]: {**base, "variant": v[0], "refiner": v[1], "depth_icp": v[2]} for v in VARIANTS}
+        for refine in (False, True):
+            est.use_refiner = refine or use_val  # the "refiner" rows force it on (recorded: use_refiner_val)
+            for boxes in ("detector", "gt"):
+                res = evaluate_pose(est, test_f, models, use_gt_boxes=boxes == "gt", refine=refine,
+                                    depth_refiner=refiner)
+                s = res.summary()
+                for icp in (False, True):
+                    row = rows[next(v[0] for v in VARIANTS if v[1:] == (refine, icp))]
+                    p = "icp_" if icp else ""
+                    row.update({f"acc2cm_{boxes}": 100 * s[f"{p}acc_2cm"], f"auc_{boxes}": s[f"{p}auc"],
+                                f"mean_cm_{boxes}": 100 * s[f"{p}mean_m"], f"missed_{boxes}": s[f"{p}missed"]})
+                    if icp:
+                        row[f"icp_accepted_{boxes}"] = 1 - s["icp_kept_network_pose"] / max(s["n"], 1)
+                    if boxes == "detector":
+                        curves[f"{name} {row['variant']} (detector boxes)"] = res.errors_icp if icp else res.errors
+        est.use_refiner = use_val
+        records += list(rows.values())
+        if baseline:  # the baseline told the GT visible mask (an oracle segmentation; GT boxes)
+            est.use_refiner = True
+            res = evaluate_pose(est, test_f, models, use_gt_masks=True, depth_refiner=refiner)
+            est.use_refiner = use_val
+            s = res.summary()
+            for icp in (False, True):
+                p = "icp_" if icp else ""
+                records.append({**base, "variant": "refiner, GT masks (oracle)" + (" + ICP" if icp else ""),
+                                "refiner": True, "depth_icp": icp, "acc2cm_gt": 100 * s[f"{p}acc_2cm"],
+                                "auc_gt": s[f"{p}auc"], "mean_cm_gt": 100 * s[f"{p}mean_m"]})
+            curves[f"{name} refiner (GT masks, oracle)"] = res.errors
+        for r in records[-len(rows) - (2 if baseline else 0):]:
+            print({k: r.get(k) for k in ("model", "variant", "auc_detector", "auc_gt", "icp_accepted_detector")},
+                  flush=True)
+
+    def auc(model: str, variant: str) -> float:
+        return next(r["auc_detector"] for r in records if r["model"] == model and r["variant"] == variant)
+
+    summary = {"model": "6DPoseCNN", **{k: v for k, v in _latency(estimators["6DPoseCNN"], test_f).items()},
+               **_batching(fit_f, models, pc)}
+    for v in VARIANTS:  # 6DPoseCNN minus the baseline, same variant, detector boxes
+        summary[f"auc_gain_vs_baseline ({v[0]})"] = auc("6DPoseCNN", v[0]) - auc("DenseFusion-style", v[0])
+    summary["domain_gap_auc (refiner)"] = auc("6DPoseCNN", "refiner") - auc("6DPoseCNN sim-only", "refiner")
+    records.append({**summary, "variant": "summary"})
     out_dir.mkdir(parents=True, exist_ok=True)
     plot_accuracy_curves(curves, out_dir / "accuracy_curve.png", "captured stages, test split")
     plot_loss_curves(hists, out_dir / "loss_curve.png")
-    cols = ["model", "train_frames", "test_frames", "acc2cm_detector", "auc_detector", "acc2cm_detector_icp",
-            "auc_detector_icp", "acc2cm_gt", "auc_gt",
-            "mean_cm_detector", "box_ap50", "box_mean_iou", "train_samples_per_s", "train_pose_s"]
-    extra = [{"model": records[0]["model"], **{k: v for k, v in records[0].items() if k not in cols}}]
-    table = markdown(records, cols) + "\n\n" + markdown(extra, list(extra[0].keys()))
+    cols = ["model", "variant", "acc2cm_detector", "auc_detector", "acc2cm_gt", "auc_gt", "mean_cm_detector",
+            "missed_detector", "icp_accepted_detector"]
+    table = markdown([r for r in records if r["variant"] != "summary"], cols)
+    tcols = ["model", "train_frames", "test_frames", "train_crops", "use_refiner_val", "val_seg_acc", "box_ap50",
+             "box_mean_iou", "train_samples_per_s", "train_pose_s", "train_detector_s"]
+    table += "\n\n" + markdown(list(info.values()), tcols)
+    table += "\n\n" + markdown([summary], list(summary.keys()))
     table += f"\n\nconfig: {args.config or 'configs/default.yaml'}; max frames per scene: {args.max_frames}; " \
-             f"epochs {pc.train.epochs_predict}+{pc.train.epochs_refine}; threads {args.threads}\n"
-    write_results("pose", records, table)
+             f"epochs {pc.train.epochs_predict}+{pc.train.epochs_refine} (baseline segmentation " \
+             f"{pc.train.epochs_segment}); threads {args.threads}\n"
+    write_results(args.name, records, table)
     print(table)
     if args.keep is not None:
         import shutil

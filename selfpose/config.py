@@ -366,6 +366,14 @@ class PoseModelConfig(Strict):
     max_points: int = Field(384, ge=16, description="depth points per crop (random sample)")
     min_points: int = Field(24, ge=4, description="crops with fewer valid depth points are skipped")
     baseline_points: int = Field(256, ge=16, description="DenseFusion-style fixed point count")
+    baseline_segmentation: Literal["learned", "depth_gate"] = Field(
+        "learned", description="where the DenseFusion-style baseline's points come from, in training and at test "
+        "alike: 'learned': its own per-point segmentation net (DenseFusion's separate segmentation stage) on the "
+        "crop's depth points, trained first (``epochs_segment``), and the pose net trained and run on points sampled "
+        "among those it segments as target; 'depth_gate': the old scheme (trained on ground-truth-mask points, "
+        "tested on a depth gate of the box), kept to load checkpoints written before the learned segmentation")
+    baseline_seg_dims: tuple[int, int] = Field(
+        (32, 64), description="the baseline segmentation net's per-point MLP widths (its global feature has the last)")
     rgb_channels: int = Field(32, gt=0, description="per-pixel colour feature width")
     rgb_widths: tuple[int, int, int] = (16, 32, 64)
     randla_dims: tuple[int, ...] = (16, 32, 64)
@@ -405,6 +413,9 @@ class TrainConfig(Strict):
 
     epochs_predict: int = Field(20, ge=0)
     epochs_refine: int = Field(8, ge=0)
+    epochs_segment: int = Field(
+        8, ge=0, description="the DenseFusion-style baseline's segmentation net (``baseline_segmentation`` "
+        "'learned'): epochs of its own stage, before the prediction stage, which then trains on its segmentation")
     batch_size: int = Field(8, gt=0, description="crops per step, padded to the largest and masked")
     lr: float = Field(1e-3, gt=0)
     refine_lr: float = Field(5e-4, gt=0)

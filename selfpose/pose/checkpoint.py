@@ -22,16 +22,35 @@ from selfpose.config import DetectorConfig, PoseModelConfig
 from selfpose.errors import InputError
 from selfpose.io.files import atomic_write_bytes
 from selfpose.io.models import ObjectModel, surface_points
-from selfpose.pose.densefusion import DenseFusionNet
+from selfpose.pose.densefusion import (
+    DenseFusionNet,
+    PointSegmentationNet,
+    gather_crop_points,
+    sample_segmented,
+    segmented_target,
+)
 from selfpose.pose.detector import Detector
-from selfpose.pose.posecnn import CorrespondenceRefiner, PoseCNN6D, PoseRefiner, select_pose
+from selfpose.pose.posecnn import (
+    CorrespondenceRefiner,
+    PointPoseOutput,
+    PoseCNN6D,
+    PoseRefiner,
+    select_pose,
+)
 
 POSE_FORMAT = "selfpose-pose-v1"
 DETECTOR_FORMAT = "selfpose-detector-v1"
 
 
 class PoseSystem(nn.Module):
-    """A pose net (6DPoseCNN or the DenseFusion-style baseline) and its refiner."""
+    """A pose net (6DPoseCNN or the DenseFusion-style baseline), its refiner and, for the
+    baseline with ``mcfg.baseline_segmentation == "learned"``, its segmentation net
+    (``segmenter``; None otherwise).
+
+    Batches are collated crops (:func:`selfpose.pose.data.collate_pose`): rgb (B, 3, S, S),
+    points (B, N, 3) m camera frame, pix (B, N, 2), mask (B, N), obj_index (B,) (labels
+    (B, N) in training). The baseline's segmenter picks its points from them, in training and
+    at test alike (:meth:`forward_net`)."""
 
     def __init__(self, kind: str, mcfg: PoseModelConfig, obj_ids: list[int]) -> None:
         super().__init__()
@@ -40,10 +59,12 @@ class PoseSystem(nn.Module):
         self.kind, self.mcfg, self.obj_ids = kind, mcfg, list(obj_ids)
         cls = PoseCNN6D if kind == "posecnn" else DenseFusionNet
         self.net = cls(mcfg, len(obj_ids))
+        self.segmenter = PointSegmentationNet(mcfg, len(obj_ids)) \
+            if kind == "densefusion" and mcfg.baseline_segmentation == "learned" else None
         if kind == "posecnn" and mcfg.refiner == "correspondence":
             self.refiner = CorrespondenceRefiner(mcfg.rgb_channels, mcfg.refine_dims, len(obj_ids),
                                                  mcfg.refine_model_points, mcfg.refine_solver)
-        else:
+        else:  # DenseFusion's refiner: residual pose regression on the points in the estimate's frame
             self.refiner = PoseRefiner(mcfg.rgb_channels, mcfg.refine_dims, len(obj_ids))
 
     def set_models(self, models: Mapping[int, ObjectModel]) -> None:
@@ -53,17 +74,55 @@ class PoseSystem(nn.Module):
                 pts, nrm = surface_points(models[o], self.mcfg.refine_model_points, seed=o)
                 self.refiner.set_model(k, torch.from_numpy(pts), torch.from_numpy(nrm))
 
+    def segment(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None
+                ) -> tuple[dict[str, torch.Tensor], torch.Tensor | None]:
+        """The pose net's input and the segmentation it came from: for the baseline with a
+        segmenter, ``mcfg.baseline_points`` points drawn per crop among those it segments as
+        target (``seg_threshold``; no gradient: the segmenter trains in its own stage) and that
+        target (B, N) bool over the batch's points; otherwise the batch itself and None. A batch
+        with ``presegmented`` True (its points already the object's: an oracle mask) skips the
+        segmenter and draws among all its valid points."""
+        if self.segmenter is None:
+            return batch, None
+        with torch.no_grad():
+            if bool(batch.get("presegmented", False)):
+                target = batch["mask"]
+            else:
+                logits = self.segmenter(batch["rgb"], batch["points"], batch["pix"], batch["mask"], batch["obj_index"])
+                target = segmented_target(logits, batch["mask"], self.mcfg.seg_threshold)
+            index = sample_segmented(target, self.mcfg.baseline_points, generator)
+        return gather_crop_points(batch, index), target
+
+    def forward_net(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None
+                    ) -> tuple[PointPoseOutput, dict[str, torch.Tensor], torch.Tensor | None]:
+        """(net output on the segmented batch, that batch, the segmentation target or None):
+        the one path by which training and inference run the pose net (:meth:`segment`)."""
+        nb, seg = self.segment(batch, generator)
+        return self.net(nb["rgb"], nb["points"], nb["pix"], nb["mask"], nb["obj_index"]), nb, seg
+
     @torch.no_grad()
-    def estimate(self, batch: dict[str, torch.Tensor], refine: bool = True) -> dict[str, torch.Tensor]:
+    def run(self, batch: dict[str, torch.Tensor], refine: bool = True, T_init: torch.Tensor | None = None,
+            iterations: int | None = None, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        """Poses for a collated batch: T (B, 4, 4) after ``iterations`` refiner steps (default
+        ``refine_iterations``; none unless ``refine``) from T_init (default the net's pose),
+        T_init, conf (B,) of the net's best point, target (B, N) bool: the batch's points
+        segmented as target (the segmenter's for the baseline, the net's for 6DPoseCNN)."""
+        out, nb, seg = self.forward_net(batch, generator)
+        T0, conf, target = select_pose(out, nb["mask"], self.mcfg.seg_threshold, self.mcfg.pose_top_k)
+        if T_init is not None:
+            if T_init.shape != T0.shape:
+                raise ValueError(f"T_init {tuple(T_init.shape)} expected {tuple(T0.shape)}")
+            T0 = T_init.to(T0)
+        n = (self.mcfg.refine_iterations if iterations is None else int(iterations)) if refine else 0
+        T = self.refiner.iterate(nb["points"], out.colour, target, T0, nb["obj_index"], n)[-1] if n > 0 else T0
+        return {"T": T, "T_init": T0, "conf": conf, "target": seg if seg is not None else target}
+
+    @torch.no_grad()
+    def estimate(self, batch: dict[str, torch.Tensor], refine: bool = True,
+                 generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
         """Poses for a collated batch: T (B, 4, 4) (refined when ``refine``), T_init, conf (B,),
-        target (B, N) bool points labelled target."""
-        out = self.net(batch["rgb"], batch["points"], batch["pix"], batch["mask"], batch["obj_index"])
-        T0, conf, target = select_pose(out, batch["mask"], self.mcfg.seg_threshold, self.mcfg.pose_top_k)
-        T = T0
-        if refine and self.mcfg.refine_iterations > 0:
-            T = self.refiner.iterate(batch["points"], out.colour, target, T0, batch["obj_index"],
-                                     self.mcfg.refine_iterations)[-1]
-        return {"T": T, "T_init": T0, "conf": conf, "target": target}
+        target (B, N) bool points labelled target (see :meth:`run`)."""
+        return self.run(batch, refine=refine, generator=generator)
 
 
 def save_checkpoint(path: str | Path, obj: dict[str, Any]) -> Path:
@@ -89,12 +148,18 @@ def load_checkpoint(path: str | Path, expected_format: str) -> dict[str, Any]:
 
 def pose_system_from_checkpoint(ck: dict[str, Any]) -> PoseSystem:
     """Rebuild a :class:`PoseSystem` from a loaded pose checkpoint dict."""
-    # checkpoints written before the correspondence refiner have a regression refiner, and
-    # those before the point-to-plane solve a Kabsch one
-    mc = {"refiner": "regression", "refine_solver": "point_to_point", **ck["model_config"]}
+    # checkpoints written before the correspondence refiner have a regression refiner, those
+    # before the point-to-plane solve a Kabsch one, and baselines before the learned
+    # segmentation were trained on ground-truth-mask points and tested on a depth gate
+    mc = {"refiner": "regression", "refine_solver": "point_to_point", "baseline_segmentation": "depth_gate",
+          **ck["model_config"]}
     sys_ = PoseSystem(ck["kind"], PoseModelConfig.model_validate(mc), ck["obj_ids"])
     sys_.net.load_state_dict(ck["net"])
     sys_.refiner.load_state_dict(ck["refiner"])
+    if sys_.segmenter is not None:
+        if "segmenter" not in ck:
+            raise InputError("checkpoint", "a baseline with a learned segmentation but no segmenter weights")
+        sys_.segmenter.load_state_dict(ck["segmenter"])
     return sys_.eval()
 
 

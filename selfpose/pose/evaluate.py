@@ -85,7 +85,8 @@ def evaluate_pose(
     depth_refiner: DepthRefiner | None = None,
 ) -> PoseEvalResult:
     """Run the estimator on every frame (detector boxes, or GT visible boxes with
-    ``use_gt_boxes``; ``use_gt_masks`` also hands the GT visible masks to the baseline)
+    ``use_gt_boxes``; ``use_gt_masks`` also hands the GT visible masks to the baseline, an
+    oracle segmentation in place of its own)
     and score each GT instance of the estimator's objects: ADD, or ADD-S for symmetric
     models, on ``n_model_points`` surface points. With ``depth_refiner`` each prediction
     is also ICP-refined on the depth and scored again (``error_icp_m``)."""

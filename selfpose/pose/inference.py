@@ -110,22 +110,35 @@ class PoseEstimator:
     def _crop(self, rgb: NDArray, depth: NDArray, K: NDArray, obj_id: int, box: list[float],
               mask: NDArray[np.bool_] | None = None, points: int | None = None) -> Crop:
         """The crop of ``box``, its depth points in a seeded random order (the same crop for the
-        same frame): up to ``points`` (default ``max_points``) for 6DPoseCNN; the baseline
-        always takes ``baseline_points`` inside ``mask`` (or its depth gate)."""
+        same frame): up to ``points`` (default ``max_points``), inside ``mask`` if given (an
+        oracle mask: the baseline only). A baseline with a learned segmentation picks its
+        ``baseline_points`` among them itself (:meth:`PoseSystem.segment`); an old
+        (``depth_gate``) baseline takes ``baseline_points`` inside ``mask`` or its depth gate."""
         rng = np.random.default_rng(0)
         m = self.mcfg
-        if self.system.kind == "densefusion":
+        if self.system.kind == "densefusion" and self.system.segmenter is None:
             gate = np.asarray(mask, dtype=bool) if mask is not None else self._depth_gate(depth, box, obj_id)
             c = make_crop(rgb, depth, K, box, m.crop_size, m.box_margin, 4 * m.baseline_points, rng, point_mask=gate)
             if len(c.points):
                 sel = rng.choice(len(c.points), m.baseline_points, replace=len(c.points) < m.baseline_points)
                 c = Crop(c.rgb, c.points[sel], c.pix[sel], c.image_pix[sel], None, c.square)
             return c
-        return make_crop(rgb, depth, K, box, m.crop_size, m.box_margin, points or m.max_points, rng)
+        pm = np.asarray(mask, dtype=bool) if mask is not None and self.system.kind == "densefusion" else None
+        return make_crop(rgb, depth, K, box, m.crop_size, m.box_margin, points or m.max_points, rng, point_mask=pm)
+
+    def _point_region(self, depth: NDArray, box: list[float], obj_id: int,
+                      mask: NDArray[np.bool_] | None) -> NDArray[np.bool_] | None:
+        """(H, W) bool pixels the baseline's crop points were restricted to (the given mask, or an
+        old baseline's depth gate), which bound its mask image; None when they were not."""
+        if self.system.kind != "densefusion":
+            return None
+        if mask is not None:
+            return np.asarray(mask, dtype=bool)
+        return self._depth_gate(depth, box, obj_id) if self.system.segmenter is None else None
 
     def _depth_gate(self, depth: NDArray, box: list[float], obj_id: int) -> NDArray[np.bool_]:
-        """The baseline's mask (it has no segmentation head): box pixels whose depth lies within
-        half a diameter of the median depth of the box's central half."""
+        """An old (``depth_gate``) baseline's mask: box pixels whose depth lies within half a
+        diameter of the median depth of the box's central half."""
         x, y, w, h = box
         H, W = depth.shape
         cx0, cx1 = int(max(0, x + w / 4)), int(min(W, x + 3 * w / 4 + 1))
@@ -142,7 +155,9 @@ class PoseEstimator:
         gate[y0:y1, x0:x1] = (sub > 0) & (np.abs(sub - z) < r)
         return gate
 
-    def _batch(self, crops: list[Crop], obj_ids: list[int]) -> dict[str, torch.Tensor]:
+    def _batch(self, crops: list[Crop], obj_ids: list[int], presegmented: bool = False) -> dict[str, torch.Tensor]:
+        """Collated crops (see :class:`PoseSystem`); ``presegmented``: their points are the
+        object's already (given masks), so a baseline's segmenter is skipped."""
         n = max(max(len(c.points) for c in crops), 1)
         B = len(crops)
         S = self.mcfg.crop_size
@@ -155,12 +170,18 @@ class PoseEstimator:
             b["points"][i, :k] = torch.from_numpy(c.points)
             b["pix"][i, :k] = torch.from_numpy(c.pix)
             b["mask"][i, :k] = True
-        return {k: v.to(self.device) for k, v in b.items()}
+        out = {k: v.to(self.device) for k, v in b.items()}
+        if presegmented:
+            out["presegmented"] = torch.tensor(True)
+        return out
 
     @staticmethod
-    def _mask_image(crop: Crop, target: NDArray[np.bool_], depth: NDArray) -> NDArray[np.bool_]:
+    def _mask_image(crop: Crop, target: NDArray[np.bool_], depth: NDArray,
+                    region: NDArray[np.bool_] | None = None) -> NDArray[np.bool_]:
         """Full-resolution mask: each valid depth pixel of the crop square takes the label of
-        the nearest sampled point (pixel distance)."""
+        the nearest sampled point (pixel distance), within ``region`` (H, W) bool if given (the
+        pixels the points were drawn from: points all labelled target would otherwise fill the
+        whole square, background included)."""
         H, W = depth.shape
         out = np.zeros((H, W), dtype=bool)
         if len(crop.points) == 0:
@@ -174,7 +195,7 @@ class PoseEstimator:
         _, (iv, iu) = distance_transform_edt(lab == 0, return_indices=True)
         full = lab[iv, iu] == 1
         out[v0:v1, u0:u1] = full & (depth[v0:v1, u0:u1] > 0)
-        return out
+        return out & region if region is not None else out
 
     @torch.no_grad()
     def predict(
@@ -185,11 +206,12 @@ class PoseEstimator:
         """Poses of the objects in one frame.
 
         rgb (H, W, 3) uint8; depth_m (H, W) float32 metres (0 = missing); K (3, 3).
-        ``refine``: apply the refiner (when the checkpoint's validation found that it helps,
-        ``use_refiner``). ``boxes``: [(obj_id, [x, y, w, h])] to use instead of the detector. ``masks``: one
-        (H, W) bool object mask per box, used by the DenseFusion-style baseline (which has
-        no segmentation head; without masks it gates the box by depth), ignored by
-        6DPoseCNN. Crops with no depth point are dropped. One :class:`PoseEstimate` per kept box."""
+        ``refine``: apply the refiner and re-crop (when the checkpoint's validation found that
+        the refiner helps, ``use_refiner``). ``boxes``: [(obj_id, [x, y, w, h])] to use instead
+        of the detector. ``masks``: one (H, W) bool object mask per box, an oracle
+        segmentation for the DenseFusion-style baseline (its points are drawn inside it instead
+        of among those its segmenter picks), ignored by 6DPoseCNN. Crops with no depth point
+        are dropped. One :class:`PoseEstimate` per kept box."""
         rgb, depth, K = np.asarray(rgb), np.asarray(depth_m, dtype=np.float32), np.asarray(K, dtype=np.float64)
         _check_frame(rgb, depth, K)
         if masks is not None and (boxes is None or len(masks) != len(boxes)):
@@ -205,34 +227,38 @@ class PoseEstimator:
             c = self._crop(rgb, depth, K, o, b, m)
             if len(c.points) >= 4:
                 crops.append(c)
-                keep.append((o, b, s))
+                keep.append((o, b, s, m))
         if not crops:
             return []
-        batch = self._batch(crops, [k[0] for k in keep])
-        est = self.system.estimate(batch, refine=refine and self.use_refiner)
+        batch = self._batch(crops, [k[0] for k in keep], presegmented=masks is not None)
+        est = self.system.estimate(batch, refine=refine and self.use_refiner, generator=torch.Generator().manual_seed(0))
         preds = []
-        for i, (o, b, s) in enumerate(keep):
+        for i, (o, b, s, m) in enumerate(keep):
             n = len(crops[i].points)
             target = est["target"][i, :n].cpu().numpy()
+            region = self._point_region(depth, b, o, m)
             preds.append(PoseEstimate(o, est["T"][i].double().cpu().numpy(), float(est["conf"][i]),
-                                    self._mask_image(crops[i], target, depth), b, s))
-        if self.system.kind == "posecnn" and refine and self.use_refiner:
-            preds = [self._recrop(rgb, depth, K, p) for p in preds]
+                                    self._mask_image(crops[i], target, depth, region), b, s))
+        if refine and self.use_refiner:
+            preds = [self._recrop(rgb, depth, K, p, k[3]) for p, k in zip(preds, keep, strict=True)]
         return preds
 
-    def _recrop(self, rgb: NDArray, depth: NDArray, K: NDArray, pred: PoseEstimate) -> PoseEstimate:
+    def _recrop(self, rgb: NDArray, depth: NDArray, K: NDArray, pred: PoseEstimate,
+                mask: NDArray[np.bool_] | None = None) -> PoseEstimate:
         """``mcfg.recrop_iterations`` times: crop around the model projected at the current
         estimate (a box as tight as the labelled boxes the net trained on), with
         ``mcfg.recrop_points`` depth points, and run the segmentation and the refiner from
-        that estimate. The prediction keeps its box and score (the detection); a crop
-        without depth points keeps the estimate."""
+        that estimate (both models; ``mask``: the baseline's given oracle mask). The
+        prediction keeps its box and score (the detection); a crop without depth points
+        keeps the estimate."""
         if pred.obj_id not in self.model_points:  # a checkpoint without stored model points
             return pred
         for _ in range(self.mcfg.recrop_iterations):
             box = self.box_from_pose(pred.obj_id, pred.T_cam_obj, K, depth.shape)
             if box[2] < 2 or box[3] < 2:
                 break
-            q = self.refine(rgb, depth, K, pred.obj_id, pred.T_cam_obj, box=box, points=self.mcfg.recrop_points)
+            q = self.refine(rgb, depth, K, pred.obj_id, pred.T_cam_obj, box=box, points=self.mcfg.recrop_points,
+                            mask=mask)
             if q is None:
                 break
             pred = PoseEstimate(pred.obj_id, q.T_cam_obj, q.confidence, q.mask, pred.bbox, pred.score)
@@ -256,26 +282,24 @@ class PoseEstimator:
     def refine(
         self, rgb: ArrayLike, depth_m: ArrayLike, K: ArrayLike, obj_id: int, T_init: ArrayLike,
         box: list[float] | None = None, iterations: int | None = None, points: int | None = None,
+        mask: NDArray[np.bool_] | None = None,
     ) -> PoseEstimate | None:
         """Refine a given initial pose (tracking): crop around ``box`` (default: the model
         projected with T_init) with up to ``points`` depth points (default ``max_points``),
-        segment with the pose net, run the refiner from T_init. None when the crop has no
-        depth point."""
+        segment (6DPoseCNN's head, the baseline's segmenter, or ``mask``: a given (H, W)
+        oracle mask for the baseline), run the refiner from T_init. None when the crop has
+        no depth point."""
         rgb, depth, K = np.asarray(rgb), np.asarray(depth_m, dtype=np.float32), np.asarray(K, dtype=np.float64)
         _check_frame(rgb, depth, K)
         if obj_id not in self.system.obj_ids:
             raise InputError("obj_id", f"{obj_id} is not one of this model's objects {self.system.obj_ids}")
         box = box if box is not None else self.box_from_pose(obj_id, T_init, K, depth.shape)
-        crop = self._crop(rgb, depth, K, obj_id, box, points=points)
+        crop = self._crop(rgb, depth, K, obj_id, box, mask=mask, points=points)
         if len(crop.points) < 4:
             return None
-        batch = self._batch([crop], [obj_id])
-        out = self.system.net(batch["rgb"], batch["points"], batch["pix"], batch["mask"], batch["obj_index"])
-        from selfpose.pose.posecnn import select_pose
-
-        _, conf, target = select_pose(out, batch["mask"], self.mcfg.seg_threshold, self.mcfg.pose_top_k)
+        batch = self._batch([crop], [obj_id], presegmented=mask is not None)
         T0 = torch.as_tensor(np.asarray(T_init, dtype=np.float32))[None].to(self.device)
-        n = self.mcfg.refine_iterations if iterations is None else iterations
-        T = self.system.refiner.iterate(batch["points"], out.colour, target, T0, batch["obj_index"], n)[-1] if n else T0
-        t_np = target[0].cpu().numpy()
-        return PoseEstimate(obj_id, T[0].double().cpu().numpy(), float(conf[0]), self._mask_image(crop, t_np, depth), box)
+        est = self.system.run(batch, T_init=T0, iterations=iterations, generator=torch.Generator().manual_seed(0))
+        t_np = est["target"][0, : len(crop.points)].cpu().numpy()
+        mask_img = self._mask_image(crop, t_np, depth, self._point_region(depth, box, obj_id, mask))
+        return PoseEstimate(obj_id, est["T"][0].double().cpu().numpy(), float(est["conf"][0]), mask_img, box)

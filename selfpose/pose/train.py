@@ -2,7 +2,11 @@
 
 Pose training has the paper's two stages: (1) prediction: the CNN, RandLA-Net, fusion
 and heads with L = w1 L_ct + w2 L_s; (2) refinement: the refiner alone, everything else
-frozen, on the detached estimates of the frozen net. Adam, seeds fixed, data order and
+frozen, on the detached estimates of the frozen net. The DenseFusion-style baseline with a
+learned segmentation has a stage before them, as DenseFusion does: (0) segmentation: its
+segmentation net alone, focal loss on the crops' target/background labels; the prediction
+and refinement stages then run the pose net on the points it segments (frozen), as
+inference does (:meth:`selfpose.pose.checkpoint.PoseSystem.forward_net`). Adam, seeds fixed, data order and
 augmentation a function of (seed, epoch). Variable point counts are handled by
 pad-and-mask (see :mod:`selfpose.pose.data`), so batches of crops with different
 point counts run as one step.
@@ -48,18 +52,21 @@ from selfpose.pose.detector import (
     prepare_images,
 )
 from selfpose.pose.layers import masked_mean, perturb_poses
-from selfpose.pose.losses import pose_distance, pose_loss
+from selfpose.pose.losses import focal_loss, pose_distance, pose_loss
 from selfpose.pose.posecnn import (
     select_pose,
     to_object_frame,
 )
 from selfpose.split import hold_out_frames
 
+# the seed offset of each stage's data order (fixed per stage, so adding a stage leaves the others' orders)
+STAGE_SEED = {"predict": 0, "refine": 1, "segment": 2}
+
 
 @dataclass
 class EpochReport:
-    """One finished epoch. ``model``: posecnn | densefusion | detector; ``stage``: predict |
-    refine | detect; ``epoch``: index within the stage; metrics: validation figures
+    """One finished epoch. ``model``: posecnn | densefusion | detector; ``stage``: segment |
+    predict | refine | detect; ``epoch``: index within the stage; metrics: validation figures
     (metres for add_*, shares 0-1 for acc_*)."""
 
     model: str
@@ -87,14 +94,14 @@ def seed_everything(seed: int) -> None:
 @torch.no_grad()
 def evaluate_crops(system: PoseSystem, ds: PoseCropDataset, batch_size: int = 16) -> dict[str, float]:
     """Validation figures on crops: mean ADD(-S) of the initial and refined pose (m), share < 2 cm,
-    and point segmentation accuracy (6DPoseCNN)."""
+    and point segmentation accuracy (6DPoseCNN's head, the baseline's segmenter)."""
     system.eval()
     d_init, d_ref, seg_ok, seg_n = [], [], 0, 0
     for batch in DataLoader(ds, batch_size=batch_size, shuffle=False, collate_fn=collate_pose):
         est = system.estimate(batch, refine=True)
         d_init.append(pose_distance(est["T_init"], batch["model_points"], batch["T_gt"], batch["symmetric"]))
         d_ref.append(pose_distance(est["T"], batch["model_points"], batch["T_gt"], batch["symmetric"]))
-        if system.net.has_segmentation:
+        if system.net.has_segmentation or system.segmenter is not None:
             pred = est["target"]
             lab = batch["labels"].bool()
             seg_ok += int(((pred == lab) & batch["mask"]).sum())
@@ -175,6 +182,8 @@ def train_pose(
         if kind == "posecnn" and ref0 != mcfg.refiner:
             raise InputError(init_checkpoint, f"checkpoint has a {ref0} refiner, the config a {mcfg.refiner} one")
         system.net.load_state_dict(ck0["net"])
+        if system.segmenter is not None and "segmenter" in ck0:
+            system.segmenter.load_state_dict(ck0["segmenter"])
         # the surface samples are refilled from the models below, at this config's density
         surface = {"model_xyz", "model_normals"}
         learned = {k: v for k, v in ck0["refiner"].items() if k not in surface}
@@ -190,10 +199,14 @@ def train_pose(
             "diameters": {str(o): float(models[o].diameter_m) for o in obj_ids},
             "symmetric": {str(o): bool(models[o].symmetric) for o in obj_ids},
             "model_points": {str(o): models[o].sample_points(300, seed=o).round(6).tolist() for o in obj_ids}}
-    ds = PoseCropDataset(train_items, models, obj_ids, mcfg, tcfg, train=True, baseline=baseline, seed=tcfg.seed)
-    val_ds = PoseCropDataset(val_items, models, obj_ids, mcfg, tcfg, train=False, baseline=baseline,
+    # a baseline with a learned segmentation gets the crops' points as 6DPoseCNN does and picks its
+    # own among them; the old baseline drew them from the ground-truth mask
+    gt_points = baseline and system.segmenter is None
+    ds = PoseCropDataset(train_items, models, obj_ids, mcfg, tcfg, train=True, baseline=gt_points, seed=tcfg.seed)
+    val_ds = PoseCropDataset(val_items, models, obj_ids, mcfg, tcfg, train=False, baseline=gt_points,
                              seed=tcfg.seed) if val_items else None
-    stages = [("predict", tcfg.epochs_predict), ("refine", tcfg.epochs_refine if mcfg.refine_iterations else 0)]
+    stages = [("segment", tcfg.epochs_segment if system.segmenter is not None else 0),
+              ("predict", tcfg.epochs_predict), ("refine", tcfg.epochs_refine if mcfg.refine_iterations else 0)]
     history: list[dict[str, Any]] = []
     start_stage, start_epoch, opt_state = 0, 0, None
     avg_state: dict[str, Any] | None = None
@@ -203,6 +216,8 @@ def train_pose(
         if same:
             system.net.load_state_dict(ck["net"])
             system.refiner.load_state_dict(ck["refiner"])
+            if system.segmenter is not None:
+                system.segmenter.load_state_dict(ck["segmenter"])
             history = ck["history"]
             start_stage, start_epoch, opt_state = ck["stage_index"], ck["epoch"] + 1, ck["optimizer"]
             avg_state = ck.get("weight_average")
@@ -212,8 +227,10 @@ def train_pose(
             continue
         refine = stage == "refine"
         for p in system.net.parameters():
-            p.requires_grad_(not refine)
-        trained = system.refiner if refine else system.net
+            p.requires_grad_(stage == "predict")
+        trained = {"segment": system.segmenter, "predict": system.net, "refine": system.refiner}[stage]
+        if trained is None:  # no segmenter: its stage has no epochs
+            continue
         opt = torch.optim.Adam(list(trained.parameters()), lr=tcfg.refine_lr if refine else tcfg.lr)
         avg = WeightAverage(trained, tcfg.ema_decay) if tcfg.ema_decay and n_epochs > 0 else None
         first = start_epoch if si == start_stage else 0
@@ -229,14 +246,16 @@ def train_pose(
                 grp["lr"] = base_lr * (tcfg.lr_final_fraction + (1 - tcfg.lr_final_fraction)
                                        * 0.5 * (1 + np.cos(np.pi * frac)))
             warm = not refine and epoch < tcfg.confidence_warmup_epochs
-            ds.set_epoch(epoch + 1000 * si)
-            gen = torch.Generator().manual_seed(tcfg.seed * 7919 + epoch + 1000 * si)
+            ds.set_epoch(epoch + 1000 * STAGE_SEED[stage])
+            gen = torch.Generator().manual_seed(tcfg.seed * 7919 + epoch + 1000 * STAGE_SEED[stage])
             loader = DataLoader(ds, batch_size=tcfg.batch_size, shuffle=True, collate_fn=collate_pose, generator=gen)
             system.train()
             total, n_seen = 0.0, 0
             for batch in loader:
                 if refine:
                     loss = _refine_step(system, batch, tcfg.refine_perturb_deg, tcfg.refine_perturb_m)
+                elif stage == "segment":
+                    loss = _segment_step(system, batch, mcfg.focal_gamma)
                 else:
                     loss = _predict_step(system, batch, mcfg, warm)
                 opt.zero_grad(set_to_none=True)
@@ -252,8 +271,7 @@ def train_pose(
             metrics = evaluate_crops(system, val_ds) if val_ds is not None else {}
             rep = EpochReport(kind, stage, epoch, total / max(n_seen, 1), metrics, secs, n_seen / max(secs, 1e-9))
             history.append(rep.to_dict())
-            save_checkpoint(last_path, {**meta, "net": system.net.state_dict(), "refiner": system.refiner.state_dict(),
-                              "optimizer": opt.state_dict(), "stage_index": si, "epoch": epoch,
+            save_checkpoint(last_path, {**meta, **_weights(system), "optimizer": opt.state_dict(), "stage_index": si, "epoch": epoch,
                               "history": history, "torch_rng": torch.get_rng_state(),
                               "weight_average": avg.state_dict() if avg is not None else None})
             if callback is not None:
@@ -261,9 +279,16 @@ def train_pose(
         start_epoch, opt_state, avg_state = 0, None, None
     for p in system.net.parameters():
         p.requires_grad_(True)
-    save_checkpoint(out_path, {**meta, "net": system.net.state_dict(), "refiner": system.refiner.state_dict(),
-                     "history": history, "use_refiner": refiner_helps(history)})
+    save_checkpoint(out_path, {**meta, **_weights(system), "history": history, "use_refiner": refiner_helps(history)})
     return out_path
+
+
+def _weights(system: PoseSystem) -> dict[str, Any]:
+    """The state_dicts a pose checkpoint holds: net, refiner and (the baseline's) segmenter."""
+    out = {"net": system.net.state_dict(), "refiner": system.refiner.state_dict()}
+    if system.segmenter is not None:
+        out["segmenter"] = system.segmenter.state_dict()
+    return out
 
 
 def refiner_helps(history: list[dict[str, Any]]) -> bool:
@@ -277,10 +302,18 @@ def refiner_helps(history: list[dict[str, Any]]) -> bool:
     return bool(m["add_refined"] <= m["add_init"])
 
 
+def _segment_step(system: PoseSystem, batch: dict[str, torch.Tensor], gamma: float) -> torch.Tensor:
+    """The baseline segmenter's focal loss on the crops' target/background labels (valid points)."""
+    if system.segmenter is None:
+        raise ValueError("this pose system has no segmentation net")
+    logits = system.segmenter(batch["rgb"], batch["points"], batch["pix"], batch["mask"], batch["obj_index"])
+    return focal_loss(logits, batch["labels"], batch["mask"], gamma)
+
+
 def _predict_step(
     system: PoseSystem, batch: dict[str, torch.Tensor], mcfg: PoseModelConfig, warmup: bool = False
 ) -> torch.Tensor:
-    out = system.net(batch["rgb"], batch["points"], batch["pix"], batch["mask"], batch["obj_index"])
+    out, batch, _ = system.forward_net(batch)  # the baseline: on the points its segmenter picks
     parts = pose_loss(out.R, out.t, out.conf, out.seg_logit, batch["labels"], batch["mask"], batch["model_points"],
                       batch["T_gt"], batch["symmetric"], mcfg.confidence_w, mcfg.focal_gamma, mcfg.w_pose, mcfg.w_seg,
                       warmup)
@@ -294,7 +327,7 @@ def _refine_step(system: PoseSystem, batch: dict[str, torch.Tensor], perturb_deg
     refiner sees a wider spread of errors than the net's own on its training crops."""
     mcfg = system.mcfg
     with torch.no_grad():
-        out = system.net(batch["rgb"], batch["points"], batch["pix"], batch["mask"], batch["obj_index"])
+        out, batch, _ = system.forward_net(batch)
         T0, _, target = select_pose(out, batch["mask"], mcfg.seg_threshold, mcfg.pose_top_k)
         if perturb_deg > 0 or perturb_m > 0:
             T0 = perturb_poses(T0, perturb_deg, perturb_m)
