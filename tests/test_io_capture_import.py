@@ -18,7 +18,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from conftest import REPO_ROOT, SHARED_DATA
+from conftest import REPO_ROOT
+from kitchen_copies import RAW, make_tum_copy, orthonormal, pose_file
 
 from selfpose.capture.azure import frame_from_rgbd
 from selfpose.capture.frames import SkipFrame
@@ -33,7 +34,6 @@ from selfpose.geometry import (
 )
 from selfpose.io import bop
 
-RAW = SHARED_DATA / "7scenes_kitchen_raw_500_999"
 K_KITCHEN = np.array([[585.0, 0, 320], [0, 585, 240], [0, 0, 1]])
 
 
@@ -58,10 +58,6 @@ def assert_one_line_exit_2(res: subprocess.CompletedProcess, *words: str) -> str
     for w in words:
         assert w in lines[0], lines[0]
     return lines[0]
-
-
-def pose_file(n: int) -> np.ndarray:
-    return np.loadtxt(RAW / f"frame-{n:06d}.pose.txt")
 
 
 def copy_sevenscenes(dst: Path, nums: list[int], intrinsics: bool = True) -> Path:
@@ -155,44 +151,6 @@ def test_track_camera_tracks_every_imported_frame(raw, prefect_server, tmp_path)
 # ---------------------------------------------------------------- TUM RGB-D
 
 
-def _orthonormal(R: np.ndarray) -> np.ndarray:
-    U, _, Vt = np.linalg.svd(R)
-    return U @ Vt
-
-
-def make_tum_copy(dst: Path, nums: list[int], seed: int = 0) -> dict[int, float]:
-    """A TUM-layout folder of 7-Scenes frames: colour PNGs, depth in 1/5000 m, colour times
-    jittered by up to 3 ms around 30 Hz, depth times by up to 10 ms around colour, ground
-    truth sampled at the depth times (quaternions of the orthonormalised rotations), plus
-    one colour image with no depth and one depth image with no colour. Returns the depth
-    time of each frame."""
-    rng = np.random.default_rng(seed)
-    (dst / "rgb").mkdir(parents=True)
-    (dst / "depth").mkdir()
-    rgb_lines, depth_lines, gt_lines, t_depth = ["# colour images"], ["# depth images"], ["# timestamp tx ty tz qx qy qz qw"], {}
-    for i, n in enumerate(nums):
-        t_rgb = 1305031100.0 + i / 30.0 + rng.uniform(-0.003, 0.003)
-        t_d = t_rgb + rng.uniform(-0.010, 0.010)
-        t_depth[n] = t_d
-        cv2.imwrite(str(dst / "rgb" / f"{t_rgb:.6f}.png"), cv2.imread(str(RAW / f"frame-{n:06d}.color.jpg")))
-        mm = cv2.imread(str(RAW / f"frame-{n:06d}.depth.png"), cv2.IMREAD_UNCHANGED).astype(np.uint32)
-        cv2.imwrite(str(dst / "depth" / f"{t_d:.6f}.png"), (mm * 5).astype(np.uint16))
-        rgb_lines.append(f"{t_rgb:.6f} rgb/{t_rgb:.6f}.png")
-        depth_lines.append(f"{t_d:.6f} depth/{t_d:.6f}.png")
-        T = pose_file(n)
-        w, x, y, z = matrix_to_quaternion(_orthonormal(T[:3, :3]))
-        gt_lines.append(f"{t_d:.6f} {T[0, 3]:.9f} {T[1, 3]:.9f} {T[2, 3]:.9f} {x:.12f} {y:.12f} {z:.12f} {w:.12f}")
-    t_end = 1305031100.0 + len(nums) / 30.0 + 1.0
-    rgb_lines.append(f"{t_end:.6f} rgb/lonely.png")  # no depth within 20 ms
-    depth_lines.append(f"{t_end + 1:.6f} depth/lonely.png")  # no colour within 20 ms
-    # written with 6 decimals, read back as written: the times the importer sees
-    t_depth = {n: float(f"{t:.6f}") for n, t in t_depth.items()}
-    (dst / "rgb.txt").write_text("\n".join(rgb_lines) + "\n")
-    (dst / "depth.txt").write_text("\n".join(depth_lines) + "\n")
-    (dst / "groundtruth.txt").write_text("\n".join(gt_lines) + "\n")
-    return t_depth
-
-
 def test_tum_copy_with_jittered_timestamps_imports_the_same_frames(raw, tmp_path):
     nums = list(range(700, 712))
     make_tum_copy(tmp_path / "tum", nums)
@@ -213,7 +171,7 @@ def test_tum_copy_with_jittered_timestamps_imports_the_same_frames(raw, tmp_path
         assert np.array_equal(db, 5 * da)  # the same depth in metres
         # TUM carries rotations as quaternions: the orthonormalised 7-Scenes rotation comes back
         # to float precision; the raw one (singular values ~0.9999) to its own tolerance.
-        assert np.abs(cb.T_world_cam[:3, :3] - _orthonormal(ca.T_world_cam[:3, :3])).max() < 1e-9
+        assert np.abs(cb.T_world_cam[:3, :3] - orthonormal(ca.T_world_cam[:3, :3])).max() < 1e-9
         assert np.abs(cb.T_world_cam[:3, 3] - ca.T_world_cam[:3, 3]).max() < 1e-8
         assert np.abs(cb.T_world_cam - ca.T_world_cam).max() < 5e-4
     report = json.loads((out / "import_report.json").read_text())

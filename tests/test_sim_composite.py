@@ -1,6 +1,7 @@
 """Captured stages composited into real RGB-D (selfpose.sim.composite, support_plane,
 backgrounds): the pure pieces on constructed inputs, then one short stage on real 7-Scenes
-frames (skipped when ../shared/data is absent)."""
+frames, one on a TUM-layout copy of them and the refusal of a capture without poses
+(skipped when ../shared/data is absent)."""
 
 from __future__ import annotations
 
@@ -390,14 +391,14 @@ def test_up_is_refined_to_the_largest_level_plane() -> None:
 def test_a_bop_scene_with_camera_poses_is_a_background(kitchen_stage: dict) -> None:
     """A BOP scene with cam_R_w2c/cam_t_w2c (here the composited stage itself) opens as a
     background with its K, frames, poses and images; one without camera poses (the 50-frame
-    kitchen scene) is refused with one line naming its scene_camera.json."""
+    kitchen scene) is refused with one line saying scene_camera.json has none."""
     from selfpose.errors import InputError
     from selfpose.io import bop
     from selfpose.sim.backgrounds import open_sequence
 
     scene = kitchen_stage["scene"]
     seq = open_sequence(scene)
-    assert seq.layout == "bop" and (seq.width, seq.height) == (320, 240) and seq.frame_ids == list(range(10))
+    assert seq.format == "bop" and seq.skipped == [] and (seq.width, seq.height) == (320, 240) and seq.frame_ids == list(range(10))
     assert np.allclose(seq.K, downscale_intrinsics(kitchen_stage["seq"].K, 2))
     assert all(np.allclose(seq.poses[f], kitchen_stage["seq"].poses[520 + f], atol=1e-6) for f in range(10))
     rgb, depth = seq.read(3)
@@ -405,5 +406,90 @@ def test_a_bop_scene_with_camera_poses_is_a_background(kitchen_stage: dict) -> N
     assert np.allclose(depth, bop.read_depth(scene, 3, 0.001))
     no_poses = SHARED_DATA / "7scenes_kitchen_seq"
     if no_poses.is_dir():
-        with pytest.raises(InputError, match="cam_R_w2c"):
+        with pytest.raises(InputError, match="no frame has a device pose.*cam_R_w2c.*scene_camera.json") as err:
             open_sequence(no_poses)
+        assert "\n" not in str(err.value)
+
+
+def test_a_tum_capture_is_a_background(kitchen_stage: dict, tmp_path: Path) -> None:
+    """A TUM-layout copy of kitchen frames 500-580 (every 2nd; the ground truth of one frame
+    with no other sample within 20 ms removed; K given as --K would) opens through the TUM reader: the frames with a pose in
+    rgb.txt order, poses and pixels those of the 7-Scenes frames, depth the same metres;
+    that frame and the colour and depth images without a partner are left out with their
+    reasons. A 4-frame stage composited into it has the object in view, the GT pose's
+    render as its mask, the TUM poses as cameras, and lists the left-out frames."""
+    from kitchen_copies import make_tum_copy
+
+    from selfpose.capture.calib import user_k
+    from selfpose.io import bop
+    from selfpose.io.models import load_models
+    from selfpose.render import render_object_depth
+    from selfpose.sim.backgrounds import open_sequence
+    from selfpose.sim.composite import composite_stage, prepare_capture
+    from selfpose.sim.scene import _scene_models
+
+    nums = list(range(500, 581, 2))
+    tum = tmp_path / "tum"
+    times = make_tum_copy(tum, nums)  # {frame: depth time, s}
+    t_depth = [times[n] for n in nums]
+    drop = next(i for i in range(1, len(nums) - 1) if min(t_depth[i] - t_depth[i - 1], t_depth[i + 1] - t_depth[i]) > 0.02)
+    gt_lines = (tum / "groundtruth.txt").read_text().splitlines()  # line 0: a comment
+    (tum / "groundtruth.txt").write_text("\n".join(gt_lines[: drop + 1] + gt_lines[drop + 2 :]) + "\n")
+    seq = open_sequence(tum, given_k=user_k("585,585,320,240", None))
+    ref = kitchen_stage["seq"]
+    assert seq.format == "tum" and (seq.width, seq.height) == (640, 480) and np.array_equal(seq.K, ref.K)
+    assert seq.frame_ids == [i for i in range(len(nums)) if i != drop]
+    why = {s.get("index"): (s["kind"], s["reason"]) for s in seq.skipped}
+    assert sorted(why, key=str) == sorted([drop, len(nums), None], key=str)
+    assert why[drop][0] == "no_pose" and "no ground-truth pose within 20 ms" in why[drop][1]
+    assert why[len(nums)][0] == why[None][0] == "unmatched"
+    for i in seq.frame_ids:
+        assert np.abs(seq.poses[i] - ref.poses[nums[i]]).max() < 1e-8
+    ids = seq.frame_ids[10:14]
+    rgb, depth = seq.read(ids[0])
+    rgb7, depth7 = ref.read(nums[ids[0]])
+    assert np.array_equal(rgb, rgb7) and np.allclose(depth, depth7, rtol=1e-6, atol=0)
+
+    cfg = kitchen_stage["cfg"]
+    stage = CompositeStageConfig(name="tum_stage", first_frame=10, n_frames=4, seed=4, exposure=0.8)
+    comp = cfg.sim.composite.model_copy(update={"fusion_every": 1, "stages": [stage]})
+    cfg = cfg.model_copy(update={"sim": cfg.sim.model_copy(update={"composite": comp})})
+    cap = prepare_capture(seq, comp, cfg.sim.noise.edge_jump_m)
+    scene, rows = composite_stage(cfg, stage, cap, _scene_models(kitchen_stage["models"]), tmp_path / "ds")
+    meta = json.loads((scene / "composite.json").read_text())
+    assert meta["layout"] == "tum" and [meta["source_frames"][str(f)] for f in range(4)] == ids
+    assert sorted(s["kind"] for s in meta["source_frames_skipped"]) == ["no_pose", "unmatched", "unmatched"]
+    model = load_models(kitchen_stage["models"])[1]
+    cams, gt = bop.read_scene_camera(scene), bop.read_scene_gt(scene / "scene_gt.json")
+    assert len(rows) == len(cams) == 4
+    for fid, cam in cams.items():
+        assert np.allclose(cam.T_world_cam, seq.poses[ids[fid]], atol=1e-6)
+        rend = render_object_depth(model.vertices, model.faces, gt[fid][0].T_cam_obj, cam.K, 320, 240)
+        mask = bop.read_mask(scene, fid, 0, False)
+        assert mask.sum() > 500 and (mask == (rend > 0)).mean() > 0.999
+        assert bop.read_mask(scene, fid, 0, True).sum() > 0.5 * mask.sum()
+
+
+def test_a_capture_without_poses_is_refused_in_one_line(tmp_path: Path) -> None:
+    """``synth --backgrounds`` on an image folder of kitchen frames (K given with --K; the
+    folder format has no camera poses): exit 2, one line saying no frame has a device pose
+    and why, nothing written."""
+    import subprocess
+    import sys
+
+    if not RAW_KITCHEN.is_dir():
+        pytest.skip("../shared/data/7scenes_kitchen_raw_500_999 is not present")
+    src = tmp_path / "folder"
+    (src / "rgb").mkdir(parents=True)
+    (src / "depth").mkdir()
+    for n in (600, 601, 602):
+        (src / "rgb" / f"{n}.jpg").write_bytes((RAW_KITCHEN / f"frame-{n:06d}.color.jpg").read_bytes())
+        (src / "depth" / f"{n}.png").write_bytes((RAW_KITCHEN / f"frame-{n:06d}.depth.png").read_bytes())
+    out = tmp_path / "ds"
+    r = subprocess.run([sys.executable, "-m", "selfpose.cli.app", "synth", "--no-progress", "--no-train",
+                        "--backgrounds", str(src), "--K", "585,585,320,240", "--out", str(out)],
+                       capture_output=True, text=True, cwd=Path(__file__).resolve().parent.parent, timeout=300)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1, r.stderr
+    assert "no frame has a device pose (3 skipped" in lines[0] and "folder format has no poses" in lines[0]
+    assert not out.exists()

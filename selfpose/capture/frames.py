@@ -52,12 +52,16 @@ class Frame:
 class PendingFrame:
     """A frame not loaded yet: ``index`` is its position in the source (the BOP frame id
     unless ``frame_id`` is given), ``name`` what the report calls it, ``load()`` reads it
-    (raising :class:`SkipFrame` if it cannot be used)."""
+    (raising :class:`SkipFrame` if it cannot be used). ``read_pose()``, where the reader
+    can tell the device pose without the images, gives that (4, 4) float64
+    ``T_world_cam`` or raises :class:`SkipFrame` (kind ``no_pose``, or why the frame cannot
+    be used); None: only ``load()`` tells."""
 
     index: int
     name: str
     load: Callable[[], Frame]
     frame_id: int | None = None
+    read_pose: Callable[[], NDArray[np.float64]] | None = None
 
     @property
     def id(self) -> int:
@@ -84,6 +88,14 @@ class Capture:
     skipped: list[dict[str, Any]] = field(default_factory=list)
     registered: bool = False
     info: dict[str, Any] = field(default_factory=dict)
+
+
+def known_pose(T_world_cam: NDArray[np.float64] | None, note: str | None) -> NDArray[np.float64]:
+    """``T_world_cam`` (4, 4) float64 as given; :class:`SkipFrame` (kind ``no_pose``, reason
+    ``note``) if it is None."""
+    if T_world_cam is None:
+        raise SkipFrame("no_pose", note or "no device pose")
+    return T_world_cam
 
 
 def rgbd_from_arrays(color: Any, depth: Any, source: str | Path) -> tuple[NDArray[np.uint8], NDArray[np.uint16]]:

@@ -43,6 +43,15 @@ def read_pose_file(path: Path) -> NDArray[np.float64]:
     return T
 
 
+def frame_pose(src: Path, num: str) -> NDArray[np.float64]:
+    """(4, 4) float64 camera-to-world pose of frame ``num`` (its file name's digits) from its
+    ``pose.txt``; :class:`SkipFrame` (kind ``no_pose``) if missing or unusable."""
+    pose_file = src / f"frame-{num}.pose.txt"
+    if not pose_file.is_file():
+        raise SkipFrame("no_pose", f"{pose_file.name} not found")
+    return read_pose_file(pose_file)
+
+
 def _load(src: Path, num: str) -> Frame:
     depth_file = src / f"frame-{num}.depth.png"
     color_file = next((src / f"frame-{num}.color.{e}" for e in ("jpg", "png")
@@ -52,15 +61,11 @@ def _load(src: Path, num: str) -> Frame:
     if (depth == _INVALID_DEPTH).any():
         depth = np.where(depth == _INVALID_DEPTH, 0, depth).astype(np.uint16)
         depth_file = None  # changed: the writer must encode it again
-    pose_file = src / f"frame-{num}.pose.txt"
     T, note = None, None
-    if not pose_file.is_file():
-        note = f"{pose_file.name} not found"
-    else:
-        try:
-            T = read_pose_file(pose_file)
-        except SkipFrame as s:
-            note = s.reason
+    try:
+        T = frame_pose(src, num)
+    except SkipFrame as s:
+        note = s.reason
     return Frame(rgb=rgb, depth=depth, T_world_cam=T, pose_note=note,
                  rgb_file=color_file if color_file.suffix == ".jpg" else None, depth_file=depth_file)
 
@@ -70,6 +75,7 @@ def open_sevenscenes(src: Path, given_k: tuple[NDArray[np.float64] | None, str |
     ``--intrinsics``) or ``camera-intrinsics.txt``."""
     K, k_from = resolve_k(given_k, src / "camera-intrinsics.txt", "give --K fx,fy,cx,cy or --intrinsics FILE")
     nums = sorted((m.group(1) for p in src.iterdir() if (m := _DEPTH_RE.match(p.name))), key=int)
-    frames = [PendingFrame(index=int(n), name=f"frame-{n}", load=lambda n=n: _load(src, n)) for n in nums]
+    frames = [PendingFrame(index=int(n), name=f"frame-{n}", load=lambda n=n: _load(src, n),
+                           read_pose=lambda n=n: frame_pose(src, n)) for n in nums]
     return Capture(format=FORMAT, source=src, K=K, depth_scale_m=DEPTH_SCALE_M, frames=frames,
                    total=len(frames), info={"intrinsics_from": k_from, "pose": "frame-*.pose.txt (camera-to-world)"})

@@ -14,13 +14,23 @@ TUM's files carry no intrinsics: give ``--K``/``--intrinsics`` or put ``fx fy cx
 
 from __future__ import annotations
 
+from functools import partial
 from pathlib import Path
+from typing import NoReturn
 
 import numpy as np
 from numpy.typing import NDArray
 
 from selfpose.capture.calib import resolve_k
-from selfpose.capture.frames import Capture, Frame, PendingFrame, SkipFrame, load_color, load_depth
+from selfpose.capture.frames import (
+    Capture,
+    Frame,
+    PendingFrame,
+    SkipFrame,
+    known_pose,
+    load_color,
+    load_depth,
+)
 from selfpose.errors import InputError
 from selfpose.geometry import make_transform, quaternion_to_matrix
 
@@ -133,7 +143,7 @@ def _load(src: Path, rgb_rel: str, depth_rel: str, pose: NDArray[np.float64] | N
                  rgb_file=rgb_file if rgb_file.suffix.lower() in (".jpg", ".jpeg") else None, depth_file=depth_file)
 
 
-def _unmatched(reason: str) -> Frame:
+def _unmatched(reason: str) -> NoReturn:
     raise SkipFrame("unmatched", reason)
 
 
@@ -153,14 +163,16 @@ def open_tum(src: Path, given_k: tuple[NDArray[np.float64] | None, str | None], 
     for i, (t, rel) in enumerate(rgb):
         name = f"rgb {t:.6f} ({rel})"
         if i not in pairs:
-            frames.append(PendingFrame(i, name, lambda r=f"no depth image within {tol_ms} of this colour image": _unmatched(r)))
+            unmatched = partial(_unmatched, f"no depth image within {tol_ms} of this colour image")
+            frames.append(PendingFrame(i, name, unmatched, read_pose=unmatched))
             continue
         td, drel = depth[pairs[i]]
         pose, note = None, "no groundtruth.txt"
         if gt is not None:
             pose, how = pose_at(*gt, td, tolerance_s)
             note = how if pose is None else None
-        frames.append(PendingFrame(i, name, lambda r=rel, d=drel, p=pose, n=note: _load(src, r, d, p, n)))
+        frames.append(PendingFrame(i, name, lambda r=rel, d=drel, p=pose, n=note: _load(src, r, d, p, n),
+                                   read_pose=lambda p=pose, n=note: known_pose(p, n)))
     matched = set(pairs.values())
     skipped = [{"frame": f"depth {t:.6f} ({rel})", "kind": "unmatched",
                 "reason": f"no colour image within {tol_ms} of this depth image"}

@@ -1,29 +1,43 @@
 """Real RGB-D sequences used as the backgrounds of composited stages.
 
-Two layouts are read: a BOP scene folder (``rgb/``, ``depth/``, ``scene_camera.json`` with
-``cam_R_w2c``/``cam_t_w2c`` on every frame, as ``selfpose import`` writes it) and the raw
-Microsoft 7-Scenes layout (``frame-NNNNNN.color.jpg``, ``frame-NNNNNN.depth.png`` in mm,
-``frame-NNNNNN.pose.txt`` camera-to-world in metres, ``camera-intrinsics.txt``).
+A capture in any layout ``selfpose import`` reads (7-Scenes, TUM RGB-D, RealSense ``.bag``,
+Azure Kinect ``.mkv``, image folder) is opened by its reader in :mod:`selfpose.capture`; a
+BOP scene folder (``rgb/``, ``depth/``, ``scene_camera.json`` with ``cam_R_w2c``/
+``cam_t_w2c``, as ``selfpose import`` writes it) through :mod:`selfpose.io.bop`. Both become
+a :class:`~selfpose.capture.frames.Capture`, and :func:`sequence_from_capture` keeps the
+frames with a device pose (only those can be composited; the others are listed with the
+reason in :attr:`RealSequence.skipped`).
 
-Pose rotations are re-orthonormalised on reading (:func:`orthonormalized`). Colour is
-treated as aligned to depth at the depth camera's K (7-Scenes colour and depth
-come from different, unregistered cameras; the BOP scenes made from that data set are used
-the same way). Depth is metres, 0 = no reading; poses are ``T_world_cam`` (4, 4) float64.
+Pose rotations are re-orthonormalised here (:func:`orthonormalized`; the readers give them
+as the data set has them). Colour is treated as aligned to depth at the depth camera's K
+(7-Scenes colour and depth come from different, unregistered cameras; the BOP scenes made
+from that data set are used the same way). Depth is metres, 0 = no reading; poses are
+``T_world_cam`` (4, 4) float64, metres.
 """
 
 from __future__ import annotations
 
-import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from selfpose.capture.frames import (
+    Capture,
+    Frame,
+    PendingFrame,
+    SkipFrame,
+    known_pose,
+    load_color,
+    load_depth,
+)
+from selfpose.capture.tum import DEFAULT_TOLERANCE_S
 from selfpose.errors import InputError
 
-_SEVEN_DEPTH = re.compile(r"^frame-(\d+)\.depth\.png$")
-SEVEN_SCENES_INVALID = 65535  # the original release's "no reading"
+BOP_FORMAT = "bop"
+_BOP_NO_POSE = "no cam_R_w2c/cam_t_w2c in scene_camera.json"
 
 
 @dataclass
@@ -31,18 +45,31 @@ class RealSequence:
     """A real RGB-D sequence with reference camera poses.
 
     ``K`` (3, 3) float64 of the depth camera at ``width`` x ``height`` pixels;
-    ``frame_ids`` in capture order; ``poses`` {frame id: ``T_world_cam`` (4, 4)}, metres;
-    ``layout`` is ``"bop"`` or ``"7scenes"``.
-    """
+    ``frame_ids``: the frames with a device pose, in capture order; ``poses`` {frame id:
+    ``T_world_cam`` (4, 4)}, metres, rotations orthonormalised; ``format``: ``"bop"`` or
+    the capture reader's format (``"7scenes"``, ``"tum"``, ...); ``frames`` {frame id: its
+    pending frame}; ``skipped``: capture entries that cannot be composited, each
+    ``{"frame", "kind", "reason"}`` and ``"index"`` where it is a frame (``kind``
+    ``no_pose`` for a frame without a device pose)."""
 
     source: Path
-    layout: str
+    format: str
     K: NDArray[np.float64]
     width: int
     height: int
     depth_scale_m: float
     frame_ids: list[int]
     poses: dict[int, NDArray[np.float64]]
+    frames: dict[int, PendingFrame] = field(repr=False, default_factory=dict)
+    skipped: list[dict[str, Any]] = field(default_factory=list)
+
+    def load(self, frame_id: int) -> Frame:
+        """The frame as its reader gives it; :class:`InputError` naming it if it is unreadable."""
+        pf = self.frames[frame_id]
+        try:
+            return pf.load()
+        except SkipFrame as s:
+            raise InputError(self.source, f"{pf.name}: {s.reason}") from None
 
     def read(self, frame_id: int) -> tuple[NDArray[np.uint8], NDArray[np.float32]]:
         """(H, W, 3) uint8 RGB and (H, W) float32 depth in metres (0 = missing) of one
@@ -50,28 +77,14 @@ class RealSequence:
         it differs (colour taken as aligned to depth)."""
         import cv2
 
-        from selfpose.io.files import read_png
-
-        if self.layout == "bop":
-            from selfpose.io.bop import depth_path, rgb_path
-
-            rgb_file, depth_file = rgb_path(self.source, frame_id), depth_path(self.source, frame_id)
-        else:
-            rgb_file = self.source / f"frame-{frame_id:06d}.color.jpg"
-            if not rgb_file.is_file():
-                rgb_file = rgb_file.with_suffix(".png")
-            depth_file = self.source / f"frame-{frame_id:06d}.depth.png"
-        rgb = read_png(rgb_file, color=True)
-        raw = read_png(depth_file, color=False)
-        if raw.dtype != np.uint16 or raw.ndim != 2:
-            raise InputError(depth_file, f"depth image must be 16-bit single channel, got {raw.dtype}")
-        if self.layout == "7scenes":
-            raw = np.where(raw == SEVEN_SCENES_INVALID, 0, raw)
-        if raw.shape != (self.height, self.width):
-            raise InputError(depth_file, f"depth is {raw.shape[1]}x{raw.shape[0]}, expected {self.width}x{self.height}")
-        if rgb.shape[:2] != raw.shape:
+        f = self.load(frame_id)
+        if f.depth.shape != (self.height, self.width):
+            raise InputError(f.depth_file or self.source, f"depth of {self.frames[frame_id].name} is "
+                             f"{f.depth.shape[1]}x{f.depth.shape[0]}, expected {self.width}x{self.height}")
+        rgb = f.rgb
+        if rgb.shape[:2] != f.depth.shape:
             rgb = cv2.resize(rgb, (self.width, self.height), interpolation=cv2.INTER_AREA)
-        return rgb, raw.astype(np.float32) * np.float32(self.depth_scale_m)
+        return rgb, f.depth.astype(np.float32) * np.float32(self.depth_scale_m)
 
 
 def orthonormalized(T: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -88,59 +101,105 @@ def orthonormalized(T: NDArray[np.float64]) -> NDArray[np.float64]:
     return out
 
 
-def _open_bop(src: Path) -> RealSequence:
-    from selfpose.io.bop import depth_path, read_scene_camera
+def device_pose(pf: PendingFrame) -> NDArray[np.float64]:
+    """(4, 4) float64 ``T_world_cam`` of a pending frame as its reader gives it, read
+    without the images where the reader can (``read_pose``), else by loading the frame;
+    :class:`SkipFrame` (kind ``no_pose``, or why the frame cannot be used) if it has none."""
+    if pf.read_pose is not None:
+        return pf.read_pose()
+    f = pf.load()
+    return known_pose(f.T_world_cam, f.pose_note)
+
+
+def open_bop_scene(src: Path, given_k: tuple[NDArray[np.float64] | None, str | None] = (None, None)) -> Capture:
+    """A BOP scene folder as a :class:`Capture`: frames in frame-id order, K (the user's, if
+    given, else the first frame's ``cam_K``) and depth scale of the first frame, device
+    poses from ``cam_R_w2c``/``cam_t_w2c``."""
+    from selfpose.io.bop import depth_path, read_scene_camera, rgb_path
 
     cams = read_scene_camera(src)
-    missing = [fid for fid, c in cams.items() if c.T_world_cam is None]
-    if missing:
-        raise InputError(src / "scene_camera.json", f"{len(missing)} frames (first {missing[0]}) lack cam_R_w2c/cam_t_w2c: "
-                         "a composited stage needs the capture's camera poses")
-    first = next(iter(cams))
-    from selfpose.io.files import read_png
+    c0 = next(iter(cams.values()))
+    K, k_from = np.asarray(c0.K, dtype=np.float64), str(src / "scene_camera.json")
+    if given_k[0] is not None:
+        K, k_from = given_k[0], str(given_k[1])
 
-    h, w = read_png(depth_path(src, first), color=False).shape[:2]
-    c0 = cams[first]
-    return RealSequence(src, "bop", np.asarray(c0.K, dtype=np.float64), w, h, c0.depth_scale_m, list(cams),
-                        {fid: orthonormalized(c.T_world_cam) for fid, c in cams.items()})
+    def load(fid: int) -> Frame:
+        rgb_file, depth_file = rgb_path(src, fid), depth_path(src, fid)
+        return Frame(rgb=load_color(rgb_file), depth=load_depth(depth_file), T_world_cam=cams[fid].T_world_cam,
+                     pose_note=None if cams[fid].T_world_cam is not None else _BOP_NO_POSE,
+                     rgb_file=rgb_file, depth_file=depth_file)
+
+    frames = [PendingFrame(fid, f"frame {fid}", lambda fid=fid: load(fid),
+                           read_pose=lambda fid=fid: known_pose(cams[fid].T_world_cam, _BOP_NO_POSE)) for fid in cams]
+    return Capture(format=BOP_FORMAT, source=src, K=K, depth_scale_m=c0.depth_scale_m, frames=frames,
+                   total=len(frames), info={"intrinsics_from": k_from})
 
 
-def _open_sevenscenes(src: Path) -> RealSequence:
-    intr = src / "camera-intrinsics.txt"
-    if not intr.is_file():
-        raise InputError(intr, "camera-intrinsics.txt not found (the depth camera's 3x3 K)")
+def sequence_from_capture(capture: Capture) -> RealSequence:
+    """The frames of ``capture`` with a device pose as a :class:`RealSequence` (the image
+    size is the first such frame's depth size); the others go to ``skipped``.
+    :class:`InputError` if no frame has a device pose."""
+    poses: dict[int, NDArray[np.float64]] = {}
+    frames: dict[int, PendingFrame] = {}
+    skipped = [dict(s) for s in capture.skipped]
+    it = iter(capture.frames)
     try:
-        K = np.loadtxt(intr, dtype=np.float64).reshape(3, 3)
-    except ValueError as err:
-        raise InputError(intr, f"not a 3x3 matrix ({err})") from None
-    ids = sorted(int(m.group(1)) for p in src.iterdir() if (m := _SEVEN_DEPTH.match(p.name)))
-    poses = {}
-    for fid in ids:
-        pf = src / f"frame-{fid:06d}.pose.txt"
-        try:
-            T = np.loadtxt(pf, dtype=np.float64)
-        except (OSError, ValueError) as err:
-            raise InputError(pf, f"unreadable camera pose ({err})") from None
-        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-            raise InputError(pf, "camera pose is not a finite 4x4 matrix")
-        poses[fid] = orthonormalized(T)
-    from selfpose.io.files import read_png
+        for pf in it:
+            try:
+                T = device_pose(pf)
+            except SkipFrame as s:
+                skipped.append({"frame": pf.name, "index": pf.index, "kind": s.kind, "reason": s.reason})
+                continue
+            poses[pf.id] = orthonormalized(T)
+            frames[pf.id] = pf
+    finally:
+        close = getattr(it, "close", None)
+        if close is not None:
+            close()  # a reader's generator (a .bag, an .mkv) closes its file
+    if not poses:
+        why = next((e for e in skipped if e["kind"] == "no_pose"), skipped[0] if skipped else None)
+        first = f"; first: {why['frame']}: {why['reason']}" if why else ""
+        raise InputError(capture.source, f"no frame has a device pose ({len(skipped)} skipped{first}): a composited "
+                         "stage needs the capture's camera poses (selfpose track-camera tracks them on the imported "
+                         "scene)")
+    seq = RealSequence(capture.source, capture.format, np.asarray(capture.K, dtype=np.float64), 0, 0,
+                       capture.depth_scale_m, list(poses), poses, frames, skipped)
+    seq.height, seq.width = seq.load(seq.frame_ids[0]).depth.shape
+    return seq
 
-    h, w = read_png(src / f"frame-{ids[0]:06d}.depth.png", color=False).shape[:2]
-    return RealSequence(src, "7scenes", K, w, h, 0.001, ids, poses)
+
+def is_bop_scene(src: Path) -> bool:
+    """Whether ``src`` is a folder with a ``scene_camera.json``."""
+    return src.is_dir() and (src / "scene_camera.json").is_file()
 
 
-def open_sequence(path: str | Path) -> RealSequence:
-    """Open a BOP scene folder (``scene_camera.json``) or a raw 7-Scenes folder
-    (``frame-*.depth.png``) as a :class:`RealSequence`; :class:`InputError` otherwise."""
+def open_sequence(
+    path: str | Path, fmt: str = "auto", given_k: tuple[NDArray[np.float64] | None, str | None] = (None, None),
+    depth_scale_m: float | None = None, tolerance_s: float = DEFAULT_TOLERANCE_S,
+) -> RealSequence:
+    """Open a BOP scene folder (``scene_camera.json``) or any capture ``selfpose import``
+    reads as a :class:`RealSequence` (:func:`sequence_from_capture`). ``fmt`` is ``auto``,
+    ``bop`` or one of :data:`selfpose.capture.formats.FORMATS`; ``given_k``,
+    ``depth_scale_m`` and ``tolerance_s`` are as in
+    :func:`selfpose.capture.formats.open_capture` (``--K``/``--intrinsics``,
+    ``--depth-scale-mm``, ``--tolerance-ms``). :class:`InputError` on anything else."""
+    from selfpose.capture.formats import detect_format, open_capture
+
     src = Path(path)
-    if not src.is_dir():
-        raise InputError(src, "background capture folder not found")
-    if (src / "scene_camera.json").is_file():
-        return _open_bop(src)
-    if any(_SEVEN_DEPTH.match(p.name) for p in src.glob("frame-*.depth.png")):
-        return _open_sevenscenes(src)
-    raise InputError(src, "not a BOP scene (scene_camera.json) nor a 7-Scenes folder (frame-*.depth.png)")
+    if fmt == "auto" and is_bop_scene(src):
+        fmt = BOP_FORMAT
+    if fmt == BOP_FORMAT:
+        if not is_bop_scene(src):
+            raise InputError(src, "not a BOP scene folder (no scene_camera.json)")
+        if depth_scale_m is not None:
+            raise InputError("--depth-scale-mm", "a BOP scene carries its own depth scale")
+        return sequence_from_capture(open_bop_scene(src, given_k))
+    if fmt == "auto" and src.is_dir():
+        try:
+            fmt = detect_format(src)
+        except InputError as err:
+            raise InputError(src, f"not a BOP scene (no scene_camera.json) and {err.problem}") from None
+    return sequence_from_capture(open_capture(src, fmt, given_k, depth_scale_m, tolerance_s))
 
 
 def downscale_intrinsics(K: NDArray[np.float64], factor: int) -> NDArray[np.float64]:

@@ -17,6 +17,10 @@ found in the fused capture (:mod:`selfpose.sim.support_plane`), and:
 - given depth with the simulator's Kinect-like noise (:mod:`selfpose.sim.noise`), its axial
   sigma fitted to the real depth on the support plane unless ``fit_noise`` is off.
 
+The capture is any :func:`selfpose.sim.backgrounds.open_sequence` opens (a BOP scene with
+camera poses, or a capture ``selfpose import`` reads); its frames without a device pose are
+left out and listed in ``composite.json`` (``source_frames_skipped``).
+
 Colour registration: 7-Scenes colour and depth come from different, unregistered cameras;
 the colour is treated as aligned to depth (as the BOP scenes made from that set are used
 here) and the object is composited into both at the depth camera's K.
@@ -481,8 +485,9 @@ def composite_stage(
     lights = np.array([writer.lights[f] for f in sorted(writer.lights)])
     seconds = time.perf_counter() - t0
     meta = {
-        "source": str(cap.seq.source.resolve()), "layout": cap.seq.layout,
+        "source": str(cap.seq.source.resolve()), "layout": cap.seq.format,
         "source_frames": {str(k): v for k, v in source_ids.items()},
+        "source_frames_skipped": cap.seq.skipped,
         "first_source_frame": ids[0], "last_source_frame": ids[-1], "reverse": stage.reverse,
         "downscale": ccfg.downscale, "width": cap.width, "height": cap.height, "cam_K": cap.K.reshape(9).tolist(),
         "color_registration": "colour taken as aligned to depth at the depth camera's K (not registered)",
@@ -543,16 +548,17 @@ def install_scaled_models(dataset_dir: str | Path, models_dir: str | Path | None
 
 
 def generate_composite_stages(
-    cfg: SelfposeConfig, backgrounds: str | Path, models_dir: str | Path, dataset_dir: str | Path,
+    cfg: SelfposeConfig, backgrounds: str | Path | RealSequence, models_dir: str | Path, dataset_dir: str | Path,
     show_progress: bool = False,
 ) -> tuple[list[Path], list[dict]]:
-    """Every ``sim.composite.stages`` entry composited into the capture ``backgrounds`` (BOP
-    scene with camera poses, or raw 7-Scenes folder) with the models of ``models_dir`` (used
-    as they are: scale them first with :func:`install_scaled_models`). Returns the scene
-    folders and their frames-table rows."""
+    """Every ``sim.composite.stages`` entry composited into the capture ``backgrounds`` (an
+    opened sequence, or a path :func:`selfpose.sim.backgrounds.open_sequence` opens: a BOP
+    scene with camera poses or a capture ``selfpose import`` reads) with the models of
+    ``models_dir`` (used as they are: scale them first with :func:`install_scaled_models`).
+    Returns the scene folders and their frames-table rows."""
     from selfpose.sim.scene import _scene_models
 
-    seq = open_sequence(backgrounds)
+    seq = backgrounds if isinstance(backgrounds, RealSequence) else open_sequence(backgrounds)
     models = _scene_models(Path(models_dir))
     cap = prepare_capture(seq, cfg.sim.composite, cfg.sim.noise.edge_jump_m)
     dirs, rows = [], []
@@ -564,10 +570,11 @@ def generate_composite_stages(
 
 
 def generate_composite_dataset(
-    cfg: SelfposeConfig, dataset_dir: str | Path, backgrounds: str | Path, models_dir: str | Path | None = None,
-    train: bool = True, show_progress: bool = False,
+    cfg: SelfposeConfig, dataset_dir: str | Path, backgrounds: str | Path | RealSequence,
+    models_dir: str | Path | None = None, train: bool = True, show_progress: bool = False,
 ):
-    """The dataset with composited stages: models (scaled by ``sim.composite.object_scale``)
+    """The dataset with composited stages (``backgrounds`` as in
+    :func:`generate_composite_stages`): models (scaled by ``sim.composite.object_scale``)
     in ``DATASET/models``, the physics training scenes (unless ``train`` is off), the
     composited stages and the frames table. Returns the frames table reference."""
     from selfpose.io.schemas import FRAMES
