@@ -2,7 +2,7 @@
 captured stages (SLAM and drifting device camera poses), camera tracking on the real 7-Scenes
 kitchen against plain frame-to-frame Open3D odometry.
 
-Protocol: each stage of ``SimConfig().stages`` (389 / 415 / 429 frames, 320x288 noisy depth)
+Protocol: each stage of :func:`benchmarks.common.protocol_stages` (389 / 415 / 429 frames, 320x288 noisy depth)
 is simulated once into ``$SELFPOSE_BENCH_DIR`` (default ``outputs/bench_annotate``); initial
 poses are the ground truth perturbed by exactly 15 deg and 2 cm (geometry.perturb_pose,
 seeded); stages 1-7 run with ``configs/default.yaml``'s annotate section, camera poses from
@@ -18,12 +18,12 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import markdown, write_results
+from benchmarks.common import markdown, protocol_stages, write_results
 from selfpose.annotate.camera_track import read_reference_trajectory, track_accuracy
 from selfpose.annotate.collect import frame_rows, load_frame, run_collect
 from selfpose.annotate.pipeline import AnnotateInputs, run_annotation
 from selfpose.annotate.slam import estimate_camera_poses, frame_to_frame_track
-from selfpose.config import SimConfig, load_config
+from selfpose.config import load_config
 from selfpose.geometry import perturb_pose
 from selfpose.io import bop
 
@@ -38,7 +38,7 @@ def _dataset(work: Path, names: list[str]) -> dict[str, Path]:
     ds = work / "dataset"
     models = install_models(ds)
     out = {}
-    for stage in SimConfig().stages:
+    for stage in protocol_stages():
         if stage.name not in names:
             continue
         sd = ds / "scenes" / stage.name

@@ -21,7 +21,7 @@
 [--segment-epochs S] [--config-stages]``.
 Without ``--dataset`` the protocol's dataset is simulated first: the config's training
 scenes, and the captured stages of docs/architecture.md §7 that ``bench_annotate`` uses
-(``SimConfig().stages``: 389 / 415 / 429 frames), 986 train / 247 test frames;
+(:func:`benchmarks.common.protocol_stages`: 389 / 415 / 429 frames), 986 train / 247 test frames;
 ``--config-stages`` simulates the config's own stages instead (a smoke run:
 ``--config configs/tiny.yaml --config-stages --epochs 2 1 --segment-epochs 1 --name pose_smoke``). Without
 ``--config`` and ``--epochs`` the refiner trains 40 epochs (``default.yaml`` has 12, for
@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from benchmarks.common import RESULTS_DIR, markdown, write_results
+from benchmarks.common import RESULTS_DIR, markdown, protocol_stages, write_results
 from selfpose.config import load_config
 from selfpose.io.models import load_models
 from selfpose.pose.checkpoint import POSE_FORMAT, PoseSystem, load_checkpoint
@@ -166,12 +166,11 @@ def main(argv: list[str] | None = None) -> None:
     work = Path(tmp.name)
     ds = args.dataset
     if ds is None:
-        from selfpose.config import SimConfig
         from selfpose.sim.scene import generate_dataset
 
         ds = work / "dataset"
         protocol = cfg if args.config_stages else \
-            cfg.model_copy(update={"sim": cfg.sim.model_copy(update={"stages": SimConfig().stages})})
+            cfg.model_copy(update={"sim": cfg.sim.model_copy(update={"stages": protocol_stages()})})
         generate_dataset(protocol, ds, None, train=True, stages=True, show_progress=False)
     scenes = list_scenes(ds)
     stages = [s for s in scenes if not s.startswith("sim_")]

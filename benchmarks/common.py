@@ -15,6 +15,16 @@ from selfpose.io.files import atomic_write_json, atomic_write_text
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 
 
+def protocol_stages() -> list:
+    """The three simulated captured stages of ``bench_annotate`` and ``bench_pose`` (389 / 415
+    / 429 frames, the protocol's sizes), which differ from the simulation in light alone:
+    plainer than the shipped ``sim.stages``, which also shift the object's appearance."""
+    from selfpose.config import AppearanceConfig, StageConfig
+
+    return [StageConfig(name=f"stage{i + 1}", n_frames=n, seed=i + 1, appearance=AppearanceConfig(light_intensity=li))
+            for i, (n, li) in enumerate(((389, 0.6), (415, 1.4), (429, 0.9)))]
+
+
 def _version(dist: str) -> str | None:
     try:
         return metadata.version(dist)

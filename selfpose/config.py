@@ -105,14 +105,14 @@ class StageConfig(Strict):
 class SimTrainConfig(Strict):
     """The physics-simulated initial training set (random drops, cameras, lights)."""
 
-    n_scenes: int = Field(4, gt=0)
+    n_scenes: int = Field(16, gt=0)
     frames_per_scene: int = Field(50, gt=0)
     n_distractors: tuple[int, int] = (2, 5)
     camera_distance_m: tuple[float, float] = (0.8, 2.5)
     camera_elevation_deg: tuple[float, float] = (15.0, 70.0)
-    light_intensity: tuple[float, float] = (0.7, 1.3)
+    light_intensity: tuple[float, float] = (0.8, 1.2)
     appearance: AppearanceConfig = AppearanceConfig()
-    upright_probability: float = Field(0.6, ge=0, le=1, description="share of drops that start the target upright")
+    upright_probability: float = Field(0.8, ge=0, le=1, description="share of drops that start the target upright")
     seed: int = 1000
 
 
@@ -333,9 +333,15 @@ class SimConfig(Strict):
     train: SimTrainConfig = SimTrainConfig()
     stages: list[StageConfig] = Field(
         default_factory=lambda: [
-            StageConfig(name="stage1", n_frames=389, seed=1, appearance=AppearanceConfig(light_intensity=0.6)),
-            StageConfig(name="stage2", n_frames=415, seed=2, appearance=AppearanceConfig(light_intensity=1.4)),
-            StageConfig(name="stage3", n_frames=429, seed=3, appearance=AppearanceConfig(light_intensity=0.9)),
+            StageConfig(name="stage1", n_frames=389, seed=1, appearance=AppearanceConfig(
+                light_intensity=0.55, hue_shift_deg=8.0, saturation=0.8, specular=0.3, color_temperature_shift=0.3,
+                rgb_noise=0.02)),
+            StageConfig(name="stage2", n_frames=415, seed=2, appearance=AppearanceConfig(
+                light_intensity=1.5, hue_shift_deg=-6.0, saturation=1.2, specular=0.5, color_temperature_shift=-0.3,
+                rgb_noise=0.015)),
+            StageConfig(name="stage3", n_frames=429, seed=3, appearance=AppearanceConfig(
+                light_intensity=0.8, hue_shift_deg=12.0, saturation=0.9, specular=0.2, color_temperature_shift=0.5,
+                rgb_noise=0.025)),
         ]
     )
     composite: CompositeConfig = CompositeConfig()
@@ -363,7 +369,7 @@ class PoseModelConfig(Strict):
 
     crop_size: int = Field(64, ge=16, description="RGB crop side, pixels (square)")
     box_margin: float = Field(0.1, ge=0, description="crop = box grown by this share per side")
-    max_points: int = Field(384, ge=16, description="depth points per crop (random sample)")
+    max_points: int = Field(256, ge=16, description="depth points per crop (random sample)")
     min_points: int = Field(24, ge=4, description="crops with fewer valid depth points are skipped")
     baseline_points: int = Field(256, ge=16, description="DenseFusion-style fixed point count")
     baseline_segmentation: Literal["learned", "depth_gate"] = Field(
@@ -398,12 +404,12 @@ class PoseModelConfig(Strict):
     w_pose: float = Field(1.0, ge=0, description="w1 on L_ct")
     w_seg: float = Field(1.0, ge=0, description="w2 on L_s")
     seg_threshold: float = Field(0.5, gt=0, lt=1)
-    pose_top_k: int = Field(1, ge=1, description="most confident target points whose poses are averaged (1: DenseFusion's argmax)")
+    pose_top_k: int = Field(64, ge=1, description="most confident target points whose poses are averaged (1: DenseFusion's argmax)")
     recrop_iterations: int = Field(
         1, ge=0, description="6DPoseCNN inference: crop again around the model projected at the estimate and refine "
         "from it, this many times (detector boxes are looser than the labelled boxes the net trains on; 0: off)")
     recrop_points: int | None = Field(
-        None, ge=16, description="depth points per re-crop (None: ``max_points``); the re-crop starts "
+        1024, ge=16, description="depth points per re-crop (None: ``max_points``); the re-crop starts "
         "near the pose, so more points there average out more depth noise in the refined pose, while the first "
         "pass keeps the training density")
 
@@ -411,20 +417,22 @@ class PoseModelConfig(Strict):
 class TrainConfig(Strict):
     """Two-stage training of the pose model (prediction, then refinement) and the detector."""
 
-    epochs_predict: int = Field(20, ge=0)
-    epochs_refine: int = Field(8, ge=0)
+    epochs_predict: int = Field(36, ge=0)
+    epochs_refine: int = Field(12, ge=0)
     epochs_segment: int = Field(
         8, ge=0, description="the DenseFusion-style baseline's segmentation net (``baseline_segmentation`` "
         "'learned'): epochs of its own stage, before the prediction stage, which then trains on its segmentation")
     batch_size: int = Field(8, gt=0, description="crops per step, padded to the largest and masked")
-    lr: float = Field(1e-3, gt=0)
-    refine_lr: float = Field(5e-4, gt=0)
+    lr: float = Field(2e-3, gt=0)
+    refine_lr: float = Field(1e-3, gt=0)
     refine_perturb_deg: float = Field(6.0, ge=0, le=90, description="refiner training: the net's estimates "
                                       "rotated by up to this angle (uniform; 0: the estimates as they are)")
     refine_perturb_m: float = Field(0.008, ge=0, description="refiner training: Gaussian translation error "
                                     "added to the net's estimates, sigma per axis, metres")
     lr_final_fraction: float = Field(0.1, gt=0, le=1, description="cosine decay of lr to this share")
-    confidence_warmup_epochs: int = Field(0, ge=0, description="first epochs: plain ADD, confidence held at 1")
+    confidence_warmup_epochs: int = Field(
+        24, ge=0, description="first epochs: plain ADD, confidence held at 1 (with the confidence term from the "
+        "start the net lowers its confidences instead of learning rotation)")
     val_fraction: float = Field(0.15, ge=0, lt=1)
     box_jitter: float = Field(0.08, ge=0, description="training box jitter, share of box size")
     crops_per_instance: int = Field(1, gt=0, description="jittered crops made per instance")
@@ -485,26 +493,42 @@ class OnlineConfig(Strict):
 
 
 class RoundConfig(Strict):
-    """A self-learning round (``selfpose round``): split, fine-tuning, promotion, tracking."""
+    """A self-learning round (``selfpose round``): split, fine-tuning, promotion, tracking.
 
-    train_fraction: float = Field(2 / 3, gt=0, lt=1, description="share of pseudo-labelled frames to fine-tune on")
-    split_seed: int = 0
-    finetune_epochs_predict: int = Field(24, ge=0, description="prediction-stage epochs when fine-tuning")
-    finetune_epochs_refine: int = Field(10, ge=0, description="refinement-stage epochs when fine-tuning")
+    Each captured scene's frames (all of them, labelled or not) are split into three
+    contiguous blocks (selfpose.split.split_blocks): train (fine-tuning, on the frames the
+    champion labelled), validation (the promotion decision) and test (scored once per
+    model, reported only)."""
+
+    split_fractions: tuple[float, float, float] = Field(
+        (2 / 3, 1 / 6, 1 / 6), description="shares of each scene's frames in the (train, validation, test) "
+        "blocks; each > 0, summing to 1 (default: the paper's 2/3 to fine-tune on, the other third halved)")
+    split_seed: int = Field(0, description="picks the blocks' order along each sequence: selfpose.split."
+                            "block_order, seed % 6 (0: train, validation, test)")
+    finetune_epochs_predict: int = Field(48, ge=0, description="prediction-stage epochs when fine-tuning")
+    finetune_epochs_refine: int = Field(20, ge=0, description="refinement-stage epochs when fine-tuning")
     finetune_lr: float = Field(5e-4, gt=0)
     finetune_ema_decay: float | None = Field(
-        None, gt=0, lt=1, description="fine-tuning ends each stage on a moving average of its weights "
+        0.98, gt=0, lt=1, description="fine-tuning ends each stage on a moving average of its weights "
         "(pose.train.ema_decay); None: the last weights")
     finetune_confidence_warmup_epochs: int = Field(
         0, ge=0, description="plain-ADD epochs before the confidence term when fine-tuning (the champion's "
         "confidence head is trained already)")
     finetune_detector: bool = Field(
         False, description="also fine-tune the detector on the pseudo-labels (off: the champion's detector is kept)")
-    min_gain: float = Field(0.0, ge=0, description="promote only if the test AUC rises by more than this")
-    eval_max_frames: int | None = Field(None, gt=0, description="cap on test frames per scene (None: all)")
+    min_gain: float = Field(0.0, ge=0, description="promote only if the validation AUC rises by more than this")
+    eval_max_frames: int | None = Field(None, gt=0, description="cap on validation and on test frames per scene "
+                                        "(None: all)")
     eval_depth_icp: bool = Field(True, description="also score the poses after depth ICP refinement (icp_auc); "
                                  "promotion still uses the network's own AUC")
     experiment: str = Field("selfpose", min_length=1, description="MLflow experiment name")
+
+    @model_validator(mode="after")
+    def _fractions(self) -> RoundConfig:
+        from selfpose.split import check_fractions
+
+        check_fractions(self.split_fractions)
+        return self
 
 
 # the seeds that draw a run's random numbers (path in the config, default), which the

@@ -53,6 +53,20 @@ def test_shipped_configs_hold_what_their_comments_say() -> None:
     assert len({s.name for s in default.sim.stages}) == len(default.sim.stages)
 
 
+def test_field_defaults_are_the_shipped_defaults() -> None:
+    """default.yaml sets nothing: the main job runs on the field defaults, and those are the
+    tuned settings (not a model that fails to learn: a warm-up before the confidence term,
+    several voting points, the dense re-crop, the weight average)."""
+    import yaml
+
+    assert yaml.safe_load((CONFIG_DIR / "default.yaml").read_text()) == {}
+    cfg = SelfposeConfig()
+    assert cfg == named_config("default")
+    assert [s.n_frames for s in cfg.sim.stages] == [389, 415, 429]
+    assert cfg.pose.train.confidence_warmup_epochs > 0 and cfg.pose.model.pose_top_k > 1
+    assert cfg.pose.model.recrop_points is not None and cfg.round.finetune_ema_decay is not None
+
+
 def test_load_config_default_path_is_default_yaml() -> None:
     assert load_config() == named_config("default")
 
