@@ -3,9 +3,14 @@ reproducibility and resumability, all through the real flows (Prefect + MLflow).
 
 Protocol (docs/architecture.md §7), on ``$SELFPOSE_BENCH_CONFIG`` (default ``configs/default.yaml``):
 bootstrap on the simulation (round 0); round 1 annotates the second captured stage with the
-champion, fine-tunes on 2/3 of its pseudo-labels and tests on the other 1/3 against ground
-truth; round 2 does the same on the third stage, starting from round 1's champion.
-Table 1: test AUC without and with fine-tuning per round. Table 2: seconds per annotation
+champion, splits the stage's frames into contiguous blocks (train / validation / test,
+``round.split_fractions``, default 2/3, 1/6, 1/6), fine-tunes on the train block's
+pseudo-labels, decides the promotion on the validation block and scores the test block once
+per model against ground truth (frames the champion did not label included: a model that
+finds nothing there counts a miss); round 2 does the same on the third stage, starting from
+round 1's champion. Table 1: test-block AUC without and with fine-tuning per round (the
+validation AUCs beside, marked as the ones the promotion decided on), and a record of
+which split each choice was made on (``CHOICES``). Table 2: seconds per annotation
 stage and frames/min of the rounds' annotation (detector boxes). Then: the first round
 re-run unchanged (time and label hash vs the first run), and a round killed in its
 fine-tune step and resumed (which stages were redone).
@@ -39,6 +44,14 @@ from benchmarks.common import markdown, write_results
 
 REPO = Path(__file__).resolve().parent.parent
 PAPER_TABLE1 = {"round 1": (87.30, 95.76), "round 2": (87.98, 95.75)}
+# which split each choice behind Table 1 was made on (docs/architecture.md §7)
+CHOICES = {
+    "promotion (round.min_gain)": "validation block (each round, in this run)",
+    "fine-tuning epochs, learning rate, weight average (round.finetune_*)": "not tuned in this run (config)",
+    "annotation gates and ICP thresholds (annotate.*)": "not tuned in this run (config)",
+    "point counts, network sizes (pose.model.*)": "not tuned in this run (config)",
+    "split fractions and block order (round.split_fractions, split_seed)": "not tuned in this run (config)",
+}
 
 
 def _env(work: Path) -> dict[str, str]:
@@ -163,11 +176,16 @@ def _run(cfg, cfg_path: Path, work: Path, env: dict[str, str], env_temporary_ser
     records = []
     for k, (st, r) in enumerate(zip(stages, rounds, strict=True), start=1):
         paper = PAPER_TABLE1.get(f"round {k}", (None, None))
-        records.append({"table": 1, "round": k, "stage": st, "auc_no_finetune": r["auc_before"],
-                        "auc_finetune": r["auc_after"], "acc2cm_no_finetune": r["acc_2cm_before"],
-                        "acc2cm_finetune": r["acc_2cm_after"], "n_train": r["split"]["n_train"],
-                        "n_test": r["split"]["n_test"], "promoted": r["decision"]["promote"],
-                        "paper_no_finetune": paper[0], "paper_finetune": paper[1], "round_s": times[k]})
+        sp = r["split"]
+        records.append({"table": 1, "round": k, "stage": st, "auc_no_finetune": r["test_auc_before"],
+                        "auc_finetune": r["test_auc_after"], "acc2cm_no_finetune": r["test_acc_2cm_before"],
+                        "acc2cm_finetune": r["test_acc_2cm_after"], "val_auc_no_finetune": r["val_auc_before"],
+                        "val_auc_finetune": r["val_auc_after"], "n_train": sp["n_train"], "n_val": sp["n_val"],
+                        "n_test": sp["n_test"], "n_test_unlabelled": sp["n_test_unlabelled"],
+                        "block_order": "/".join(sp["block_order"]), "test_labels": sp["test_labels"],
+                        "figures_from": "test block", "promotion_decided_on": r.get("decided_on", "validation"),
+                        "promoted": r["decision"]["promote"], "paper_no_finetune": paper[0],
+                        "paper_finetune": paper[1], "round_s": times[k]})
     t2 = []
     for k, (st, r) in enumerate(zip(stages, rounds, strict=True), start=1):
         s = json.loads((Path(r["round_dir"]) / "annotations" / st / "summary.json").read_text())
@@ -183,16 +201,23 @@ def _run(cfg, cfg_path: Path, work: Path, env: dict[str, str], env_temporary_ser
              "killed_in_finetune": killed, "resume_s": t_resume,
              "resumed_cached_annotation_stages": len(ann.get("cached_stages", [])),
              "resumed_auc_after": resumed["auc_after"]}
-    md = ("## Table 1: test AUC without / with fine-tuning (paper: 87.30 -> 95.76, 87.98 -> 95.75)\n\n"
-          + markdown(records, ["round", "stage", "n_train", "n_test", "auc_no_finetune", "auc_finetune",
-                               "paper_no_finetune", "paper_finetune", "acc2cm_no_finetune", "acc2cm_finetune",
-                               "promoted", "round_s"])
+    choices = [{"table": "choices", "choice": c, "made_on": m} for c, m in CHOICES.items()]
+    md = ("## Table 1: test-block AUC without / with fine-tuning (paper: 87.30 -> 95.76, 87.98 -> 95.75)\n\n"
+          "Each stage split in contiguous blocks (train / validation / test); AUC and ADD < 2 cm from the test "
+          "block, scored once per model against ground truth, frames the champion did not label included "
+          "(n_test_unlabelled; a model finding nothing there counts a miss); the promotion decided on the "
+          "validation AUCs (val_auc_*).\n\n"
+          + markdown(records, ["round", "stage", "n_train", "n_val", "n_test", "n_test_unlabelled", "block_order",
+                               "auc_no_finetune", "auc_finetune", "paper_no_finetune", "paper_finetune",
+                               "acc2cm_no_finetune", "acc2cm_finetune", "val_auc_no_finetune", "val_auc_finetune",
+                               "promotion_decided_on", "promoted", "round_s"])
+          + "\n\n## Choices and the split each was made on\n\n" + markdown(choices, ["choice", "made_on"])
           + "\n\n## Table 2: annotation seconds per stage (detector boxes from the champion)\n\n"
           + markdown(t2, list(t2[0].keys())[1:])
           + "\n\n## Re-run and resume\n\n" + markdown([extra], list(extra.keys())[1:])
           + f"\n\nconfig: {cfg_path.name}; camera poses: {cam or cfg.annotate.camera_poses}; simulation vs stages: light, object appearance (hue, saturation, "
             "specular, colour temperature), camera path and sensor noise differ (see configs).\n")
-    write_results("round" if not cam else f"round_{cam}", records + t2 + [extra], md)
+    write_results("round" if not cam else f"round_{cam}", records + t2 + [extra] + choices, md)
     print(md)
 
 

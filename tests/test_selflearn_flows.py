@@ -127,21 +127,26 @@ def test_round_end_to_end(bootstrapped: dict, tiny_yaml: Path, tmp_path: Path) -
     # ICP pulled the 15 deg / 2 cm initial poses onto the object: every frame labelled, within 1 cm
     assert s["n_labelled"] == ann["frames_labelled"] == 12
     assert ann["accuracy"]["median_add_m"] < 0.01
-    assert s["split"]["n_train"] == 8 and s["split"]["n_test"] == 4
+    # 12 frames in contiguous blocks, train / validation / test (seed 0): 8 / 2 / 2
+    assert (s["split"]["n_train"], s["split"]["n_val"], s["split"]["n_test"]) == (8, 2, 2)
+    assert s["split"]["block_order"] == ["train", "val", "test"] and s["split"]["n_frames"] == 12
     assert s["split"]["test_labels"] == "ground_truth"
-    # the AUCs are those of the errors each evaluation recorded on the 4 test frames
-    for when in ("before", "after"):
-        ev = out / f"eval_{when}" / "metrics.json"
-        n, auc = _eval_auc(str(ev))
-        assert n == 4 and auc == pytest.approx(s[f"auc_{when}"], abs=1e-9)
-        assert json.loads(ev.read_text())["checkpoint"] == (
-            s["champion"]["pose_checkpoint"] if when == "before" else str(out / "finetune" / "pose.pt"))
+    # the AUCs are those of the errors each evaluation recorded on the 2 validation and 2 test frames
+    for block in ("val", "test"):
+        for when in ("before", "after"):
+            ev = out / f"eval_{when}" / block / "metrics.json"
+            n, auc = _eval_auc(str(ev))
+            assert n == 2 and auc == pytest.approx(s[f"{block}_auc_{when}"], abs=1e-9)
+            assert json.loads(ev.read_text())["checkpoint"] == (
+                s["champion"]["pose_checkpoint"] if when == "before" else str(out / "finetune" / "pose.pt"))
+    assert (s["auc_before"], s["auc_after"]) == (s["test_auc_before"], s["test_auc_after"])  # former names
     assert s["icp_auc_before"] is not None and s["icp_auc_after"] is not None  # depth-ICP scores beside
     saved = json.loads((out / "summary.json").read_text())
     assert saved["decision"] == s["decision"]
-    # the decision is the promotion rule applied to those AUCs, and the alias follows it
-    rule = registry.decide_promotion(s["auc_before"], s["auc_after"], _min_gain(tiny_yaml))
-    assert s["decision"] == {"promote": rule.promote, "reason": rule.reason}
+    # the decision is the promotion rule applied to the validation AUCs, and the alias follows it
+    rule = registry.decide_promotion(s["val_auc_before"], s["val_auc_after"], _min_gain(tiny_yaml))
+    assert s["decision"]["promote"] == rule.promote and s["decided_on"] == "validation"
+    assert s["decision"]["reason"].startswith("validation AUC")
     champ = registry.get_alias(pose_name)
     new_version = s["registered"][0]["version"]
     assert new_version != start[pose_name]
@@ -239,12 +244,15 @@ def test_round_on_wrong_labels_is_refused(bootstrapped: dict, tiny_yaml: Path, t
     assert s["n_labelled"] == ann["frames_labelled"] >= 9  # the wrong labels passed the gates ...
     assert ann["accuracy"]["median_add_m"] > 0.3 and ann["accuracy"]["share_add_below_2cm"] == 0.0  # ... wrong
     assert s["split"]["test_labels"] == "ground_truth"
-    for when in ("before", "after"):
-        n, auc = _eval_auc(str(out / f"eval_{when}" / "metrics.json"))
-        assert n == s["split"]["n_test"] and auc == pytest.approx(s[f"auc_{when}"], abs=1e-9)
-    assert s["auc_after"] <= s["auc_before"]
-    b, a = s["auc_before"], s["auc_after"]
-    reason = f"test AUC did not improve enough: {b:.2f} -> {a:.2f} ({a - b:+.2f} <= {_min_gain(tiny_yaml):.2f})"
+    for block in ("val", "test"):
+        for when in ("before", "after"):
+            n, auc = _eval_auc(str(out / f"eval_{when}" / block / "metrics.json"))
+            assert n == s["split"][f"n_{block}"] and auc == pytest.approx(s[f"{block}_auc_{when}"], abs=1e-9)
+    assert s["val_auc_after"] <= s["val_auc_before"]
+    b, a = s["val_auc_before"], s["val_auc_after"]
+    tb, ta = s["test_auc_before"], s["test_auc_after"]
+    reason = (f"validation AUC did not improve enough: {b:.2f} -> {a:.2f} ({a - b:+.2f} <= "
+              f"{_min_gain(tiny_yaml):.2f}); test AUC (reported, not decided on) {tb:.2f} -> {ta:.2f}")
     assert s["decision"] == {"promote": False, "reason": reason}
     new = s["registered"][0]
     assert new["name"] == pose_name and not new["reused"] and int(new["version"]) != before[pose_name]

@@ -77,14 +77,20 @@ def round_(
 
 
 def _print_round(s: dict) -> None:
+    """The round in two lines: validation AUC (the promotion decides on it) and test AUC
+    (reported, scored once per model), champion -> fine-tuned, then the decision."""
     d = s["decision"]
     if s["auc_before"] is None:
         typer.echo(f"round {Path(s['round_dir']).name}: not promoted: {d['reason']}")
         typer.echo(f"summary: {s['round_dir']}/summary.json")
         return
-    typer.echo(f"round {Path(s['round_dir']).name}: test AUC {s['auc_before']:.2f} (champion, no fine-tuning) -> "
-               f"{s['auc_after']:.2f} (fine-tuned); ADD<2cm {100 * s['acc_2cm_before']:.1f}% -> "
-               f"{100 * s['acc_2cm_after']:.1f}%; {'PROMOTED' if d['promote'] else 'not promoted'}: {d['reason']}")
+    sp = s["split"]
+    typer.echo(f"round {Path(s['round_dir']).name}: validation AUC (decides) {s['val_auc_before']:.2f} -> "
+               f"{s['val_auc_after']:.2f}; test AUC (reported) {s['test_auc_before']:.2f} (champion, no "
+               f"fine-tuning) -> {s['test_auc_after']:.2f} (fine-tuned), test ADD<2cm "
+               f"{100 * s['test_acc_2cm_before']:.1f}% -> {100 * s['test_acc_2cm_after']:.1f}% "
+               f"[{sp['n_train']} train / {sp['n_val']} val / {sp['n_test']} test frames]; "
+               f"{'PROMOTED' if d['promote'] else 'not promoted'}: {d['reason']}")
     if s.get("icp_auc_before") is not None and s.get("icp_auc_after") is not None:
         typer.echo(f"  with depth ICP refinement: test AUC {s['icp_auc_before']:.2f} -> {s['icp_auc_after']:.2f}")
     typer.echo(f"summary: {s['round_dir']}/summary.json")

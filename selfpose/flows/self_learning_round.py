@@ -1,9 +1,14 @@
 """Prefect flow: one self-learning round (``selfpose round``), one flow run.
 
-annotate the new scenes with the champion models (stages 1-7) -> split the
-pseudo-labelled frames 2/3 : 1/3 (seeded, saved) -> evaluate the champion on the test
-third -> fine-tune on the two thirds -> evaluate again -> register the new versions ->
-move ``champion`` only if the test AUC improved, recording the decision and why.
+annotate the new scenes with the champion models (stages 1-7) -> split every frame of
+each scene into contiguous train / validation / test blocks (``round.split_fractions``,
+block order from ``round.split_seed``; saved) -> score the champion on the validation and
+the test blocks -> fine-tune on the train block's pseudo-labels -> score again -> register
+the new versions -> move ``champion`` only if the **validation** AUC improved by more than
+``round.min_gain``, recording the decision and why. The test block is scored once per
+model (before, after) and only reported (docs/architecture.md §7). With ground truth,
+validation and test frames the champion failed to label are scored too: a model that finds
+nothing there counts a miss (selflearn.pseudo).
 
 Every heavy step is a task cached on its inputs' content: re-running a finished round
 reuses everything, and a round that failed in a step resumes there (run it again with
@@ -37,6 +42,7 @@ from selfpose.tasks.selflearn import (
     champion_task,
     evaluate_task,
     promote_task,
+    promotion_on_validation,
     register_task,
     split_task,
     train_task,
@@ -115,7 +121,8 @@ def self_learning_round(scenes: list[str], models_dir: str, alias: str = "champi
                         out_dir: str | None = None, camera_poses: str | None = None,
                         init_poses: list[str | None] | None = None) -> dict[str, Any]:
     """One round over ``scenes`` starting from the ``alias`` models. Returns the summary
-    (also ``ROUND_DIR/summary.json``): AUC before/after, the decision and its reason."""
+    (also ``ROUND_DIR/summary.json``): validation and test AUC before/after
+    (:func:`round_figures`), the split, the decision (made on validation) and its reason."""
     p, cfg = validate_round({"scenes": scenes, "models_dir": models_dir, "alias": alias,
                              "config_path": config_path, "out_dir": out_dir, "camera_poses": camera_poses,
                              "init_poses": init_poses})
@@ -159,20 +166,33 @@ def self_learning_round(scenes: list[str], models_dir: str, alias: str = "champi
 
     run = start_run(exp, "split", parent)
     split, cached = call_cached(split_task, annotated=annotated, label_versions=versions,
-                                models_dir=str(p.models_dir), round_dir=str(round_dir), seed=rc.split_seed)
-    log_run(run, params={"train_fraction": rc.train_fraction, "split_seed": rc.split_seed,
-                         "test_labels": split["test_labels"]},
-            metrics={"n_train": split["n_train"], "n_test": split["n_test"]},
+                                models_dir=str(p.models_dir), round_dir=str(round_dir), seed=rc.split_seed,
+                                fractions=tuple(rc.split_fractions))
+    log_run(run, params={"split_fractions": list(rc.split_fractions), "split_seed": rc.split_seed,
+                         "block_order": split["block_order"], "test_labels": split["test_labels"]},
+            metrics={k: split[k] for k in ("n_frames", "n_train", "n_val", "n_test", "n_val_unlabelled",
+                                           "n_test_unlabelled")},
             step_artifacts=[split["split"]["path"]], cached=cached,
             datasets=[{"name": "split", "table": split["split"], "context": "split"}])
 
-    ds, test = split["dataset_dir"], split["test_scenes"]
+    ds = split["dataset_dir"]
     icp = cfg.annotate.model_dump(mode="json") if rc.eval_depth_icp else None
-    run = start_run(exp, "evaluate-before", parent)
-    before, cached = call_cached(evaluate_task, pose_checkpoint=champ["pose_checkpoint"],
-                                 detector_checkpoint=champ.get("detector_checkpoint"), dataset_dir=ds, scenes=test,
-                                 out_dir=str(round_dir / "eval_before"), max_frames=rc.eval_max_frames, depth_icp=icp)
-    log_run(run, metrics=before, step_artifacts=[before["metrics_path"], before["curve_path"]], cached=cached)
+
+    def evaluate(when: str, pose_checkpoint: str, detector_checkpoint: str | None) -> dict[str, dict]:
+        """Score one model on the validation and the test blocks, in one MLflow step run."""
+        run = start_run(exp, f"evaluate-{when}", parent)
+        res, all_cached = {}, True
+        for block in ("val", "test"):
+            res[block], cached = call_cached(
+                evaluate_task, pose_checkpoint=pose_checkpoint, detector_checkpoint=detector_checkpoint,
+                dataset_dir=ds, scenes=split[f"{block}_scenes"], out_dir=str(round_dir / f"eval_{when}" / block),
+                max_frames=rc.eval_max_frames, depth_icp=icp)
+            all_cached = all_cached and cached
+        log_run(run, metrics=res, cached=all_cached,
+                step_artifacts=[res[b][k] for b in ("val", "test") for k in ("metrics_path", "curve_path")])
+        return res
+
+    before = evaluate("before", champ["pose_checkpoint"], champ.get("detector_checkpoint"))
 
     run = start_run(exp, "fine-tune", parent)
     ft_cfg = finetune_config(cfg)
@@ -184,37 +204,53 @@ def self_learning_round(scenes: list[str], models_dir: str, alias: str = "champi
             metrics={"n_train_frames": ft["n_train_frames"], "seconds": ft["seconds"]},
             history=ft["history"], step_artifacts=[ft["loss_curve"]], cached=cached)
 
-    run = start_run(exp, "evaluate-after", parent)
-    after, cached = call_cached(evaluate_task, pose_checkpoint=ft["pose_checkpoint"],
-                                detector_checkpoint=ft["detector_checkpoint"], dataset_dir=ds, scenes=test,
-                                out_dir=str(round_dir / "eval_after"), max_frames=rc.eval_max_frames, depth_icp=icp)
-    log_run(run, metrics=after, step_artifacts=[after["metrics_path"], after["curve_path"]], cached=cached)
+    after = evaluate("after", ft["pose_checkpoint"], ft["detector_checkpoint"])
+    figures = round_figures(before, after)
 
     run = start_run(exp, "register", parent)
-    tags = {"round": round_dir.name, "test_auc": f"{after['auc']:.3f}"}
+    tags = {"round": round_dir.name, "val_auc": f"{after['val']['auc']:.3f}", "test_auc": f"{after['test']['auc']:.3f}"}
     new = [register_task("pose", obj_ids, run, ft["pose_checkpoint"], ft["pose_digest"], tags)]
     if ft["detector_checkpoint"] and ft["detector_checkpoint"] != champ.get("detector_checkpoint"):
         new.append(register_task("detector", obj_ids, run, ft["detector_checkpoint"], ft["detector_digest"], tags))
-    decision = promote_task(new, before["auc"], after["auc"], rc.min_gain, run)
+    rule = promotion_on_validation(figures["val_auc_before"], figures["val_auc_after"], rc.min_gain,
+                                   figures["test_auc_before"], figures["test_auc_after"])
+    decision = promote_task(new, figures["val_auc_before"], figures["val_auc_after"], rc.min_gain, run,
+                            decision=rule)
     log_run(run)
 
     summary = {"round_dir": str(round_dir), "scenes": [a["scene_id"] for a in annotated],
                "label_versions": versions, "n_labelled": n_labelled, "split": split, "champion": champ,
-               "auc_before": before["auc"], "auc_after": after["auc"],
-               "acc_2cm_before": before["acc_2cm"], "acc_2cm_after": after["acc_2cm"],
-               "icp_auc_before": before.get("icp_auc"), "icp_auc_after": after.get("icp_auc"),
+               **figures, "decided_on": "validation", "reported_on": "test",
                "registered": new, "decision": decision, "mlflow_parent_run_id": parent, **links}
     atomic_write_json(round_dir / "summary.json", summary)
-    log_run(parent, metrics={"auc_before": before["auc"], "auc_after": after["auc"],
-                             "acc_2cm_before": before["acc_2cm"], "acc_2cm_after": after["acc_2cm"],
-                             **({"icp_auc_before": before["icp_auc"], "icp_auc_after": after["icp_auc"]}
-                                if "icp_auc" in before and "icp_auc" in after else {})},
+    log_run(parent, metrics={k: v for k, v in figures.items() if v is not None},
             tags={"promotion": "promoted" if decision["promote"] else "refused",
-                  "promotion_reason": decision["reason"]},
+                  "promotion_reason": decision["reason"], "promotion_decided_on": "validation"},
             artifacts=[str(round_dir / "summary.json")])
     create_markdown_artifact(key="round-summary", markdown=round_markdown(summary),
                              description=f"self-learning round {round_dir.name}")
     return summary
+
+
+def round_figures(before: dict[str, dict], after: dict[str, dict]) -> dict[str, float | None]:
+    """The round's figures from the evaluations ``{"val": summary, "test": summary}`` of the
+    champion (``before``) and the fine-tuned model (``after``): ``val_*`` (the promotion
+    decides on ``val_auc_*``) and ``test_*`` (reported) AUC (0-100), ADD < 2 cm (0-1),
+    missed instances and, with depth ICP, ``*_icp_auc_*``. ``auc_*``, ``acc_2cm_*`` and
+    ``icp_auc_*`` repeat the test figures under their former names."""
+    out: dict[str, float | None] = {}
+    for block in ("val", "test"):
+        for when, res in (("before", before[block]), ("after", after[block])):
+            out[f"{block}_auc_{when}"] = res["auc"]
+            out[f"{block}_acc_2cm_{when}"] = res["acc_2cm"]
+            out[f"{block}_missed_{when}"] = res.get("missed")
+            out[f"{block}_n_{when}"] = res.get("n")
+            out[f"{block}_icp_auc_{when}"] = res.get("icp_auc")
+    for when in ("before", "after"):
+        out[f"auc_{when}"] = out[f"test_auc_{when}"]
+        out[f"acc_2cm_{when}"] = out[f"test_acc_2cm_{when}"]
+        out[f"icp_auc_{when}"] = out[f"test_icp_auc_{when}"]
+    return out
 
 
 def _no_labels(round_dir: Path, annotated: list[dict], versions: list[str], champ: dict, parent: str,
@@ -225,8 +261,10 @@ def _no_labels(round_dir: Path, annotated: list[dict], versions: list[str], cham
     decision = {"promote": False, "reason": f"the annotation labelled only {n_labelled} frame(s) with the "
                                            f"'{champ['alias']}' models, too few to fine-tune; rejections: {top}"}
     summary = {"round_dir": str(round_dir), "scenes": [a["scene_id"] for a in annotated], "label_versions": versions,
-               "n_labelled": n_labelled, "split": None, "champion": champ, "auc_before": None, "auc_after": None,
-               "acc_2cm_before": None, "acc_2cm_after": None, "registered": [], "decision": decision,
+               "n_labelled": n_labelled, "split": None, "champion": champ,
+               **{f"{pre}{k}_{when}": None for pre in ("", "val_", "test_") for k in ("auc", "acc_2cm")
+                  for when in ("before", "after")},
+               "registered": [], "decision": decision,
                "mlflow_parent_run_id": parent, **links}
     atomic_write_json(round_dir / "summary.json", summary)
     log_run(parent, metrics={"n_labelled": n_labelled},
@@ -238,16 +276,23 @@ def _no_labels(round_dir: Path, annotated: list[dict], versions: list[str], cham
 
 
 def round_markdown(s: dict) -> str:
-    """The round's summary as Markdown (Prefect artifact and README-style report)."""
-    d = s["decision"]
+    """The round's summary as Markdown (Prefect artifact and README-style report): the
+    validation block (decides the promotion) and the test block (reported) per model."""
+    d, sp = s["decision"], s["split"]
+
+    def row(label: str, when: str) -> str:
+        return (f"| {label} | {s[f'val_auc_{when}']:.2f} | {s[f'test_auc_{when}']:.2f} | "
+                f"{100 * s[f'test_acc_2cm_{when}']:.1f} % |\n")
+
     return (
         f"# Self-learning round {Path(s['round_dir']).name}\n\n"
-        f"| | AUC | ADD < 2 cm |\n|---|---|---|\n"
-        f"| champion, no fine-tuning | {s['auc_before']:.2f} | {100 * s['acc_2cm_before']:.1f} % |\n"
-        f"| fine-tuned | {s['auc_after']:.2f} | {100 * s['acc_2cm_after']:.1f} % |\n\n"
-        + (f"With depth ICP refinement: AUC {s['icp_auc_before']:.2f} -> {s['icp_auc_after']:.2f}.\n\n"
+        "| | validation AUC (decides) | test AUC (reported) | test ADD < 2 cm |\n|---|---|---|---|\n"
+        + row("champion, no fine-tuning", "before") + row("fine-tuned", "after") + "\n"
+        + (f"With depth ICP refinement: test AUC {s['icp_auc_before']:.2f} -> {s['icp_auc_after']:.2f}.\n\n"
            if s.get("icp_auc_before") is not None and s.get("icp_auc_after") is not None else "")
-        + f"Split: {s['split']['n_train']} train / {s['split']['n_test']} test frames "
-        f"(test labels: {s['split']['test_labels']}).\n\n"
-        f"Decision: **{'promoted' if d['promote'] else 'refused'}**: {d['reason']}\n"
+        + f"Split in contiguous blocks ({' / '.join(sp['block_order'])} along each sequence): "
+        f"{sp['n_train']} labelled train / {sp['n_val']} validation / {sp['n_test']} test frames of "
+        f"{sp['n_frames']} (validation and test labels: {sp['test_labels']}; not labelled by the champion, "
+        f"scored all the same: {sp['n_val_unlabelled']} validation, {sp['n_test_unlabelled']} test).\n\n"
+        f"Decision (on validation): **{'promoted' if d['promote'] else 'refused'}**: {d['reason']}\n"
     )

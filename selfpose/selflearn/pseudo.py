@@ -2,14 +2,21 @@
 
 The annotation module writes, per captured scene, BOP labels into its own folder
 (``scene_gt.json``, ``scene_gt_info.json``, ``mask/``, ``mask_visib/``). A round splits
-the labelled frames 2/3 : 1/3 (seeded) and lays them out as a BOP dataset the trainer
-reads directly, without copying images:
+**every frame of each scene** (labelled or not) into contiguous blocks, train /
+validation / test (``round.split_fractions``, block order from ``round.split_seed``:
+selfpose.split.split_blocks), and lays them out as a BOP dataset the trainer and the
+evaluation read directly, without copying images:
 
 - ``ROUND/pseudo/models`` -> the models folder;
-- ``ROUND/pseudo/scenes/<scene>_train``: the pseudo-labels of the train frames;
-- ``ROUND/pseudo/scenes/<scene>_test``: the test frames, labelled with the scene's ground
-  truth when it has ``scene_gt.json`` (the benchmark protocol, docs/architecture.md §7), else with the
-  pseudo-labels.
+- ``ROUND/pseudo/scenes/<scene>_train``: the train block's frames that the champion
+  labelled, with their pseudo-labels (fine-tuning);
+- ``ROUND/pseudo/scenes/<scene>_val`` and ``<scene>_test``: with ground truth (every scene
+  of the round has ``scene_gt.json`` and ``mask_visib/``: the benchmark protocol,
+  docs/architecture.md §7) **every** frame of the block, labelled with the ground truth, so
+  that a frame the champion failed to label is still scored (a model that finds nothing
+  there scores an infinite error: a miss in the AUC, selfpose.pose.evaluate); without
+  ground truth (a user's scene) only the block's labelled frames, with their pseudo-labels
+  (an unlabelled frame has nothing to be scored against).
 
 Images and masks are symbolic links to the captured scene and to the annotation output.
 """
@@ -26,9 +33,11 @@ import pyarrow as pa
 from selfpose.errors import InputError
 from selfpose.io.files import atomic_write_json, read_json
 from selfpose.io.store import TableRef, to_table, write_table
-from selfpose.split import split_train_test
+from selfpose.split import BLOCKS, block_order, split_blocks
 
-SPLIT = pa.schema([("scene_id", pa.string()), ("frame_id", pa.int64()), ("split", pa.string())])
+# one row per frame of every scene: its block and whether the champion labelled it
+SPLIT = pa.schema([("scene_id", pa.string()), ("frame_id", pa.int64()), ("split", pa.string()),
+                   ("labelled", pa.bool_())])
 
 
 @dataclass(frozen=True)
@@ -42,15 +51,26 @@ class AnnotatedScene:
 
 @dataclass(frozen=True)
 class PseudoDataset:
-    """The round's dataset folder, its train/test scene ids, the split table and test label source."""
+    """The round's dataset folder, its train / validation / test scene ids, the split table
+    and the label source of validation and test (``"ground_truth"`` or ``"pseudo"``).
+
+    ``n_train``: labelled train-block frames (fine-tuned on); ``n_val`` / ``n_test``: the
+    frames scored in each block; ``n_val_unlabelled`` / ``n_test_unlabelled``: of those, the
+    ones the champion did not label (0 without ground truth, where they are left out);
+    ``n_frames``: all frames of the scenes."""
 
     dataset_dir: Path
     train_scenes: list[str]
+    val_scenes: list[str]
     test_scenes: list[str]
     split: TableRef
     test_labels: str  # "ground_truth" or "pseudo"
     n_train: int
+    n_val: int
     n_test: int
+    n_val_unlabelled: int
+    n_test_unlabelled: int
+    n_frames: int
 
 
 def labelled_frames(labels_dir: Path) -> list[int]:
@@ -91,32 +111,55 @@ def _write_scene(scene: AnnotatedScene, frames: list[int], label_dir: Path, dst:
             _link(label_dir.resolve() / sub, dst / sub)
 
 
+def scene_frames(scene_dir: Path) -> list[int]:
+    """All frame ids of a BOP scene (the keys of its ``scene_camera.json``), sorted."""
+    return sorted(int(k) for k in read_json(Path(scene_dir) / "scene_camera.json"))
+
+
 def build_pseudo_dataset(
-    scenes: list[AnnotatedScene], models_dir: Path, round_dir: Path, seed: int, train_fraction: float = 2 / 3
+    scenes: list[AnnotatedScene], models_dir: Path, round_dir: Path, seed: int,
+    fractions: tuple[float, float, float] = (2 / 3, 1 / 6, 1 / 6),
 ) -> PseudoDataset:
-    """Split the labelled frames of ``scenes`` (seeded, 2/3 : 1/3) and lay out the round's
-    dataset under ``round_dir/pseudo``; the split is stored as a Parquet table in
-    ``round_dir/tables/split``. Raises InputError if no scene has any label."""
-    keys = [(s.scene_id, f) for s in scenes for f in labelled_frames(s.labels_dir)]
-    if len(keys) < 3:
-        raise InputError(round_dir, f"only {len(keys)} pseudo-labelled frames: a round needs at least 3")
-    train, test = split_train_test(keys, train_fraction, seed)
+    """Split every frame of each scene into contiguous train / validation / test blocks
+    (``fractions``; block order ``block_order(seed)``) and lay out the round's dataset under
+    ``round_dir/pseudo`` (module docstring). The split, one row per frame with its block and
+    whether the champion labelled it, is stored as a Parquet table in
+    ``round_dir/tables/split``. Raises InputError for a scene of fewer than 3 frames, or
+    when the train blocks hold no labelled frame, or (without ground truth) the
+    validation or test blocks hold none."""
+    use_gt = all((s.scene_dir / "scene_gt.json").is_file() and (s.scene_dir / "mask_visib").is_dir() for s in scenes)
+    order = block_order(seed)
     ds = round_dir / "pseudo"
     (ds / "scenes").mkdir(parents=True, exist_ok=True)
     _link(Path(models_dir).resolve(), ds / "models")
-    use_gt = all((s.scene_dir / "scene_gt.json").is_file() and (s.scene_dir / "mask_visib").is_dir() for s in scenes)
-    train_ids, test_ids = [], []
+    ids: dict[str, list[str]] = {b: [] for b in BLOCKS}
+    n = {b: 0 for b in BLOCKS}
+    unlabelled = {b: 0 for b in BLOCKS}
+    rows = []
     for s in scenes:
-        tr = [f for sid, f in train if sid == s.scene_id]
-        te = [f for sid, f in test if sid == s.scene_id]
-        if tr:
-            _write_scene(s, tr, s.labels_dir, ds / "scenes" / f"{s.scene_id}_train")
-            train_ids.append(f"{s.scene_id}_train")
-        if te:
-            _write_scene(s, te, s.scene_dir if use_gt else s.labels_dir, ds / "scenes" / f"{s.scene_id}_test")
-            test_ids.append(f"{s.scene_id}_test")
-    rows = [{"scene_id": sid, "frame_id": f, "split": "train"} for sid, f in train]
-    rows += [{"scene_id": sid, "frame_id": f, "split": "test"} for sid, f in test]
+        frames = scene_frames(s.scene_dir)
+        try:
+            blocks = split_blocks(frames, fractions, order)
+        except ValueError as err:
+            raise InputError(s.scene_dir, f"cannot split the scene into train / validation / test blocks: {err}") \
+                from None
+        labelled = set(labelled_frames(s.labels_dir))
+        for b in BLOCKS:
+            rows += [{"scene_id": s.scene_id, "frame_id": f, "split": b, "labelled": f in labelled}
+                     for f in blocks[b]]
+            scored = [f for f in blocks[b] if f in labelled or (use_gt and b != "train")]
+            if not scored:
+                continue
+            label_dir = s.scene_dir if use_gt and b != "train" else s.labels_dir
+            _write_scene(s, scored, label_dir, ds / "scenes" / f"{s.scene_id}_{b}")
+            ids[b].append(f"{s.scene_id}_{b}")
+            n[b] += len(scored)
+            unlabelled[b] += sum(f not in labelled for f in scored)
+    for b in BLOCKS:
+        if not n[b]:
+            what = "pseudo-labelled frames to fine-tune on" if b == "train" else "pseudo-labelled frames to score"
+            raise InputError(round_dir, f"the {'validation' if b == 'val' else b} block(s) hold no {what} "
+                                        f"(split {list(fractions)}, block order {list(order)})")
     ref = write_table(round_dir / "tables", "split", to_table(rows, SPLIT))
-    return PseudoDataset(ds, train_ids, test_ids, ref, "ground_truth" if use_gt else "pseudo", len(train), len(test))
-
+    return PseudoDataset(ds, ids["train"], ids["val"], ids["test"], ref, "ground_truth" if use_gt else "pseudo",
+                         n["train"], n["val"], n["test"], unlabelled["val"], unlabelled["test"], len(rows))

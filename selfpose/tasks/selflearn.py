@@ -117,14 +117,22 @@ def evaluate_task(pose_checkpoint: str, detector_checkpoint: str | None, dataset
 
 
 @task(name="split-pseudo-labels", cache_key_fn=content_cache_key(), **HEAVY)
-def split_task(annotated: list[dict], label_versions: list[str], models_dir: str, round_dir: str, seed: int) -> dict:
-    """Split the pseudo-labelled frames 2/3 : 1/3 (seeded) into the round's BOP dataset.
+def split_task(annotated: list[dict], label_versions: list[str], models_dir: str, round_dir: str, seed: int,
+               fractions: tuple[float, float, float] = (2 / 3, 1 / 6, 1 / 6)) -> dict:
+    """Split every frame of each annotated scene into contiguous train / validation / test
+    blocks (``fractions``, block order from ``seed``) and lay out the round's BOP dataset
+    (selflearn.pseudo.build_pseudo_dataset).
 
     ``label_versions`` (the labels tables' content hashes) key the cache."""
+    from selfpose.split import block_order
+
     scenes = [AnnotatedScene(a["scene_id"], Path(a["scene_dir"]), Path(a["labels_dir"])) for a in annotated]
-    ds = build_pseudo_dataset(scenes, Path(models_dir), Path(round_dir), seed)
-    return {"dataset_dir": str(ds.dataset_dir), "train_scenes": ds.train_scenes, "test_scenes": ds.test_scenes,
-            "split": ds.split.to_json(), "test_labels": ds.test_labels, "n_train": ds.n_train, "n_test": ds.n_test}
+    ds = build_pseudo_dataset(scenes, Path(models_dir), Path(round_dir), seed, tuple(fractions))
+    return {"dataset_dir": str(ds.dataset_dir), "train_scenes": ds.train_scenes, "val_scenes": ds.val_scenes,
+            "test_scenes": ds.test_scenes, "split": ds.split.to_json(), "test_labels": ds.test_labels,
+            "n_train": ds.n_train, "n_val": ds.n_val, "n_test": ds.n_test,
+            "n_val_unlabelled": ds.n_val_unlabelled, "n_test_unlabelled": ds.n_test_unlabelled,
+            "n_frames": ds.n_frames, "fractions": list(fractions), "block_order": list(block_order(seed))}
 
 
 # ------------------------------------------- MLflow registry (never cached)
@@ -150,19 +158,45 @@ def register_task(kind: str, obj_ids: list[int], run_id: str, checkpoint: str, d
     return {"name": name, "version": ref.version, "source": ref.source, "reused": False}
 
 
+def promotion_on_validation(val_before: float | None, val_after: float, min_gain: float,
+                            test_before: float | None = None, test_after: float | None = None) -> dict:
+    """The round's promotion decision: the registry's rule (registry.decide_promotion) on the
+    **validation** AUCs (0-100) of the champion (``val_before``) and the fine-tuned model
+    (``val_after``); the test AUCs, when given, are named in the reason as reported only.
+    Returns ``{"promote": bool, "reason": str}``."""
+    d = registry.decide_promotion(val_before, val_after, min_gain)
+    if val_after != val_after:
+        reason = "candidate validation AUC is NaN"
+    elif val_before is None:
+        reason = f"no champion yet; candidate validation AUC {val_after:.2f}"
+    else:
+        gain = val_after - val_before
+        reason = (f"validation AUC improved {val_before:.2f} -> {val_after:.2f} (+{gain:.2f} > {min_gain:.2f})"
+                  if d.promote else f"validation AUC did not improve enough: {val_before:.2f} -> {val_after:.2f} "
+                                    f"({gain:+.2f} <= {min_gain:.2f})")
+    if test_before is not None and test_after is not None:
+        reason += f"; test AUC (reported, not decided on) {test_before:.2f} -> {test_after:.2f}"
+    return {"promote": d.promote, "reason": reason}
+
+
 @task(name="promote-if-better")
-def promote_task(versions: list[dict], champion_auc: float | None, candidate_auc: float,
-                 min_gain: float, run_id: str) -> dict:
-    """Move the ``champion`` alias of every model in ``versions`` to them only if the test
-    AUC improved; the decision and its reason go onto the versions and the run."""
-    d = registry.decide_promotion(champion_auc, candidate_auc, min_gain)
+def promote_task(versions: list[dict], champion_auc: float | None, candidate_auc: float | None,
+                 min_gain: float, run_id: str, decision: dict | None = None) -> dict:
+    """Move the ``champion`` alias of every model in ``versions`` to them only if the AUC
+    improved (registry.decide_promotion on ``champion_auc`` -> ``candidate_auc``), or as
+    ``decision`` (``{"promote", "reason"}``, e.g. :func:`promotion_on_validation`) says when
+    given; the decision and its reason go onto the versions and the run. Returns it."""
+    if decision is None:
+        d = registry.decide_promotion(champion_auc, candidate_auc, min_gain)
+        decision = {"promote": d.promote, "reason": d.reason}
+    promote, reason = bool(decision["promote"]), str(decision["reason"])
     for v in versions:
         ref = registry.ModelVersionRef(v["name"], int(v["version"]), v["source"], run_id)
-        registry.tag_version(ref, {"promotion": "promoted" if d.promote else "refused", "promotion_reason": d.reason})
-        if d.promote:
+        registry.tag_version(ref, {"promotion": "promoted" if promote else "refused", "promotion_reason": reason})
+        if promote:
             registry.set_alias(v["name"], int(v["version"]))
-    mlflow_log.set_tags(run_id, {"promotion": "promoted" if d.promote else "refused", "promotion_reason": d.reason})
-    return {"promote": d.promote, "reason": d.reason}
+    mlflow_log.set_tags(run_id, {"promotion": "promoted" if promote else "refused", "promotion_reason": reason})
+    return {"promote": promote, "reason": reason}
 
 
 @task(name="resolve-champion")
