@@ -120,7 +120,27 @@ def test_cli_train_and_evaluate(tmp_path):
     assert r.exit_code == 0, r.output
     m = json.loads((tmp_path / "ev" / "metrics.json").read_text())
     s = m["summary"]["posecnn"]
-    assert s["n"] == 3 and 0 <= s["acc_2cm"] <= 1 and 0 <= s["auc"] <= 100 and m["boxes"] == "gt"
+    assert s["n"] == 3 and m["boxes"] == "gt"
+    # the reported figures are those of the per-instance errors recorded, each the ADD of the
+    # trained model's pose against the scene's ground truth, recomputed here from the files
+    from selfpose.io import bop
+    from selfpose.io.models import load_model
+    from selfpose.metrics import accuracy_below, pose_error, vocap_auc
+    from selfpose.pose.data import read_bop_frames
+
+    est = PoseEstimator.load(tmp_path / "m" / "pose.pt")
+    pts = load_model(ds / "models", 1).sample_points(1000, seed=123)
+    gt = bop.read_scene_gt(ds / "scenes" / "stage1" / "scene_gt.json")
+    recs = sorted(m["records"]["posecnn"], key=lambda r: r["frame_id"])
+    frames = {f.frame_id: f for f in read_bop_frames(ds, ["stage1"])}
+    for r in recs:
+        f = frames[r["frame_id"]]
+        p = est.predict(f.rgb, f.depth_m, f.K, boxes=[(1, f.instances[0].box)])[0]
+        assert r["error_m"] == pytest.approx(pose_error(p.T_cam_obj, gt[r["frame_id"]][0].T_cam_obj, pts, False),
+                                             rel=1e-6)
+    errors = [r["error_m"] for r in recs]
+    assert np.isfinite(errors).all()  # ground-truth boxes: nothing missed
+    assert s["auc"] == pytest.approx(vocap_auc(errors)) and s["acc_2cm"] == pytest.approx(accuracy_below(errors))
     assert (tmp_path / "ev" / "accuracy_curve.png").stat().st_size > 1000
     r = CliRunner().invoke(app, ["evaluate", "--checkpoint", str(tmp_path / "nope.pt"), "--dataset", str(ds),
                                  "--out", str(tmp_path / "ev2")])
