@@ -120,7 +120,8 @@ def test_kill_in_finetune_then_resume(world, tmp_path):
     states = prefect_task_states(s["prefect_flow_run_id"])
     assert all(states[t] == ["Cached"] for t in ANNOTATION_TASKS), states
     assert states["split-pseudo-labels"] == ["Cached"], states
-    assert states["evaluate"].count("Cached") == 1 and states["evaluate"].count("Completed") == 1, states
+    # the champion's validation and test scores cached, the fine-tuned model's two computed
+    assert states["evaluate"].count("Cached") == 2 and states["evaluate"].count("Completed") == 2, states
     assert states["train"] == ["Completed"], states
     runs = child_runs(s["mlflow_parent_run_id"])
     for name in ("annotate stage1", "split", "evaluate-before"):
@@ -155,5 +156,5 @@ def test_kill_in_registration_then_resume(world, tmp_path):
     s = _assert_resumed_round(world, out, before_versions)
     assert s["registered"][0]["reused"] and s["registered"][0]["version"] == new[0]
     states = prefect_task_states(s["prefect_flow_run_id"])
-    assert states["train"] == ["Cached"] and states["evaluate"] == ["Cached", "Cached"], states
+    assert states["train"] == ["Cached"] and states["evaluate"] == ["Cached"] * 4, states  # val + test, twice
     assert len(round_parent_runs(out.name)) == 3
