@@ -101,6 +101,14 @@ def test_kill_in_annotation_then_resume(world, tmp_path):
     assert child_runs(s["mlflow_parent_run_id"])["annotate stage1"].data.tags["selfpose.cached"] == "false"
 
 
+def _epoch_history(checkpoint: Path) -> list[str]:
+    """The per-epoch reports of a training checkpoint (``history``), each as its JSON text."""
+    import torch
+
+    ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    return [json.dumps(r, sort_keys=True) for r in ck["history"]]
+
+
 def test_kill_in_finetune_then_resume(world, tmp_path):
     """Killed once fine-tuning has written a checkpoint: the resume reuses annotation,
     split and the first evaluation, and fine-tuning continues from its checkpoint."""
@@ -114,9 +122,16 @@ def test_kill_in_finetune_then_resume(world, tmp_path):
     assert_nothing_partial(out)
     assert not (out / "summary.json").exists()
     assert _registry_state(world) == (before_versions, before_champ)
+    killed_history = _epoch_history(ft / "pose.last.pt")  # the epochs finished before the kill
 
     run_to_end(cmd, child_env())
     s = _assert_resumed_round(world, out, before_versions)
+    # fine-tuning continued from its checkpoint: the epochs of the killed run are kept as they
+    # were recorded (their wall-clock seconds included, which a rerun from scratch would not
+    # reproduce): only the remaining epochs ran
+    final_history = _epoch_history(out / "finetune" / "pose.pt")
+    assert 0 < len(killed_history) < len(final_history), (len(killed_history), len(final_history))
+    assert final_history[: len(killed_history)] == killed_history, "fine-tuning restarted instead of resuming"
     states = prefect_task_states(s["prefect_flow_run_id"])
     assert all(states[t] == ["Cached"] for t in ANNOTATION_TASKS), states
     assert states["split-pseudo-labels"] == ["Cached"], states
