@@ -6,8 +6,8 @@ but not good enough: a 6DPoseCNN trained on random views of a toy object (tests/
 symmetric in shape but not in colour under a half turn) and then on an earlier capture of it
 in its own colours under full light, registered with the project's registry functions as
 ``champion`` of its own model name. The new capture is the same back-and-forth camera walk
-(three times over a 60 deg arc, so each contiguous block of the round's split sees its views)
-with the object recoloured under dim light.
+(six times over a 60 deg arc in 36 frames, so each contiguous 6-frame block of the round's
+split sees the whole arc) with the object recoloured under dim light.
 
 The same round (real Prefect engine, real MLflow store, real annotation and training) runs
 twice from that champion:
@@ -19,18 +19,19 @@ twice from that champion:
   so ICP and the gates accept them, and the round fine-tunes on labels about 0.4 m (ADD)
   wrong: the new version is registered, tagged refused, and the alias stays.
 
-Numbers (2-core CPU, one torch thread, round split 12 train / 3 validation / 3 test frames,
-promotion decided on validation AUC), seed = this file's SEED (offsets the training seeds
-and the split's block order):
-- seed 0 (the test): correct labels val 84.71 -> 95.06 (+10.35, promoted; test 56.09 ->
-  85.97); wrong labels val 84.71 -> 0.00 (refused; test 56.09 -> 0.00).
-- seeds 1 and 2 in the same round: correct labels +1.04 (60.53 -> 61.57) and +3.67 (80.40 ->
-  84.07) on validation (test +17.9, +10.1): below MIN_GAIN 5, so the gap is NOT reliable
-  across seeds on a 3-frame validation block. Seed 3: +58.69 (33.33 -> 92.02, promoted).
-  Wrong labels fall to 0.00 on validation at every seed run (0-3).
-- outside the round (``python tests/test_round_promotion.py 0 1 2 3 4``, ground-truth
-  labels, the toy_stage fine-tuning settings): validation gains +13.7, +36.6, +10.1, +24.4,
-  +31.3 (champion 84.7, 60.5, 80.4, 33.3, 33.3).
+Numbers (2-core CPU, one torch thread, round split 24 train / 6 validation / 6 test frames,
+promotion decided on validation AUC; val = validation block, test = test block, champion ->
+fine-tuned), measured inside the real round (this file's path) with SEED set to each seed
+(it offsets the training seeds and the split's block order):
+- seed 0 (the test): correct labels val 82.09 -> 91.47 (+9.39, promoted; test 85.89 -> 94.13);
+  wrong labels val 82.09 -> 0.00 (refused; test 85.89 -> 0.00).
+- seed 1: correct val 83.18 -> 94.45 (+11.27; test 77.23 -> 95.75); wrong 83.18 -> 0.00.
+- seed 2: correct val 69.52 -> 85.08 (+15.56; test 62.81 -> 82.11); wrong 69.52 -> 0.00.
+- seed 3: correct val 37.61 -> 73.05 (+35.43; test 33.00 -> 69.46); wrong 37.61 -> 0.00.
+So every seed run (0-3) promotes on correct labels (smallest gain +9.39 against MIN_GAIN 5)
+and refuses on wrong ones. With the earlier 18-frame capture (3 passes, 12 / 3 / 3 split, a
+3-frame validation block) seeds 1 and 2 gained only +1.04 and +3.67 on validation in the
+round and were refused on correct labels.
 The test is deterministic at its fixed seed; a change to training numerics can move it.
 """
 
@@ -43,6 +44,7 @@ import numpy as np
 import pytest
 import torch
 import yaml
+from gt_poses import init_poses
 from toy_stage import auc, finetune, recoloured, stage_walk, train_champion, turnable_toy_model
 
 from selfpose import registry
@@ -54,8 +56,8 @@ SEED = 0
 OBJ = 7  # its own registered model names (selfpose-pose-obj000007): no other test's champion moves
 MIN_GAIN = 5.0
 EXPERIMENT = "test-round-promotion"
-N_FRAMES = 18
-LAPS = 3  # the walk goes over the arc three times: every contiguous block of the split sees its views
+N_FRAMES = 36
+LAPS = 6  # the walk goes over the arc six times, 6 frames a pass: each 6-frame block sees the whole arc
 
 
 def make_champion(out: Path, seed: int) -> tuple[Path, object]:
@@ -105,15 +107,6 @@ def toy_round(prefect_server, mlflow_uri, tmp_path_factory: pytest.TempPathFacto
             "name": name, "champion_version": ref.version}
 
 
-def _init_poses(scene: Path, out: Path, move) -> Path:
-    """The scene's ground truth, each pose replaced by ``move(T_cam_obj)`` (scene_gt.json format)."""
-    from selfpose.io import bop
-
-    gt = bop.read_scene_gt(scene / "scene_gt.json")
-    return bop.write_scene_gt(out, {f: [bop.GtInstance(i.obj_id, move(i.T_cam_obj)) for i in insts]
-                                    for f, insts in gt.items()})
-
-
 def _round(toy: dict, init: Path, out: Path) -> dict:
     """One round over the toy stage with ``init`` as initial poses, from the registered
     champion (its alias set back first, so each test starts from the same champion)."""
@@ -124,19 +117,12 @@ def _round(toy: dict, init: Path, out: Path) -> dict:
                                camera_poses="device", init_poses=[str(init)])
 
 
-def _decided_on(s: dict) -> tuple[float, float]:
-    """The (champion, fine-tuned) AUCs the round's promotion decided on: the validation
-    block's (``val_auc_*``), or the test third's in a round without a validation block."""
-    if "val_auc_before" in s:
-        return s["val_auc_before"], s["val_auc_after"]
-    return s["auc_before"], s["auc_after"]
-
-
 def _check_decision(toy: dict, s: dict, promote: bool) -> None:
     """The decision, the new version's tags, the alias and the parent run's tags agree with
-    ``promote``; the reason names the AUCs decided on; the champion scored well above zero."""
+    ``promote``; the reason names the validation AUCs it decided on; the champion scored well
+    above zero."""
     assert s["split"]["test_labels"] == "ground_truth"
-    b, a = _decided_on(s)
+    b, a = s["val_auc_before"], s["val_auc_after"]
     assert b > 15.0, (b, a)  # a champion that already places the object on part of the frames
     assert (a > b + MIN_GAIN) is promote, (b, a)
     assert s["decision"]["promote"] is promote and f"{b:.2f} -> {a:.2f}" in s["decision"]["reason"], s["decision"]
@@ -166,7 +152,7 @@ def test_round_on_wrong_labels_is_refused(toy_round: dict, tmp_path: Path) -> No
 
     toy, out = toy_round, tmp_path / "wrong"
     flip = make_transform(axis_angle_to_matrix([0.0, 0.0, np.pi]), [0.0, 0.0, 0.0])
-    s = _round(toy, _init_poses(toy["scene"], tmp_path / "init.json", lambda T: T @ flip), out)
+    s = _round(toy, init_poses(toy["scene"], tmp_path / "init.json", lambda T: T @ flip), out)
     ann = json.loads((out / "annotations" / "stage" / "summary.json").read_text())
     assert s["n_labelled"] == ann["frames_labelled"] >= N_FRAMES - 2  # the wrong labels passed the gates ...
     assert ann["accuracy"]["median_add_m"] > 0.2 and ann["accuracy"]["share_add_below_2cm"] == 0.0  # ... wrong

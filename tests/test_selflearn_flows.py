@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from gt_poses import init_poses
 
 from selfpose import registry
 from selfpose.errors import InputError
@@ -82,22 +83,12 @@ def _stage(bootstrapped: dict, tiny_yaml: Path, name: str) -> Path:
     return dataset / "scenes" / name
 
 
-def _init_poses(scene: Path, out: Path, move) -> Path:
-    """The scene's ground truth, each pose replaced by ``move(T_cam_obj)``: the initial poses
-    (scene_gt.json format) of a labelling round."""
-    from selfpose.io import bop
-
-    gt = bop.read_scene_gt(scene / "scene_gt.json")
-    return bop.write_scene_gt(out, {f: [bop.GtInstance(i.obj_id, move(i.T_cam_obj)) for i in insts]
-                                    for f, insts in gt.items()})
-
-
 def _perturbed_init_poses(scene: Path, out: Path) -> Path:
     """The scene's ground truth moved by 15 deg / 2 cm: initial poses of a labelling round."""
     from selfpose.geometry import perturb_pose
 
     rng = np.random.default_rng(0)
-    return _init_poses(scene, out, lambda T: perturb_pose(T, rng, 15.0, 0.02))
+    return init_poses(scene, out, lambda T: perturb_pose(T, rng, 15.0, 0.02))
 
 
 def _eval_auc(metrics_path: str) -> tuple[int, float]:
@@ -199,7 +190,7 @@ def test_round_with_too_few_labels_keeps_the_champion(bootstrapped: dict, tiny_y
     from selfpose.geometry import make_transform
 
     scene = _stage(bootstrapped, tiny_yaml, "stage2")
-    init = _init_poses(scene, tmp_path / "init.json", lambda T: make_transform(T[:3, :3], T[:3, 3] + [0.5, 0, 0]))
+    init = init_poses(scene, tmp_path / "init.json", lambda T: make_transform(T[:3, :3], T[:3, 3] + [0.5, 0, 0]))
     pose_name, det_name = registry.model_name("pose", [1]), registry.model_name("detector", [1])
     before = {n: registry.get_alias(n).version for n in (pose_name, det_name)}
     versions = {n: _registered_versions(n) for n in before}
@@ -234,7 +225,7 @@ def test_round_on_wrong_labels_is_refused(bootstrapped: dict, tiny_yaml: Path, t
 
     scene = _stage(bootstrapped, tiny_yaml, "stage2")
     flip = make_transform(axis_angle_to_matrix([0.0, 0.0, np.pi]), [0.0, 0.0, 0.0])
-    init = _init_poses(scene, tmp_path / "init.json", lambda T: T @ flip)
+    init = init_poses(scene, tmp_path / "init.json", lambda T: T @ flip)
     pose_name, det_name = registry.model_name("pose", [1]), registry.model_name("detector", [1])
     before = {n: registry.get_alias(n).version for n in (pose_name, det_name)}
     out = tmp_path / "r3"
