@@ -9,6 +9,7 @@ import shutil
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 import numpy as np
@@ -101,3 +102,23 @@ def test_scene_token_keys_images_by_content(tmp_path) -> None:
     (tmp_path / "depth" / "000000.png").write_bytes(bytes(raw))
     assert (tmp_path / "depth" / "000000.png").stat().st_size == size
     assert scene_token(tmp_path) != t0
+
+
+def test_content_digest_reads_an_old_scene_once_and_a_rewritten_file_again(tmp_path, monkeypatch) -> None:
+    """Files older than RACY_S are hashed once per listing; a rewrite (new mtime) is hashed
+    anew; a file written just now is never memoised (its rewrite could keep the mtime)."""
+    from selfpose.io import files
+    from selfpose.tasks import caching
+
+    write_png(tmp_path / "rgb" / "000000.png", np.zeros((8, 8), np.uint16))
+    calls: list[Path] = []
+    real = files.tree_digest
+    monkeypatch.setattr(caching, "tree_digest", lambda root: calls.append(Path(root)) or real(root))
+    assert caching.content_digest(tmp_path) == real(tmp_path) and caching.content_digest(tmp_path)
+    assert len(calls) == 2  # written just now: not memoised
+    old = time.time() - 60
+    os.utime(tmp_path / "rgb" / "000000.png", (old, old))
+    d0 = caching.content_digest(tmp_path)
+    assert caching.content_digest(tmp_path) == d0 and len(calls) == 3  # old enough: read once
+    write_png(tmp_path / "rgb" / "000000.png", np.ones((8, 8), np.uint16))
+    assert caching.content_digest(tmp_path) != d0 and len(calls) == 4

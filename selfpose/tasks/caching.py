@@ -12,6 +12,7 @@ from __future__ import annotations
 import ast
 import functools
 import hashlib
+import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
@@ -98,16 +99,42 @@ def param_token(name: str, value: Any, dirs: set[str], files: set[str]) -> str:
     if isinstance(value, dict) and "version" in value and "path" in value:
         return f"table:{value.get('name')}:{value['version']}"
     if name in dirs:
-        return "tree:" + tree_digest(value)
+        return "tree:" + content_digest(value)
     if name in files:
         return "file:" + file_digest(value) if Path(value).is_file() else "missing:" + str(value)
     return repr(value)
 
 
+RACY_S = 2.0
+"""Seconds a file must be older than its hash for :func:`content_digest` to memoise it."""
+_TREE_DIGESTS: dict[tuple, str] = {}
+
+
+def content_digest(root: str | Path) -> str:
+    """:func:`~selfpose.io.files.tree_digest` of the folder ``root`` (every file's bytes),
+    computed once per process for a given listing: the memo is keyed on each file's relative
+    path, size, inode and modification time, so a flow whose tasks all hash the same scene
+    reads its images once, and a file written again is read again. As in git's index, a
+    listing with a file modified less than ``RACY_S`` before the hash is not memoised: a
+    rewrite within the file system's timestamp granularity would leave its key unchanged."""
+    root = Path(root)
+    now_ns = time.time_ns()
+    listing = tuple((str(q.relative_to(root)), st.st_size, st.st_ino, st.st_mtime_ns)
+                    for q in sorted(root.rglob("*")) if q.is_file() and not q.name.startswith(".")
+                    for st in (q.stat(),))
+    key = (str(root.resolve()), listing)
+    if key in _TREE_DIGESTS:
+        return _TREE_DIGESTS[key]
+    digest = tree_digest(root)
+    if all(now_ns - mtime > RACY_S * 1e9 for *_, mtime in listing):
+        _TREE_DIGESTS[key] = digest
+    return digest
+
+
 def scene_token(scene_dir: str | Path) -> str:
-    """The content token of a BOP scene folder: :func:`tree_digest` of every file in it,
+    """The content token of a BOP scene folder: :func:`content_digest` of every file in it,
     images included (an image rewritten with the same name and size is a new scene)."""
-    return tree_digest(scene_dir)
+    return content_digest(scene_dir)
 
 
 def content_cache_key(
