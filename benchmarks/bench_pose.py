@@ -1,8 +1,12 @@
 """Learned models on the synthetic captured stages (docs/architecture.md §7, paper §3.3 / Table 3).
 
-- 6DPoseCNN vs the DenseFusion-style baseline, both trained on the same 80 % of the
-  captured-stage frames (GT labels) and tested on the other 20 % (the paper: about 986 /
-  247 frames at full scale): ADD(-S) < 2 cm and AUC, with detector boxes and GT boxes.
+- 6DPoseCNN vs the DenseFusion-style baseline, both trained on the same captured-stage
+  frames (GT labels) and tested on the same others: each stage is split into contiguous
+  blocks (docs/architecture.md §7; ``round.split_fractions``, order from ``round.split_seed``):
+  both train on the train blocks, make their choices (epoch kept, refiner on or off) on the
+  validation blocks, and are scored once on the test blocks: ADD(-S) < 2 cm and AUC, with
+  detector boxes and GT boxes, over BOP's targets (visib_fract >= 0.1; a target the model
+  finds nothing for is a miss).
   Both get the same detector boxes, their own learned segmentation at train and test time
   (6DPoseCNN's head; the baseline's separate segmentation net), the same re-crop, and
   their refiner (6DPoseCNN's model-aware correspondence refiner; DenseFusion's iterative
@@ -21,7 +25,7 @@
 [--segment-epochs S] [--config-stages]``.
 Without ``--dataset`` the protocol's dataset is simulated first: the config's training
 scenes, and the captured stages of docs/architecture.md §7 that ``bench_annotate`` uses
-(:func:`benchmarks.common.protocol_stages`: 389 / 415 / 429 frames), 986 train / 247 test frames;
+(:func:`benchmarks.common.protocol_stages`: 389 / 415 / 429 frames: 822 train / 206 validation / 205 test frames);
 ``--config-stages`` simulates the config's own stages instead (a smoke run:
 ``--config configs/tiny.yaml --config-stages --epochs 2 1 --segment-epochs 1 --name pose_smoke``). Without
 ``--config`` and ``--epochs`` the refiner trains 40 epochs (``default.yaml`` has 12, for
@@ -65,7 +69,7 @@ from selfpose.pose.train import (
     train_detector,
     train_pose,
 )
-from selfpose.split import hold_out_frames
+from selfpose.split import block_order, hold_out_frames, split_blocks
 
 PROTOCOL_REFINE_EPOCHS = 40
 
@@ -136,6 +140,22 @@ def _batching(train_frames, models, pc, n_steps: int = 12) -> dict[str, float]:
     return out
 
 
+def stage_blocks(frames: list, fractions, order) -> dict[str, list]:
+    """The frames of each captured stage split into contiguous (train, val, test) blocks along
+    the stage's frame ids (:func:`selfpose.split.split_blocks`), the blocks of all stages
+    joined: {"train": [...], "val": [...], "test": [...]} in input order."""
+    by_scene: dict[str, list] = {}
+    for f in frames:
+        by_scene.setdefault(f.scene_id, []).append(f)
+    out: dict[str, list] = {"train": [], "val": [], "test": []}
+    for fs in by_scene.values():
+        ids = split_blocks([f.frame_id for f in fs], fractions, order)
+        for b, keep in ids.items():
+            keep_set = set(keep)
+            out[b] += [f for f in fs if f.frame_id in keep_set]
+    return out
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--dataset", type=Path, default=None)
@@ -177,11 +197,12 @@ def main(argv: list[str] | None = None) -> None:
     sims = [s for s in scenes if s.startswith("sim_")]
     models = load_models(ds / "models")
     stage_frames = list(read_bop_frames(ds, stages, args.max_frames))
-    train_f, test_f = hold_out_frames(stage_frames, 0.2, cfg.seed)
-    fit_f, val_f = hold_out_frames(train_f, pc.train.val_fraction, cfg.seed + 1)
+    blocks = stage_blocks(stage_frames, cfg.round.split_fractions, block_order(cfg.round.split_seed))
+    fit_f, val_f, test_f = blocks["train"], blocks["val"], blocks["test"]
     sim_frames = list(read_bop_frames(ds, sims, args.max_frames))
     sim_fit, sim_val = hold_out_frames(sim_frames, pc.train.val_fraction, cfg.seed + 1)
-    print(f"stages {stages}: {len(train_f)} train / {len(test_f)} test frames; sim {sims}: {len(sim_frames)}", flush=True)
+    print(f"stages {stages}: {len(fit_f)} train / {len(val_f)} validation / {len(test_f)} test frames (contiguous "
+          f"blocks); sim {sims}: {len(sim_frames)}", flush=True)
     out_dir = RESULTS_DIR / args.name
     refiner = DepthRefiner.from_models_dir(ds / "models", cfg.annotate)
     runs = {
@@ -201,7 +222,8 @@ def main(argv: list[str] | None = None) -> None:
         hists[name] = hist
         thr = [r["samples_per_s"] for r in hist if r["stage"] == "predict"]
         seg = [r["metrics"]["seg_acc"] for r in hist if "seg_acc" in r.get("metrics", {})]
-        base = {"model": name, "train_frames": len(fr), "train_crops": n_crops, "test_frames": len(test_f),
+        base = {"model": name, "train_frames": len(fr), "val_frames": len(va), "train_crops": n_crops,
+                "test_frames": len(test_f), "choices_made_on": "validation block", "figures_from": "test block",
                 "train_pose_s": t_pose, "train_detector_s": t_det, "use_refiner_val": est.use_refiner,
                 "val_seg_acc": seg[-1] if seg else None,
                 "train_samples_per_s": float(np.median(thr)) if thr else 0.0}
@@ -258,11 +280,16 @@ def main(argv: list[str] | None = None) -> None:
     cols = ["model", "variant", "acc2cm_detector", "auc_detector", "acc2cm_gt", "auc_gt", "mean_cm_detector",
             "missed_detector", "icp_accepted_detector"]
     table = markdown([r for r in records if r["variant"] != "summary"], cols)
-    tcols = ["model", "train_frames", "test_frames", "train_crops", "use_refiner_val", "val_seg_acc", "box_ap50",
+    tcols = ["model", "train_frames", "val_frames", "test_frames", "train_crops", "use_refiner_val", "val_seg_acc", "box_ap50",
              "box_mean_iou", "train_samples_per_s", "train_pose_s", "train_detector_s"]
     table += "\n\n" + markdown(list(info.values()), tcols)
     table += "\n\n" + markdown([summary], list(summary.keys()))
-    table += f"\n\nconfig: {args.config or 'configs/default.yaml'}; max frames per scene: {args.max_frames}; " \
+    table += ("\n\nEach stage in contiguous blocks (train / validation / test, round.split_fractions "
+              f"{tuple(round(x, 3) for x in cfg.round.split_fractions)}, order {'/'.join(block_order(cfg.round.split_seed))}); "
+              "the epoch kept and the refiner switch chosen on the validation blocks; the test blocks scored "
+              "once per row. The sim-only model trains on the simulation alone, validated on held-out "
+              "simulated frames.")
+    table += f"\n\ndataset: {args.dataset or 'simulated (protocol stages)'}; config: {args.config or 'configs/default.yaml'}; max frames per scene: {args.max_frames}; " \
              f"epochs {pc.train.epochs_predict}+{pc.train.epochs_refine} (baseline segmentation " \
              f"{pc.train.epochs_segment}); threads {args.threads}\n"
     write_results(args.name, records, table)

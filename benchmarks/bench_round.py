@@ -20,6 +20,14 @@ as a scheduled deployment would), so the ~13 s start of Prefect's temporary serv
 charged to any single round; the re-run is also timed once with a temporary server
 (``PREFECT_API_URL`` unset) to show that fixed cost.
 
+``$SELFPOSE_BENCH_BACKGROUNDS`` (a real capture, e.g. ``../shared/data/7scenes_kitchen_raw_500_999``)
+runs the benchmark's main case (docs/architecture.md §7): the captured stages composited into
+that capture (``selfpose synth --backgrounds``, config default ``configs/composite.yaml``), the
+bootstrap trained on the simulation of the same (scaled) models; results go to
+``results/round_composite.{json,md}``. ``$SELFPOSE_BENCH_SEED`` sets the config's top-level
+``seed`` (results ``..._seed<N>``); ``$SELFPOSE_BENCH_TABLE1_ONLY=1`` leaves out the re-run and
+the killed-and-resumed round.
+
 ``$SELFPOSE_BENCH_CAMERA_POSES`` (device | slam) overrides the config's camera poses for the
 rounds' annotation; results then go to ``results/round_<camera poses>.{json,md}``.
 MLflow and Prefect state go to ``$SELFPOSE_BENCH_DIR`` (default ``outputs/bench_round``).
@@ -113,33 +121,29 @@ def _kill_in_finetune(args: list[str], env: dict[str, str], cwd: Path, finetune_
 def main() -> None:
     from selfpose.config import load_config
 
-    cfg_path = Path(os.environ.get("SELFPOSE_BENCH_CONFIG", REPO / "configs" / "default.yaml")).resolve()
-    cfg = load_config(cfg_path)
+    backgrounds = os.environ.get("SELFPOSE_BENCH_BACKGROUNDS")
+    default_cfg = REPO / "configs" / ("composite.yaml" if backgrounds else "default.yaml")
+    cfg_path = Path(os.environ.get("SELFPOSE_BENCH_CONFIG", default_cfg)).resolve()
+    seed = os.environ.get("SELFPOSE_BENCH_SEED")
     work = Path(os.environ.get("SELFPOSE_BENCH_DIR", REPO / "outputs" / "bench_round")).resolve()
     work.mkdir(parents=True, exist_ok=True)
+    if seed is not None:
+        cfg_path = seeded_config(cfg_path, int(seed), work)
+    cfg = load_config(cfg_path)
     env = _env(work)
     # the temporary server of the timed re-run keeps its own database (the long-lived one holds
     # PREFECT_HOME's); task results, and so the cache, stay in PREFECT_HOME/storage for both
     env_temporary = {**env, "PREFECT_API_DATABASE_CONNECTION_URL": f"sqlite+aiosqlite:///{work / 'prefect_temp.db'}"}
     with prefect_server(env, work / "prefect_server.log") as api_url:
-        _run(cfg, cfg_path, work, {**env, "PREFECT_API_URL": api_url}, env_temporary)
+        _run(cfg, cfg_path, work, {**env, "PREFECT_API_URL": api_url}, env_temporary,
+             Path(backgrounds).resolve() if backgrounds else None, seed,
+             os.environ.get("SELFPOSE_BENCH_TABLE1_ONLY") == "1")
 
 
-def _run(cfg, cfg_path: Path, work: Path, env: dict[str, str], env_temporary_server: dict[str, str]) -> None:
-    cam = os.environ.get("SELFPOSE_BENCH_CAMERA_POSES")  # device | slam; unset: the config's
-    cam_args = ["--camera-poses", cam] if cam else []
-    wd = Path(cfg.workdir) if Path(cfg.workdir).is_absolute() else work / cfg.workdir
-    t_boot = _cli(["bootstrap", "--config", str(cfg_path), "--workdir", str(wd)], env, work)
-    dataset = wd / "dataset"
-    _cli(["synth", "--config", str(cfg_path), "--out", str(dataset), "--no-train", "--no-progress"], env, work)
-    stages = [s.name for s in cfg.sim.stages][1:3] or [cfg.sim.stages[0].name]
-    rounds, times = [], {}
-    for k, st in enumerate(stages, start=1):
-        out = wd / "rounds" / f"round{k}-{st}"
-        times[k] = _cli(["round", str(dataset / "scenes" / st), "--models", str(dataset / "models"),
-                         "--config", str(cfg_path), "--out", str(out), *cam_args], env, work)
-        rounds.append(json.loads((out / "summary.json").read_text()))
-
+def _rerun_and_resume(rounds, stages, times, t_boot, dataset: Path, wd: Path, cfg_path: Path, cam_args,
+                      env, env_temporary_server, work: Path) -> dict:
+    """Round 1 re-run unchanged (long-lived and temporary Prefect server) and a round killed in
+    its fine-tune step and resumed; returns the "rerun/resume" record."""
     # Re-run round 1 unchanged: the same champion as its first run, everything from the cache.
     from selfpose import registry
 
@@ -173,6 +177,58 @@ def _run(cfg, cfg_path: Path, work: Path, env: dict[str, str], env_temporary_ser
     resumed = json.loads((out_k / "summary.json").read_text())
     ann = json.loads((out_k / "annotations" / stages[0] / "summary.json").read_text())
 
+    return {"table": "rerun/resume", "bootstrap_s": t_boot, "round1_first_s": times[1], "round1_rerun_s": t_rerun,
+             "rerun_share": t_rerun / times[1], "same_label_hash": rerun["label_versions"] == r1["label_versions"],
+             "rerun_temporary_server_s": t_rerun_temp,
+             "same_label_hash_temporary_server": rerun_temp["label_versions"] == r1["label_versions"],
+             "killed_in_finetune": killed, "resume_s": t_resume,
+             "resumed_cached_annotation_stages": len(ann.get("cached_stages", [])),
+             "resumed_auc_after": resumed["auc_after"]}
+
+
+def seeded_config(cfg_path: Path, seed: int, work: Path) -> Path:
+    """A copy of the YAML config at ``cfg_path`` with its top-level ``seed`` set, written to
+    ``work/<name>_seed<seed>.yaml``; returns its path."""
+    import yaml
+
+    from selfpose.io.files import atomic_write_text
+
+    raw = yaml.safe_load(cfg_path.read_text()) or {}
+    raw["seed"] = seed
+    return atomic_write_text(work / f"{cfg_path.stem}_seed{seed}.yaml", yaml.safe_dump(raw, sort_keys=False))
+
+
+def _run(cfg, cfg_path: Path, work: Path, env: dict[str, str], env_temporary_server: dict[str, str],
+         backgrounds: Path | None = None, seed: str | None = None, table1_only: bool = False) -> None:
+    cam = os.environ.get("SELFPOSE_BENCH_CAMERA_POSES")  # device | slam; unset: the config's
+    cam_args = ["--camera-poses", cam] if cam else []
+    wd = Path(cfg.workdir) if Path(cfg.workdir).is_absolute() else work / cfg.workdir
+    if backgrounds is not None:  # stages composited into the real capture; models scaled as they are there
+        dataset = wd / "composite"
+        _cli(["synth", "--config", str(cfg_path), "--backgrounds", str(backgrounds), "--out", str(dataset),
+              "--no-train", "--no-progress"], env, work)
+        t_boot = _cli(["bootstrap", "--models", str(dataset / "models"), "--config", str(cfg_path),
+                       "--workdir", str(wd)], env, work)
+        stages = [s.name for s in cfg.sim.composite.stages][1:3]
+    else:
+        t_boot = _cli(["bootstrap", "--config", str(cfg_path), "--workdir", str(wd)], env, work)
+        dataset = wd / "dataset"
+        _cli(["synth", "--config", str(cfg_path), "--out", str(dataset), "--no-train", "--no-progress"], env, work)
+        stages = [s.name for s in cfg.sim.stages][1:3] or [cfg.sim.stages[0].name]
+    rounds, times = [], {}
+    for k, st in enumerate(stages, start=1):
+        out = wd / "rounds" / f"round{k}-{st}"
+        times[k] = _cli(["round", str(dataset / "scenes" / st), "--models", str(dataset / "models"),
+                         "--config", str(cfg_path), "--out", str(out), *cam_args], env, work)
+        rounds.append(json.loads((out / "summary.json").read_text()))
+
+    if table1_only:
+        extra = {"table": "rerun/resume", "bootstrap_s": t_boot, "round1_first_s": times[1],
+                 "rerun_and_resume": "left out (SELFPOSE_BENCH_TABLE1_ONLY=1)"}
+    else:
+        extra = _rerun_and_resume(rounds, stages, times, t_boot, dataset, wd, cfg_path, cam_args, env,
+                                  env_temporary_server, work)
+
     records = []
     for k, (st, r) in enumerate(zip(stages, rounds, strict=True), start=1):
         paper = PAPER_TABLE1.get(f"round {k}", (None, None))
@@ -194,13 +250,6 @@ def _run(cfg, cfg_path: Path, work: Path, env: dict[str, str], env_temporary_ser
                "median_add_mm": 1000 * (s["accuracy"].get("median_add_m") or float("nan"))}
         row.update({f"s_{x['stage']}": x["seconds"] for x in s["stages"]})
         t2.append(row)
-    extra = {"table": "rerun/resume", "bootstrap_s": t_boot, "round1_first_s": times[1], "round1_rerun_s": t_rerun,
-             "rerun_share": t_rerun / times[1], "same_label_hash": rerun["label_versions"] == r1["label_versions"],
-             "rerun_temporary_server_s": t_rerun_temp,
-             "same_label_hash_temporary_server": rerun_temp["label_versions"] == r1["label_versions"],
-             "killed_in_finetune": killed, "resume_s": t_resume,
-             "resumed_cached_annotation_stages": len(ann.get("cached_stages", [])),
-             "resumed_auc_after": resumed["auc_after"]}
     choices = [{"table": "choices", "choice": c, "made_on": m} for c, m in CHOICES.items()]
     md = ("## Table 1: test-block AUC without / with fine-tuning (paper: 87.30 -> 95.76, 87.98 -> 95.75)\n\n"
           "Each stage split in contiguous blocks (train / validation / test); AUC and ADD < 2 cm from the test "
@@ -217,7 +266,9 @@ def _run(cfg, cfg_path: Path, work: Path, env: dict[str, str], env_temporary_ser
           + "\n\n## Re-run and resume\n\n" + markdown([extra], list(extra.keys())[1:])
           + f"\n\nconfig: {cfg_path.name}; camera poses: {cam or cfg.annotate.camera_poses}; simulation vs stages: light, object appearance (hue, saturation, "
             "specular, colour temperature), camera path and sensor noise differ (see configs).\n")
-    write_results("round" if not cam else f"round_{cam}", records + t2 + [extra] + choices, md)
+    name = "round" + ("_composite" if backgrounds is not None else "") + (f"_{cam}" if cam else "") \
+        + (f"_seed{seed}" if seed is not None else "")
+    write_results(name, records + t2 + [extra] + choices, md)
     print(md)
 
 

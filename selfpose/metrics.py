@@ -14,6 +14,9 @@ from selfpose.geometry import invert_transform, rotation_angle, transform_points
 
 AUC_MAX_DISTANCE_M = 0.1
 ACCURACY_THRESHOLD_M = 0.02
+# an object instance is an evaluation target when at least this share of its projected
+# model is visible (BOP's visib_fract >= 0.1)
+MIN_TARGET_VISIB_FRACT = 0.1
 
 
 def add(T_est: ArrayLike, T_gt: ArrayLike, model_points: ArrayLike) -> float:

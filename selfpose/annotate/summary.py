@@ -16,7 +16,7 @@ from selfpose.geometry import transform_from_list
 from selfpose.io import bop
 from selfpose.io.schemas import LABELS, TIMINGS
 from selfpose.io.store import TableRef, read_table, to_table, write_table
-from selfpose.metrics import box_iou, pose_error, vocap_auc
+from selfpose.metrics import MIN_TARGET_VISIB_FRACT, box_iou, pose_error, vocap_auc
 
 TABLE2_ROWS = {
     "collect": "1 data collection",
@@ -46,8 +46,9 @@ def label_accuracy(
 ) -> dict | None:
     """Accuracy of accepted labels against ``scene_dir/scene_gt.json`` (None if absent):
     median ADD(-S) (m) and shares below 1 / 2 cm over labelled instances, mean box IoU
-    (bbox_visib and bbox_obj vs scene_gt_info.json), label AUC over all GT instances
-    (a GT instance without a label counts as missed)."""
+    (bbox_visib and bbox_obj vs scene_gt_info.json), label AUC over all GT instances that
+    are evaluation targets (visib_fract >= ``MIN_TARGET_VISIB_FRACT`` where scene_gt_info.json
+    gives it; a target without a label counts as missed)."""
     scene_dir = Path(scene_dir)
     if not (scene_dir / "scene_gt.json").is_file():
         return None
@@ -62,6 +63,8 @@ def label_accuracy(
         for k, g in enumerate(insts):
             if g.obj_id not in models:
                 continue
+            if fid in info and k < len(info[fid]) and info[fid][k].visib_fract < MIN_TARGET_VISIB_FRACT:
+                continue  # out of view or nearly: not a target
             m = models[g.obj_id]
             cands = [lab for lab in by_frame.get(fid, []) if int(lab["obj_id"]) == g.obj_id]
             if not cands:

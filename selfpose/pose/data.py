@@ -31,12 +31,14 @@ from selfpose.render import mask_bbox
 
 @dataclass
 class Instance:
-    """One object in a frame: ``T_cam_obj`` (4, 4) m, visible mask (H, W) bool, visible box [x, y, w, h]."""
+    """One object in a frame: ``T_cam_obj`` (4, 4) m, visible mask (H, W) bool, visible box [x, y, w, h];
+    ``visib_fract``: its visible share of the projected model (BOP ``scene_gt_info``; None: not known)."""
 
     obj_id: int
     T_cam_obj: NDArray[np.float64]
     mask_visib: NDArray[np.bool_]
     box: list[int]
+    visib_fract: float | None = None
 
 
 @dataclass
@@ -76,6 +78,8 @@ def read_bop_frames(
             raise InputError(gt_path, "missing: training and evaluation need ground truth")
         cams = bop.read_scene_camera(sdir)
         gt = bop.read_scene_gt(gt_path)
+        info_path = sdir / "scene_gt_info.json"
+        info = bop.read_scene_gt_info(info_path) if info_path.is_file() else {}
         fids = [f for f in cams if f in gt][::stride]
         if max_frames is not None and len(fids) > max_frames:
             fids = [fids[i] for i in np.linspace(0, len(fids) - 1, max_frames).round().astype(int)]
@@ -89,7 +93,8 @@ def read_bop_frames(
                 if not mp.is_file():
                     raise InputError(mp, "missing visible mask")
                 m = bop.read_mask(sdir, fid, g, visib=True)
-                insts.append(Instance(inst.obj_id, inst.T_cam_obj, m, mask_bbox(m)))
+                vf = info[fid][g].visib_fract if g < len(info.get(fid, ())) else None
+                insts.append(Instance(inst.obj_id, inst.T_cam_obj, m, mask_bbox(m), vf))
             yield Frame(rgb, depth, cam.K, insts, sid, fid, cam.T_world_cam)
 
 

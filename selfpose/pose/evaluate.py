@@ -83,18 +83,27 @@ def evaluate_pose(
     n_model_points: int = 1000,
     use_gt_masks: bool = False,
     depth_refiner: DepthRefiner | None = None,
+    min_visib_fract: float = metrics.MIN_TARGET_VISIB_FRACT,
 ) -> PoseEvalResult:
     """Run the estimator on every frame (detector boxes, or GT visible boxes with
     ``use_gt_boxes``; ``use_gt_masks`` also hands the GT visible masks to the baseline, an
     oracle segmentation in place of its own)
     and score each GT instance of the estimator's objects: ADD, or ADD-S for symmetric
     models, on ``n_model_points`` surface points. With ``depth_refiner`` each prediction
-    is also ICP-refined on the depth and scored again (``error_icp_m``)."""
+    is also ICP-refined on the depth and scored again (``error_icp_m``).
+
+    The instances scored are BOP's evaluation targets: visible in the frame (a non-empty
+    visible box) and, where ``scene_gt_info`` gave it, at least ``min_visib_fract`` of the
+    projected model visible (BOP's 0.1). A frame with a target counts whatever the
+    estimator returns: a target it finds nothing for is a miss (error inf)."""
+    if not 0.0 <= min_visib_fract <= 1.0:
+        raise ValueError(f"min_visib_fract must be in [0, 1], got {min_visib_fract}")
     pts = {o: m.sample_points(n_model_points, seed=123) for o, m in models.items()}
     res = PoseEvalResult()
     n_frames, t_total = 0, 0.0
     for f in frames:
-        insts = [i for i in f.instances if i.obj_id in estimator.obj_ids and i.box[2] > 0]
+        insts = [i for i in f.instances if i.obj_id in estimator.obj_ids and i.box[2] > 0
+                 and (i.visib_fract is None or i.visib_fract >= min_visib_fract)]
         if not insts:
             continue
         boxes = [(i.obj_id, i.box) for i in insts] if use_gt_boxes or use_gt_masks else None
