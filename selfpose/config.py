@@ -64,6 +64,9 @@ class NoiseConfig(Strict):
     random_dropout: float = Field(0.01, ge=0, le=1, description="share of pixels missing at random")
     min_range_m: float = Field(0.25, gt=0)
     max_range_m: float = Field(4.5, gt=0)
+    disparity_step_per_m: float = Field(
+        0.0, ge=0, description="structured-light disparity quantisation: inverse depth 1/z is rounded to steps of "
+        "this (1/m), so depth steps grow as z^2 x this; 0 = none (Kinect v1: 1/8 px / (585 px x 7.5 cm) = 0.00285)")
 
 
 class AppearanceConfig(Strict):
@@ -82,21 +85,41 @@ class StageConfig(Strict):
     """One "captured" stage: a still object, a head-mounted-like camera walk."""
 
     name: str
-    n_frames: int = Field(gt=0)
+    n_frames: int = Field(gt=0, description="frames of the walk, dropped ones included")
     seed: int = 0
-    radius_m: tuple[float, float] = (0.9, 2.2)
+    radius_m: tuple[float, float] | None = Field(
+        None, description="walking distance from the object, metres; None: from the object's diameter "
+        "(selfpose.sim.sizing: 0.9-2.2 m for the 0.80 m robot, 0.25-0.5 m for a 5 cm object, linear between)")
     arc_deg: float = Field(300.0, gt=0, le=720, description="azimuth travelled by the walk")
-    height_m: tuple[float, float] = (1.2, 1.7)
+    height_m: tuple[float, float] | None = Field(
+        None, description="eye height above the floor, metres; None: from the object's diameter "
+        "(1.2-1.7 m for the robot, 0.2-0.4 m for a 5 cm object, linear between)")
     head_bob_m: float = Field(0.03, ge=0)
     look_jitter_deg: float = Field(4.0, ge=0)
+    capture_fps: float = Field(15.0, gt=0, description="frames per second of the walk (walking cadence is 1.8 "
+                                                       "steps/s): a low rate means more motion per frame")
+    head_turn_deg: float = Field(0.0, ge=0, le=45, description="amplitude of head turns: the gaze swings off the "
+                                                                "object in yaw (and half of it in pitch)")
+    head_turn_hz: float = Field(0.4, gt=0, description="frequency of the head turns, per second of the walk")
+    jerk_deg: float = Field(0.0, ge=0, le=45, description="size of sudden head jerks (a gaze jump that decays "
+                                                          "by half each frame)")
+    jerk_probability: float = Field(0.0, ge=0, le=1, description="chance per frame that a jerk starts")
+    drop_fraction: float = Field(0.0, ge=0, lt=1, description="share of frames dropped at random (never the "
+                                                              "first): their ids are missing from the scene")
     n_distractors: int = Field(3, ge=0)
+    distractor_scale: float | None = Field(
+        None, gt=0, description="distractor sizes (0.06-0.3 m at 1) are scaled by this; None: object diameter / "
+        "the robot's 0.80 m")
     appearance: AppearanceConfig = AppearanceConfig()
     device_drift_m_per_frame: float = Field(0.0005, ge=0, description="device pose drift (random walk)")
     device_drift_deg_per_frame: float = Field(0.02, ge=0)
 
     @model_validator(mode="after")
     def _ranges_ordered(self) -> StageConfig:
-        for name, (lo, hi) in (("radius_m", self.radius_m), ("height_m", self.height_m)):
+        for name, rng in (("radius_m", self.radius_m), ("height_m", self.height_m)):
+            if rng is None:
+                continue
+            lo, hi = rng
             if not 0 < lo <= hi:
                 raise ValueError(f"{name} must be 0 < low <= high, got {[lo, hi]}")
         return self
@@ -108,7 +131,12 @@ class SimTrainConfig(Strict):
     n_scenes: int = Field(16, gt=0)
     frames_per_scene: int = Field(50, gt=0)
     n_distractors: tuple[int, int] = (2, 5)
-    camera_distance_m: tuple[float, float] = (0.8, 2.5)
+    camera_distance_m: tuple[float, float] | None = Field(
+        None, description="camera to object distance, metres; None: from the object's diameter (0.8-2.5 m for "
+        "the 0.80 m robot, 0.25-0.7 m for a 5 cm object, linear between)")
+    distractor_scale: float | None = Field(
+        None, gt=0, description="distractor sizes (0.06-0.3 m at 1) are scaled by this; None: object diameter / "
+        "the robot's 0.80 m")
     camera_elevation_deg: tuple[float, float] = (15.0, 70.0)
     light_intensity: tuple[float, float] = (0.8, 1.2)
     appearance: AppearanceConfig = AppearanceConfig()

@@ -10,7 +10,9 @@ Applied to a clean ray-cast depth image (H, W) in metres, 0 = no return:
 3. dropouts (depth set to 0): at depth edges with probability ``edge_dropout``; on
    grazing surfaces (|n . view| < ``grazing_cos``); on dark surfaces (albedo below
    ``dark_albedo``) with probability ``dark_dropout``; at random with ``random_dropout``;
-   outside [``min_range_m``, ``max_range_m``].
+   outside [``min_range_m``, ``max_range_m``];
+4. disparity quantisation (structured light, ``disparity_step_per_m`` > 0): 1/z is
+   rounded to multiples of the step, so depth comes in steps of about z^2 x step.
 """
 
 from __future__ import annotations
@@ -73,4 +75,17 @@ def apply_depth_noise(
     drop |= u[2] < cfg.random_dropout
     drop |= (out < cfg.min_range_m) | (out > cfg.max_range_m)
     out[drop] = 0.0
+    if cfg.disparity_step_per_m > 0:
+        out = quantise_disparity(out, cfg.disparity_step_per_m)
     return out.astype(np.float32)
+
+
+def quantise_disparity(depth_m: NDArray, step_per_m: float) -> NDArray[np.float32]:
+    """(H, W) float32 depth (m, 0 = missing) with 1/z rounded to multiples of ``step_per_m``
+    (1/m); missing pixels stay 0."""
+    d = np.asarray(depth_m, dtype=np.float64)
+    out = np.zeros(d.shape, dtype=np.float32)
+    ok = d > 0
+    k = np.maximum(np.rint(1.0 / (d[ok] * step_per_m)), 1.0)
+    out[ok] = (1.0 / (k * step_per_m)).astype(np.float32)
+    return out

@@ -102,9 +102,9 @@ def make_robot_model(obj_id: int = ROBOT_OBJ_ID) -> ObjectModel:
     )
 
 
-def make_distractor(rng: np.random.Generator) -> ObjectModel:
-    """A random box, cylinder or sphere (0.06-0.3 m) of one random colour, centred at its
-    bbox centre. ``obj_id`` is :data:`DISTRACTOR_OBJ_ID` (not a target)."""
+def make_distractor(rng: np.random.Generator, scale: float = 1.0) -> ObjectModel:
+    """A random box, cylinder or sphere (0.06-0.3 m, times ``scale``) of one random colour,
+    centred at its bbox centre. ``obj_id`` is :data:`DISTRACTOR_OBJ_ID` (not a target)."""
     kind = rng.integers(3)
     color = tuple(float(x) for x in rng.uniform(0.1, 0.95, 3))
     if kind == 0:
@@ -116,7 +116,7 @@ def make_distractor(rng: np.random.Generator) -> ObjectModel:
     else:
         m = o3d.geometry.TriangleMesh.create_sphere(float(rng.uniform(0.04, 0.12)), 12)
         v, f, c = _part(m, color)
-    v = v - (v.max(0) + v.min(0)) / 2
+    v = (v - (v.max(0) + v.min(0)) / 2) * scale
     return ObjectModel(
         obj_id=DISTRACTOR_OBJ_ID, vertices=v, faces=f, colors=c, normals=vertex_normals(v, f), diameter_m=mesh_diameter(v)
     )

@@ -53,6 +53,7 @@ from selfpose.sim.shading import (
     adjust_colors,
     shade,
 )
+from selfpose.sim.sizing import resolve_stage, resolve_train, stage_radius_m, train_distance_m
 from selfpose.sim.trajectory import device_poses, head_mounted_trajectory, random_training_cameras
 
 SHIPPED_MODELS_DIR = Path(__file__).resolve().parents[2] / "data" / "models"
@@ -328,8 +329,9 @@ def _drop_world(
     appearance: AppearanceConfig,
     upright_probability: float,
     room_half_m: float,
+    distractor_scale: float = 1.0,
 ) -> World:
-    distractors = [make_distractor(rng) for _ in range(n_distractors)]
+    distractors = [make_distractor(rng, distractor_scale) for _ in range(n_distractors)]
     upright = [upright_probability >= 1 or bool(rng.random() < upright_probability) for _ in models] + [False] * n_distractors
     poses = drop_objects([m.vertices for m in models] + [d.vertices for d in distractors], rng, steps, upright)
     n = len(models)
@@ -346,17 +348,19 @@ def _scene_models(models_dir: Path) -> list[ObjectModel]:
 def _training_scenes(
     cfg: SelfposeConfig, models_dir: Path, dataset_dir: Path, show_progress: bool
 ) -> tuple[list[Path], list[dict]]:
-    tc = cfg.sim.train
     models = _scene_models(models_dir)
+    diameter = max(m.diameter_m for m in models)
+    tc = resolve_train(cfg.sim.train, diameter)
     paths, rows = [], []
     for i in range(tc.n_scenes):
         rng = np.random.default_rng([tc.seed, i])
         app = tc.appearance.model_copy(update={"light_intensity": float(rng.uniform(*tc.light_intensity))})
         n_d = int(rng.integers(tc.n_distractors[0], tc.n_distractors[1] + 1))
-        half = max(3.0, tc.camera_distance_m[1] + 0.8)
-        world = _drop_world(models, n_d, rng, cfg.sim.physics_steps, app, tc.upright_probability, float(rng.uniform(half, half + 1.0)))
+        half = max(3.0, train_distance_m(tc, diameter)[1] + 0.8)
+        world = _drop_world(models, n_d, rng, cfg.sim.physics_steps, app, tc.upright_probability,
+                            float(rng.uniform(half, half + 1.0)), tc.distractor_scale or 1.0)
         centre = world.targets[0][1][:3, 3]
-        cams = random_training_cameras(tc, rng, centre, tc.frames_per_scene)
+        cams = random_training_cameras(tc, rng, centre, tc.frames_per_scene, diameter_m=diameter)
         scene_dir = dataset_dir / "scenes" / f"sim_{i:04d}"
         writer = SceneWriter(scene_dir, world, cfg, int(rng.integers(2**31)))
         for fid, T in enumerate(cams):
@@ -370,17 +374,32 @@ def _stage_scene(
     cfg: SelfposeConfig, stage: StageConfig, models_dir: Path, dataset_dir: Path, show_progress: bool
 ) -> tuple[Path, list[dict]]:
     models = _scene_models(models_dir)
+    diameter = max(m.diameter_m for m in models)
+    stage = resolve_stage(stage, diameter, cfg.sim.noise)
     rng = np.random.default_rng([stage.seed, 77])
-    half = max(3.0, stage.radius_m[1] + 1.0)
-    world = _drop_world(models, stage.n_distractors, rng, cfg.sim.physics_steps, stage.appearance, 1.0, half)
+    half = max(3.0, stage_radius_m(stage, diameter)[1] + 1.0)
+    world = _drop_world(models, stage.n_distractors, rng, cfg.sim.physics_steps, stage.appearance, 1.0, half,
+                        stage.distractor_scale or 1.0)
     centre = np.mean([T[:3, 3] for _, T in world.targets], axis=0)
-    gt_cams = head_mounted_trajectory(stage, centre)
+    gt_cams = head_mounted_trajectory(stage, centre, diameter_m=diameter)
     dev = device_poses(gt_cams, stage.device_drift_m_per_frame, stage.device_drift_deg_per_frame, stage.seed + 1)
+    dropped = dropped_frames(stage)
     scene_dir = dataset_dir / "scenes" / stage.name
     writer = SceneWriter(scene_dir, world, cfg, int(rng.integers(2**31)))
     for fid, (T, T_dev) in enumerate(zip(gt_cams, dev, strict=True)):
-        writer.add(fid, T, T_dev, keep_gt_camera=True)
+        if fid not in dropped:
+            writer.add(fid, T, T_dev, keep_gt_camera=True)
     return scene_dir, writer.close(show_progress)
+
+
+def dropped_frames(stage: StageConfig) -> set[int]:
+    """Frame ids a stage drops: round(``drop_fraction`` x ``n_frames``) of 1..n-1 drawn
+    from a stream seeded by (seed, 2); the first frame is always kept."""
+    n_drop = min(int(round(stage.drop_fraction * stage.n_frames)), stage.n_frames - 1)
+    if n_drop <= 0:
+        return set()
+    rng = np.random.default_rng([stage.seed, 2])
+    return {int(i) for i in rng.choice(np.arange(1, stage.n_frames), size=n_drop, replace=False)}
 
 
 def generate_training_scenes(
@@ -396,8 +415,11 @@ def generate_stage(
     cfg: SelfposeConfig, stage: StageConfig, models_dir: str | Path, dataset_dir: str | Path, show_progress: bool = False
 ) -> Path:
     """One captured stage ``DATASET/scenes/<stage.name>``: the models standing still on the
-    floor, a head-mounted-like walk of ``stage.n_frames`` frames; device poses (with drift)
-    in scene_camera.json, true ones in groundtruth_camera_poses.json. Returns the folder."""
+    floor, a head-mounted-like walk of ``stage.n_frames`` frames (less those
+    :func:`dropped_frames` leaves out: their ids are missing); walking radius, eye height
+    and distractor sizes from the largest model's diameter unless the stage sets them
+    (:mod:`selfpose.sim.sizing`); device poses (with drift) in scene_camera.json, true ones
+    in groundtruth_camera_poses.json. Returns the folder."""
     return _stage_scene(cfg, stage, Path(models_dir), Path(dataset_dir), show_progress)[0]
 
 
