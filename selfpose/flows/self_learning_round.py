@@ -38,13 +38,16 @@ from selfpose.io.files import atomic_write_json
 from selfpose.io.models import load_models_info
 from selfpose.selflearn.mlflow_log import git_commit, log_run, start_run
 from selfpose.tasks.selflearn import (
+    call,
     call_cached,
     champion_task,
     evaluate_task,
     promote_task,
     promotion_on_validation,
     register_task,
+    replay_task,
     split_task,
+    synth_task,
     train_task,
 )
 
@@ -196,11 +199,18 @@ def self_learning_round(scenes: list[str], models_dir: str, alias: str = "champi
 
     run = start_run(exp, "fine-tune", parent)
     ft_cfg = finetune_config(cfg)
+    replay: list[str] = []
+    if rc.finetune_replay_share > 0:  # the champion's simulated training set, as bootstrap made it
+        sim_ds = Path(cfg.workdir).resolve() / "dataset"
+        call(synth_task, cfg=cfg, dataset_dir=str(sim_ds), models_dir=str(p.models_dir), train=True, stages=False)
+        replay = call(replay_task, sim_dataset_dir=str(sim_ds), dataset_dir=ds)
     ft, cached = call_cached(train_task, cfg=ft_cfg, dataset_dir=ds, scenes=split["train_scenes"],
                              out_dir=str(round_dir / "finetune"), init_checkpoint=champ["pose_checkpoint"],
                              init_detector=champ.get("detector_checkpoint"),
-                             detector=rc.finetune_detector and champ.get("detector_checkpoint") is not None)
-    log_run(run, params={"train": ft_cfg.pose.train.model_dump(mode="json")},
+                             detector=rc.finetune_detector and champ.get("detector_checkpoint") is not None,
+                             replay_scenes=replay or None, replay_share=rc.finetune_replay_share)
+    log_run(run, params={"train": ft_cfg.pose.train.model_dump(mode="json"), "replay_share": rc.finetune_replay_share,
+                         "replay_scenes": replay},
             metrics={"n_train_frames": ft["n_train_frames"], "seconds": ft["seconds"]},
             history=ft["history"], step_artifacts=[ft["loss_curve"]], cached=cached)
 

@@ -443,6 +443,24 @@ class TrainResult:
     seconds: float
 
 
+def replay_frames(pool: list, n_train: int, share: float, seed: int) -> list:
+    """Frames from ``pool`` to add to ``n_train`` training frames so that they make ``share``
+    of the whole: ``round(n_train * share / (1 - share))`` of them, drawn seeded without
+    repeats (the pool cycled in a new order if it is smaller). Returns them in draw order;
+    an empty list for an empty pool or ``share`` 0. Raises ValueError for ``share`` outside
+    [0, 1)."""
+    if not 0.0 <= share < 1.0:
+        raise ValueError(f"share must be in [0, 1), got {share}")
+    n = int(round(n_train * share / (1.0 - share)))
+    if not pool or n == 0:
+        return []
+    rng = np.random.default_rng(seed)
+    idx: list[int] = []
+    while len(idx) < n:
+        idx += rng.permutation(len(pool)).tolist()
+    return [pool[i] for i in idx[:n]]
+
+
 def train_from_dataset(
     dataset_dir: str | Path,
     scenes: list[str],
@@ -454,11 +472,17 @@ def train_from_dataset(
     init_checkpoint: str | Path | None = None,
     val_scenes: list[str] | None = None,
     resume: bool = True,
+    replay_scenes: list[str] | None = None,
+    replay_share: float = 0.0,
 ) -> TrainResult:
     """Train the detector and the pose model (``baseline``: DenseFusion-style) on BOP scenes.
 
     cfg: a :class:`selfpose.config.SelfposeConfig` (its ``pose`` section is used).
     Validation: ``val_scenes`` if given, else a seeded ``val_fraction`` of the frames.
+    Replay: with ``replay_scenes`` (scenes of the same dataset) and ``replay_share`` in
+    [0, 1), frames drawn from those scenes (seeded, without repeats while they last) are
+    added to the training frames so that they make ``replay_share`` of them; validation
+    never includes them.
     Writes ``out_dir/pose.pt``, ``out_dir/detector.pt`` (if ``detector``), ``history.json``
     and ``loss_curve.png``."""
     from selfpose.io.files import atomic_write_json
@@ -481,7 +505,12 @@ def train_from_dataset(
         train_frames, val_frames = frames, list(read_bop_frames(dataset_dir, val_scenes, pc.train.max_train_frames))
     else:
         train_frames, val_frames = hold_out_frames(frames, pc.train.val_fraction, pc.train.seed)
-    hashes = dataset_digest(dataset_dir, list(scenes) + list(val_scenes or []))
+    if not 0.0 <= replay_share < 1.0:
+        raise ValueError(f"replay_share must be in [0, 1), got {replay_share}")
+    if replay_scenes and replay_share > 0:
+        pool = list(read_bop_frames(dataset_dir, replay_scenes, pc.train.max_train_frames))
+        train_frames = train_frames + replay_frames(pool, len(train_frames), replay_share, pc.train.seed)
+    hashes = dataset_digest(dataset_dir, list(scenes) + list(val_scenes or []) + list(replay_scenes or []))
     obj_ids = sorted({i.obj_id for f in train_frames for i in f.instances if i.obj_id in models})
     if not obj_ids:
         raise InputError(Path(dataset_dir) / "scenes", f"no GT instances of known models in scenes {scenes}")

@@ -41,11 +41,12 @@ def fault_point(step: str) -> None:
 
 
 def _scenes_key(base):
-    """Wrap a cache key fn to also hash the content of ``dataset_dir/scenes/<s>`` for ``scenes``."""
+    """Wrap a cache key fn to also hash the content of ``dataset_dir/scenes/<s>`` for ``scenes``
+    (and ``replay_scenes`` where the task has them)."""
 
     def key(context: TaskRunContext, parameters: dict[str, Any]) -> str:
         h = hashlib.sha256(base(context, parameters).encode())
-        for s in sorted(parameters["scenes"]):
+        for s in sorted(parameters["scenes"]) + sorted(parameters.get("replay_scenes") or []):
             h.update(f"{s}={scene_token(Path(parameters['dataset_dir']) / 'scenes' / s)};".encode())
         return h.hexdigest()
 
@@ -68,8 +69,11 @@ def synth_task(cfg: SelfposeConfig, dataset_dir: str, models_dir: str | None, tr
 @task(name="train", cache_key_fn=_scenes_key(content_cache_key(files={"init_checkpoint"})), **HEAVY)
 def train_task(cfg: SelfposeConfig, dataset_dir: str, scenes: list[str], out_dir: str,
                init_checkpoint: str | None = None, init_detector: str | None = None, baseline: bool = False,
-               detector: bool = True, val_scenes: list[str] | None = None) -> dict:
-    """Train (or fine-tune from ``init_checkpoint``) the detector and the pose model.
+               detector: bool = True, val_scenes: list[str] | None = None,
+               replay_scenes: list[str] | None = None, replay_share: float = 0.0) -> dict:
+    """Train (or fine-tune from ``init_checkpoint``) the detector and the pose model
+    (``replay_scenes`` / ``replay_share``: simulated frames mixed into the training frames,
+    selfpose.pose.train.train_from_dataset).
 
     Resumable: an interrupted run continues from the checkpoints already in ``out_dir``.
     Returns the checkpoint paths, their digests, the per-epoch history and sizes."""
@@ -85,7 +89,8 @@ def train_task(cfg: SelfposeConfig, dataset_dir: str, scenes: list[str], out_dir
                     f"{m} ({r.samples_per_s:.0f} samples/s)")
 
     res = train_from_dataset(dataset_dir, scenes, out_dir, cfg, baseline=baseline, detector=detector,
-                             init_checkpoint=init_checkpoint, val_scenes=val_scenes, resume=True, callback=report)
+                             init_checkpoint=init_checkpoint, val_scenes=val_scenes, resume=True, callback=report,
+                             replay_scenes=replay_scenes, replay_share=replay_share)
     det = res.detector_checkpoint if res.detector_checkpoint is not None else init_detector
     return {
         "pose_checkpoint": str(res.pose_checkpoint),
@@ -133,6 +138,27 @@ def split_task(annotated: list[dict], label_versions: list[str], models_dir: str
             "n_train": ds.n_train, "n_val": ds.n_val, "n_test": ds.n_test,
             "n_val_unlabelled": ds.n_val_unlabelled, "n_test_unlabelled": ds.n_test_unlabelled,
             "n_frames": ds.n_frames, "fractions": list(fractions), "block_order": list(block_order(seed))}
+
+
+@task(name="replay-scenes")
+def replay_task(sim_dataset_dir: str, dataset_dir: str) -> list[str]:
+    """Link the simulated training scenes of ``sim_dataset_dir`` (``scenes/sim_*``) into the
+    round's dataset ``dataset_dir/scenes`` (symbolic links; a link already there is replaced);
+    returns their scene ids, sorted. Raises InputError when there are none."""
+    from selfpose.errors import InputError
+
+    src = Path(sim_dataset_dir) / "scenes"
+    ids = sorted(d.name for d in src.glob("sim_*") if (d / "scene_gt.json").is_file())
+    if not ids:
+        raise InputError(src, "no simulated training scenes (sim_*) to replay")
+    dst = Path(dataset_dir) / "scenes"
+    for sid in ids:
+        link = dst / sid
+        tmp = dst / f".{sid}.link"
+        tmp.unlink(missing_ok=True)
+        tmp.symlink_to((src / sid).resolve(), target_is_directory=True)
+        os.replace(tmp, link)
+    return ids
 
 
 # ------------------------------------------- MLflow registry (never cached)
