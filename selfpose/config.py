@@ -144,19 +144,52 @@ class SimTrainConfig(Strict):
     seed: int = 1000
 
 
+# The shipped robot (data/models/models_info.json diameter, mm, in metres as the model loader
+# computes it), the median depth of its centre in the shipped captured stages and the helmet's
+# focal length: the relative lengths and pixel sizes of AnnotateConfig default to today's
+# robot values at these (selfpose.annotate.scale).
+ROBOT_DIAMETER_M = 802.7608610289866 / 1000.0
+ROBOT_RANGE_M = 2.05
+ROBOT_FOCAL_PX = 252.0
+ROBOT_IMAGE_PX = ROBOT_FOCAL_PX * ROBOT_DIAMETER_M / ROBOT_RANGE_M
+
+
+def _robot_relative(value: float | tuple[float | None, ...]) -> float | tuple[float | None, ...]:
+    """A length (metres, or a tuple of them) on the robot in robot diameters."""
+    if isinstance(value, tuple):
+        return tuple(None if v is None else v / ROBOT_DIAMETER_M for v in value)
+    return value / ROBOT_DIAMETER_M
+
+
 class AnnotateConfig(Strict):
-    """The annotation module (``selfpose annotate``, stages 1-7); lengths in metres."""
+    """The annotation module (``selfpose annotate``, stages 1-7).
+
+    Each length that depends on the object is given once: relative to the object's
+    diameter (``icp_thresholds``, the shipped form) or in metres (``icp_thresholds_m``);
+    pixel minimums relative to the object's expected image size f x diameter / range, or in
+    pixels (``min_mask_px``). :func:`selfpose.annotate.scale.resolve_lengths` turns them into
+    metres and pixels for one object; a relative length is never below its share of
+    ``noise_diameter_sigmas`` x the depth noise sigma at the object's range."""
 
     # 1 collect
     min_valid_depth_fraction: float = Field(0.05, ge=0, le=1, description="frames with less valid depth are rejected")
     depth_min_m: float = Field(0.1, gt=0, description="depth below this counts as missing")
     depth_max_m: float = Field(6.0, gt=0, description="depth above this counts as missing")
     # 2-3 boxes, initial pose, segmentation from the model at the initial pose
-    box_margin_px: int = Field(12, ge=0, description="boxes from initial poses grow by this")
-    seg_distance_m: float = Field(0.08, gt=0, description="depth points this close to the posed model are segmented")
+    box_margin: float | None = Field(
+        12 / ROBOT_IMAGE_PX, ge=0, description="boxes from initial poses grow by this share of the object's "
+        "image size (f x diameter / range; default: 12 px on the robot at 2.05 m with f = 252 px)")
+    box_margin_px: int | None = Field(None, ge=0, description="box_margin in pixels, instead (not both)")
+    seg_distance: float | None = Field(
+        _robot_relative(0.08), gt=0, description="depth points this close to the posed model are segmented; object diameters (default: 0.08 m on the "
+        "robot)")
+    seg_distance_m: float | None = Field(None, gt=0, description="seg_distance in metres, instead (not both)")
     # 4 selection
     min_confidence: float = Field(0.15, ge=0, le=1, description="6DPoseCNN confidence x detector score below: not selected")
-    min_mask_px: int = Field(150, ge=1, description="masks smaller than this are not selected")
+    min_mask_area: float | None = Field(
+        150 / ROBOT_IMAGE_PX**2, gt=0, description="masks smaller than this share of the object's squared image "
+        "size (f x diameter / range)^2 are not selected (default: 150 px on the robot at 2.05 m, f = 252 px)")
+    min_mask_px: int | None = Field(None, ge=1, description="min_mask_area in pixels, instead (not both)")
     min_mask_depth_fraction: float = Field(0.3, ge=0, le=1, description="share of mask pixels with valid depth")
     # per-frame work of stages 5-6 (ICP, odometry, object observations)
     workers: int = Field(
@@ -171,15 +204,22 @@ class AnnotateConfig(Strict):
     icp_facing_min_cos: float | None = Field(
         -0.3, ge=-1, le=1, description="local ICP's target keeps the model samples whose normal faces the camera "
         "at the initial pose with a cosine above this (None: the whole model)")
-    icp_voxel_m: float = Field(0.01, gt=0, description="observed points are voxel-downsampled by this")
-    icp_scale_voxels_m: tuple[float, ...] | None = Field(
-        (0.025, 0.015, 0.01), description="per ICP scale, a further voxel (metres) of the observed points: coarse "
-        "scales on fewer points (None: icp_voxel_m at every scale)")
-    icp_thresholds_m: tuple[float, ...] = Field((0.06, 0.025, 0.01), description="correspondence distance per scale")
+    icp_voxel: float | None = Field(
+        _robot_relative(0.01), gt=0, description="observed points are voxel-downsampled by this; object diameters (default: 0.01 m on the robot)")
+    icp_voxel_m: float | None = Field(None, gt=0, description="icp_voxel in metres, instead (not both)")
+    icp_scale_voxels: tuple[float, ...] | None = Field(
+        _robot_relative((0.025, 0.015, 0.01)), description="per ICP scale, a further voxel of the observed points: coarse scales on fewer points (None: "
+        "icp_voxel_m at every scale); object diameters (default: 0.025, 0.015, 0.01 m on the robot)")
+    icp_scale_voxels_m: tuple[float, ...] | None = Field(None, description="icp_scale_voxels in metres, instead (not both)")
+    icp_thresholds: tuple[float, ...] | None = Field(
+        _robot_relative((0.06, 0.025, 0.01)), description="correspondence distance per scale; object diameters (default: 0.06, 0.025, 0.01 m on the robot)")
+    icp_thresholds_m: tuple[float, ...] | None = Field(None, description="icp_thresholds in metres, instead (not both)")
     icp_iterations: tuple[int, ...] = Field((12, 8, 6), description="iterations per scale")
     icp_min_points: int = Field(60, ge=3, description="fewer segmented points: the view is rejected")
     icp_min_fitness: float = Field(0.5, ge=0, le=1, description="lower final fitness: ICP failed")
-    icp_max_rmse_m: float = Field(0.006, gt=0)
+    icp_max_rmse: float | None = Field(
+        _robot_relative(0.006), gt=0, description="local ICP fails with a larger inlier RMSE; object diameters (default: 0.006 m on the robot)")
+    icp_max_rmse_m: float | None = Field(None, gt=0, description="icp_max_rmse in metres, instead (not both)")
     # 6 camera poses, fusion, global ICP (Eq. 2)
     camera_poses: Literal["slam", "device"] = "slam"
     odometry_method: Literal["point_to_plane", "hybrid", "intensity"] = "hybrid"
@@ -203,23 +243,40 @@ class AnnotateConfig(Strict):
     map_icp_threshold_m: tuple[float, ...] = Field((0.03, 0.01), description="frame-to-map ICP per scale")
     map_icp_iterations: int = Field(8, ge=1, description="frame-to-map ICP iterations per scale")
     map_source_voxel_m: float = Field(0.02, gt=0, description="frame points registered to the map: voxel")
-    fusion_distance_m: float = Field(0.012, gt=0, description="view points this close to the local pose are fused")
-    fusion_voxel_m: float = Field(0.005, gt=0)
+    fusion_distance: float | None = Field(
+        _robot_relative(0.012), gt=0, description="view points this close to the local pose are fused; object diameters (default: 0.012 m on the robot)")
+    fusion_distance_m: float | None = Field(None, gt=0, description="fusion_distance in metres, instead (not both)")
+    fusion_voxel: float | None = Field(
+        _robot_relative(0.005), gt=0, description="voxel of the fused cloud; object diameters (default: 0.005 m on the robot)")
+    fusion_voxel_m: float | None = Field(None, gt=0, description="fusion_voxel in metres, instead (not both)")
     outlier_rotation_deg: float = Field(10.0, gt=0, description="views farther from the consensus are outliers")
-    outlier_translation_m: float = Field(0.03, gt=0)
-    global_icp_thresholds_m: tuple[float, ...] = Field((0.02, 0.008, 0.004))
+    outlier_translation: float | None = Field(
+        _robot_relative(0.03), gt=0, description="views farther (translation) from the consensus are outliers; object diameters (default: 0.03 m on the "
+        "robot)")
+    outlier_translation_m: float | None = Field(None, gt=0, description="outlier_translation in metres, instead (not both)")
+    global_icp_thresholds: tuple[float, ...] | None = Field(
+        _robot_relative((0.02, 0.008, 0.004)), description="global ICP (Eq. 2) correspondence distance per scale; object diameters (default: 0.02, 0.008, 0.004 m "
+        "on the robot)")
+    global_icp_thresholds_m: tuple[float, ...] | None = Field(None, description="global_icp_thresholds in metres, instead (not both)")
     global_icp_iterations: tuple[int, ...] = Field((8, 8, 8))
-    global_icp_scale_voxels_m: tuple[float | None, ...] | None = Field(
-        None, description="per global-ICP scale, the fused cloud is voxel-downsampled by this (None: as fused)")
+    global_icp_scale_voxels: tuple[float | None, ...] | None = Field(
+        None, description="per global-ICP scale, the fused cloud is voxel-downsampled by this (None: as fused); object diameters")
+    global_icp_scale_voxels_m: tuple[float | None, ...] | None = Field(None, description="global_icp_scale_voxels in metres, instead (not both)")
     global_min_fitness: float = Field(0.3, ge=0, le=1)
     global_registration_fallback: bool = Field(
         True, description="register the model to all views' segmented points when the view consensus is weak")
     global_fallback_view_share: float = Field(
         0.2, ge=0, le=1, description="weak: fewer consensus views than this share of views with a prediction")
-    global_registration_voxel_m: float = Field(0.015, gt=0, description="FPFH feature voxel of the fallback")
+    global_registration_voxel: float | None = Field(
+        _robot_relative(0.015), gt=0, description="FPFH feature voxel of the fallback; object diameters (default: 0.015 m on the robot)")
+    global_registration_voxel_m: float | None = Field(None, gt=0, description="global_registration_voxel in metres, instead (not both)")
     global_registration_iterations: int = Field(20000, gt=0, description="RANSAC hypotheses of the fallback")
-    global_registration_plane_m: float = Field(0.01, gt=0, description="floor-plane distance of the fallback")
-    global_registration_cluster_m: float = Field(0.03, gt=0, description="DBSCAN radius of the fallback")
+    global_registration_plane: float | None = Field(
+        _robot_relative(0.01), gt=0, description="floor-plane distance of the fallback; object diameters (default: 0.01 m on the robot)")
+    global_registration_plane_m: float | None = Field(None, gt=0, description="global_registration_plane in metres, instead (not both)")
+    global_registration_cluster: float | None = Field(
+        _robot_relative(0.03), gt=0, description="DBSCAN radius of the fallback; object diameters (default: 0.03 m on the robot)")
+    global_registration_cluster_m: float | None = Field(None, gt=0, description="global_registration_cluster in metres, instead (not both)")
     min_instance_views: int = Field(
         3, ge=1, description="an object instance in fewer consensus views is a false detection, rejected")
     graph_min_fitness: float = Field(0.2, ge=0, le=1, description="instances below this skip the pose graph")
@@ -227,17 +284,29 @@ class AnnotateConfig(Strict):
         1, ge=1, description="pose-graph rounds (observations re-predicted each round)")
     graph_reregister: bool = Field(False, description="Eq. 2 again on the re-fused cloud after the graph")
     object_pose_graph: bool = Field(True, description="refine cameras and objects jointly (objects as landmarks)")
-    graph_seg_distance_m: float = Field(0.02, gt=0, description="points this close to the predicted model are observed")
-    graph_icp_thresholds_m: tuple[float, ...] = Field((0.015, 0.006), description="nearest-point association")
+    graph_seg_distance: float | None = Field(
+        _robot_relative(0.02), gt=0, description="points this close to the predicted model are observed; object diameters (default: 0.02 m on the robot)")
+    graph_seg_distance_m: float | None = Field(None, gt=0, description="graph_seg_distance in metres, instead (not both)")
+    graph_icp_thresholds: tuple[float, ...] | None = Field(
+        _robot_relative((0.015, 0.006)), description="nearest-point association; object diameters (default: 0.015, 0.006 m on the robot)")
+    graph_icp_thresholds_m: tuple[float, ...] | None = Field(None, description="graph_icp_thresholds in metres, instead (not both)")
     graph_association: Literal["projective", "nearest"] = Field(
         "projective", description="object observations' ICP partners: where each pixel's ray hits the ray-cast model "
         "(unbiased under depth noise along the ray) or the nearest model sample")
-    graph_projective_thresholds_m: tuple[float, ...] = Field(
-        (0.04, 0.015), description="Tukey k per scale of the projective observation ICP (later rounds)")
-    graph_first_projective_thresholds_m: tuple[float, ...] = Field(
-        (0.05, 0.015), description="the same, first round (unrefined cameras)")
-    graph_first_seg_distance_m: float = Field(0.05, gt=0, description="first round (unrefined cameras)")
-    graph_first_icp_thresholds_m: tuple[float, ...] = Field((0.04, 0.015, 0.006))
+    graph_projective_thresholds: tuple[float, ...] | None = Field(
+        _robot_relative((0.04, 0.015)), description="Tukey k per scale of the projective observation ICP (later rounds); object diameters (default: 0.04, "
+        "0.015 m on the robot)")
+    graph_projective_thresholds_m: tuple[float, ...] | None = Field(None, description="graph_projective_thresholds in metres, instead (not both)")
+    graph_first_projective_thresholds: tuple[float, ...] | None = Field(
+        _robot_relative((0.05, 0.015)), description="the same, first round (unrefined cameras); object diameters (default: 0.05, 0.015 m on the robot)")
+    graph_first_projective_thresholds_m: tuple[float, ...] | None = Field(None, description="graph_first_projective_thresholds in metres, instead (not both)")
+    graph_first_seg_distance: float | None = Field(
+        _robot_relative(0.05), gt=0, description="first round (unrefined cameras); object diameters (default: 0.05 m on the robot)")
+    graph_first_seg_distance_m: float | None = Field(None, gt=0, description="graph_first_seg_distance in metres, instead (not both)")
+    graph_first_icp_thresholds: tuple[float, ...] | None = Field(
+        _robot_relative((0.04, 0.015, 0.006)), description="nearest-point association, first round (unrefined cameras); object diameters (default: 0.04, 0.015, "
+        "0.006 m on the robot)")
+    graph_first_icp_thresholds_m: tuple[float, ...] | None = Field(None, description="graph_first_icp_thresholds in metres, instead (not both)")
     graph_icp_iterations: int = Field(3, ge=1, description="per scale")
     graph_rescue_fitness_ratio: float = Field(
         0.9, ge=0, le=1, description="first round: an observation below this x the median fitness so far is "
@@ -253,19 +322,27 @@ class AnnotateConfig(Strict):
         0.001, gt=0, description="scales the information of camera-motion edges of SLAM camera poses (Open3D's "
         "odometry information is far more certain than the track's relative motion is: at 1 they hold its drift)")
     graph_object_weight: float = Field(4.0, gt=0, description="scales the information of object observations")
-    graph_voxel_m: float = Field(0.015, gt=0, description="observed points of the object edges: voxel")
+    graph_voxel: float | None = Field(
+        _robot_relative(0.015), gt=0, description="observed points of the object edges: voxel; object diameters (default: 0.015 m on the robot)")
+    graph_voxel_m: float | None = Field(None, gt=0, description="graph_voxel in metres, instead (not both)")
     graph_icp_max_points: int = Field(
         800, ge=6, description="object-edge ICP uses at most this many of the voxelised points (a fixed "
         "subsample; the edge's information uses all of them)")
     # 7 labels (Eq. 3) and their checks against observed depth
-    visib_delta_m: float = Field(0.015, gt=0, description="BOP depth test tolerance for mask_visib")
-    agree_tolerance_m: float = Field(0.02, gt=0, description="|observed - rendered| within this agrees")
+    visib_delta: float | None = Field(
+        _robot_relative(0.015), gt=0, description="BOP depth test tolerance for mask_visib; object diameters (default: 0.015 m on the robot)")
+    visib_delta_m: float | None = Field(None, gt=0, description="visib_delta in metres, instead (not both)")
+    agree_tolerance: float | None = Field(
+        _robot_relative(0.02), gt=0, description="|observed - rendered| within this agrees; object diameters (default: 0.02 m on the robot)")
+    agree_tolerance_m: float | None = Field(None, gt=0, description="agree_tolerance in metres, instead (not both)")
     min_depth_inlier_fraction: float = Field(
         0.9, ge=0, le=1, description="a label with a smaller share of its visible pixels within "
         "agree_tolerance_m of the observed depth is rejected")
-    max_view_disagreement_m: float = Field(
-        0.01, gt=0, description="a label farther (ADD) than this from its view's own confident local ICP pose: "
-        "rejected (the camera track drifted along the surface, where the depth check cannot see it)")
+    max_view_disagreement: float | None = Field(
+        _robot_relative(0.01), gt=0, description="a label farther (ADD) than this from its view's own confident local ICP pose: rejected (the camera "
+        "track drifted along the surface, where the depth check cannot see it); object diameters (default: 0.01 "
+        "m on the robot)")
+    max_view_disagreement_m: float | None = Field(None, gt=0, description="max_view_disagreement in metres, instead (not both)")
     view_check_min_fitness: float = Field(
         0.85, ge=0, le=1, description="local ICP poses at least this fit are confident enough to veto a label")
     min_confirmed_view_share: float = Field(
@@ -275,24 +352,74 @@ class AnnotateConfig(Strict):
         10, ge=1, description="the confirmed-view check needs at least this many confident views")
     max_see_through_fraction: float = Field(0.25, ge=0, le=1, description="more px seen behind the model: rejected")
     min_visib_fract: float = Field(0.05, ge=0, le=1, description="less visible: object out of view, rejected")
-    min_visib_px: int = Field(50, ge=1)
+    min_visib_area: float | None = Field(
+        50 / ROBOT_IMAGE_PX**2, gt=0, description="labels with fewer visible pixels than this share of the "
+        "object's squared image size are rejected (default: 50 px on the robot at 2.05 m, f = 252 px)")
+    min_visib_px: int | None = Field(None, ge=1, description="min_visib_area in pixels, instead (not both)")
+    depth_noise: NoiseConfig = Field(
+        NoiseConfig(), description="the sensor's depth noise; its axial sigma(z) sets the noise floor of the lengths")
+    noise_diameter_sigmas: float = Field(
+        110.0, gt=0, description="relative lengths are taken of max(diameter, this x the depth noise sigma at the "
+        "object's range): the robot (0.80 m) is unchanged up to 2.19 m, a 5 cm object at 0.6 m is sized as 14 cm")
     seed: int = 0
+
+    @model_validator(mode="before")
+    @classmethod
+    def _length_once(cls, data: Any) -> Any:
+        """A length given in metres (``X_m``) or pixels (``X_px``) replaces its relative form
+        ``X``; both given is an error naming the key."""
+        if not isinstance(data, dict):
+            return data
+        data = dict(data)
+        for rel, absolute in SCALED_FIELDS:
+            if data.get(absolute) is not None:
+                if data.get(rel) is not None:
+                    raise ValueError(f"{rel} and {absolute} both set: give this length once, relative to the "
+                                     f"object ({rel}) or absolute ({absolute})")
+                data[rel] = None
+        return data
+
+    def scaled(self, rel: str) -> Any:
+        """The length ``rel`` as given: the absolute value (``rel``'s ``_m``/``_px`` field) when
+        set, else the relative one; see :func:`selfpose.annotate.scale.resolve_lengths`."""
+        absolute = dict(SCALED_FIELDS)[rel]
+        value = getattr(self, absolute)
+        return value if value is not None else getattr(self, rel)
 
     @model_validator(mode="after")
     def _scales_match(self) -> AnnotateConfig:
-        if len(self.icp_thresholds_m) != len(self.icp_iterations) or not self.icp_thresholds_m:
-            raise ValueError("icp_thresholds_m and icp_iterations must be non-empty and of equal length")
-        if self.icp_scale_voxels_m is not None and len(self.icp_scale_voxels_m) != len(self.icp_thresholds_m):
-            raise ValueError("icp_scale_voxels_m must have one voxel per ICP scale (icp_thresholds_m)")
-        if len(self.global_icp_thresholds_m) != len(self.global_icp_iterations) or not self.global_icp_thresholds_m:
-            raise ValueError("global_icp_thresholds_m and global_icp_iterations must match in length")
-        if self.global_icp_scale_voxels_m is not None and len(self.global_icp_scale_voxels_m) != len(
-                self.global_icp_thresholds_m):
-            raise ValueError("global_icp_scale_voxels_m must have one voxel per global ICP scale")
+        for rel, absolute in SCALED_FIELDS:
+            if getattr(self, rel) is None and getattr(self, absolute) is None and rel not in OPTIONAL_SCALED:
+                raise ValueError(f"set {rel} (relative to the object) or {absolute} (absolute)")
+        thr, vox = self.scaled("icp_thresholds"), self.scaled("icp_scale_voxels")
+        if len(thr) != len(self.icp_iterations) or not thr:
+            raise ValueError("icp_thresholds and icp_iterations must be non-empty and of equal length")
+        if vox is not None and len(vox) != len(thr):
+            raise ValueError("icp_scale_voxels must have one voxel per ICP scale (icp_thresholds)")
+        gthr, gvox = self.scaled("global_icp_thresholds"), self.scaled("global_icp_scale_voxels")
+        if len(gthr) != len(self.global_icp_iterations) or not gthr:
+            raise ValueError("global_icp_thresholds and global_icp_iterations must match in length")
+        if gvox is not None and len(gvox) != len(gthr):
+            raise ValueError("global_icp_scale_voxels must have one voxel per global ICP scale")
         if self.depth_min_m >= self.depth_max_m:
             raise ValueError("depth_min_m must be below depth_max_m")
         return self
 
+
+SCALED_FIELDS: tuple[tuple[str, str], ...] = tuple(
+    (name, f"{name}_m") for name in (
+        "seg_distance", "icp_voxel", "icp_scale_voxels", "icp_thresholds", "icp_max_rmse", "fusion_distance",
+        "fusion_voxel", "outlier_translation", "global_icp_thresholds", "global_icp_scale_voxels",
+        "global_registration_voxel", "global_registration_plane", "global_registration_cluster",
+        "graph_seg_distance", "graph_icp_thresholds", "graph_projective_thresholds",
+        "graph_first_projective_thresholds", "graph_first_seg_distance", "graph_first_icp_thresholds", "graph_voxel",
+        "visib_delta", "agree_tolerance", "max_view_disagreement")
+) + (("box_margin", "box_margin_px"), ("min_mask_area", "min_mask_px"), ("min_visib_area", "min_visib_px"))
+"""AnnotateConfig's object-dependent lengths: (relative field, absolute field) pairs; the
+relative one is in object diameters (pixel ones: in object image sizes, see
+selfpose.annotate.scale), the absolute one in metres (pixels)."""
+OPTIONAL_SCALED = frozenset({"icp_scale_voxels", "global_icp_scale_voxels"})
+"""Scaled fields that may be None in both forms (an optional per-scale voxel)."""
 
 class CompositeStageConfig(Strict):
     """One stage composited into a real capture: which of its frames, in which order, where

@@ -14,7 +14,8 @@ from selfpose.annotate import boxes, collect, icp, initial_pose, labels, select,
 from selfpose.annotate.fusion import confirmed_view_share, group_instances, robust_pose
 from selfpose.annotate.modelset import prepare_models
 from selfpose.annotate.registration import IndexedTarget, point_to_plane_icp
-from selfpose.config import AnnotateConfig
+from selfpose.annotate.scale import resolve_lengths
+from selfpose.config import ROBOT_DIAMETER_M, ROBOT_FOCAL_PX, ROBOT_RANGE_M, AnnotateConfig
 from selfpose.errors import InputError
 from selfpose.geometry import (
     axis_angle_to_matrix,
@@ -30,6 +31,8 @@ from selfpose.io.store import read_table
 from selfpose.metrics import add, ate_rmse
 
 CFG = AnnotateConfig(icp_model_points=8000)
+# the lengths the stages resolve for the robot at its typical range: what functions below a stage read
+RCFG = resolve_lengths(CFG, ROBOT_DIAMETER_M, ROBOT_RANGE_M, ROBOT_FOCAL_PX)
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +54,7 @@ def staged(scene, models, tmp_path_factory):
     fr = r1.ref("frames").path
     r2 = boxes.run_boxes(fr, st_, CFG, models, init_poses=init)
     r3 = initial_pose.run_initial_pose(fr, r2.ref("detections").path, st_, CFG, models, init_poses=init)
-    r4 = select.run_select(r3.ref("predictions").path, st_, CFG)
+    r4 = select.run_select(fr, r3.ref("predictions").path, st_, CFG, models)
     r5 = icp.run_local_icp(fr, r3.ref("predictions").path, r4.ref("selection").path, st_, CFG, models)
     return st_, {"frames": r1, "boxes": r2, "pred": r3, "sel": r4, "icp": r5}
 
@@ -115,12 +118,12 @@ def test_selection_auto_rules_and_manual_override(tmp_path):
     base = {"scene_id": "s", "inst_id": 0, "obj_id": 1, "confidence": 0.9, "mask_px": 500, "mask_valid_depth_px": 500}
     preds = [base | {"frame_id": 0}, base | {"frame_id": 1, "confidence": 0.1}, base | {"frame_id": 2, "mask_px": 0,
                                                                                         "mask_valid_depth_px": 0}]
-    rows = select.select_predictions(preds, CFG)
+    rows = select.select_predictions(preds, RCFG)
     assert [r["selected"] for r in rows] == [True, False, False]
     assert "confidence" in rows[1]["reason"] and "empty mask" in rows[2]["reason"]
     f = tmp_path / "sel.json"
     atomic_write_json(f, {"0": False, "1": {"1": True}, "2": True})
-    rows = select.select_predictions(preds, CFG, select.read_selection_file(f))
+    rows = select.select_predictions(preds, RCFG, select.read_selection_file(f))
     assert [r["selected"] for r in rows] == [False, True, False]
     assert all(r["reason"].startswith("manual") for r in rows)
     atomic_write_json(f, {"0": "yes"})
@@ -142,7 +145,7 @@ def test_local_icp_recovers_the_pose_from_15_degrees_off(scene, models, staged):
 def test_local_icp_rejects_a_view_without_points(models):
     depth = np.zeros((50, 60), np.float32)
     K = np.array([[60.0, 0, 30], [0, 60, 25], [0, 0, 1]])
-    T, res, reason = icp.local_icp(depth, K, np.ones_like(depth, bool), models[1], np.eye(4), CFG)
+    T, res, reason = icp.local_icp(depth, K, np.ones_like(depth, bool), models[1], np.eye(4), RCFG)
     assert res is None and "too few" in reason
 
 
@@ -191,21 +194,21 @@ def test_confirmed_view_share_counts_the_confident_views_whose_local_pose_agrees
         loc.append({"frame_id": fid, "obj_id": model.model.obj_id, "T_cam_obj": transform_to_list(T_co),
                     "fitness": 0.5 if fid == 10 else 0.95})
     g = {"obj_id": model.model.obj_id, "T_world_obj": transform_to_list(T_wo)}
-    share, n = confirmed_view_share(g, loc, cams, model, CFG)
+    share, n = confirmed_view_share(g, loc, cams, model, RCFG)
     assert n == 10 and share == pytest.approx(0.6)
-    assert confirmed_view_share(g, [], cams, model, CFG)[1] == 0
+    assert confirmed_view_share(g, [], cams, model, RCFG)[1] == 0
 
 
 def test_depth_check_rejects_a_label_that_disagrees_with_depth():
     d_model = np.zeros((40, 40), np.float32)
     d_model[10:30, 10:30] = 1.0
-    ok = labels.depth_check(d_model, d_model + 0.002, CFG)
-    assert labels.reject_reason(ok, CFG) == "" and ok["visib_fract"] == 1.0
-    behind = labels.depth_check(d_model, np.full_like(d_model, 1.5), CFG)  # sensor sees through the object
-    assert "disagrees with observed depth" in labels.reject_reason(behind, CFG)
-    assert labels.reject_reason(labels.depth_check(np.zeros_like(d_model), d_model, CFG), CFG) == "object out of view"
-    occluded = labels.depth_check(d_model, np.full_like(d_model, 0.5), CFG)  # something in front: not visible
-    assert occluded["px_count_visib"] == 0 and "barely visible" in labels.reject_reason(occluded, CFG)
+    ok = labels.depth_check(d_model, d_model + 0.002, RCFG)
+    assert labels.reject_reason(ok, RCFG) == "" and ok["visib_fract"] == 1.0
+    behind = labels.depth_check(d_model, np.full_like(d_model, 1.5), RCFG)  # sensor sees through the object
+    assert "disagrees with observed depth" in labels.reject_reason(behind, RCFG)
+    assert labels.reject_reason(labels.depth_check(np.zeros_like(d_model), d_model, RCFG), RCFG) == "object out of view"
+    occluded = labels.depth_check(d_model, np.full_like(d_model, 0.5), RCFG)  # something in front: not visible
+    assert occluded["px_count_visib"] == 0 and "barely visible" in labels.reject_reason(occluded, RCFG)
 
 
 def test_a_label_far_from_its_views_confident_local_pose_is_rejected():
@@ -213,22 +216,22 @@ def test_a_label_far_from_its_views_confident_local_pose_is_rejected():
     pose, when it fits the depth well, vetoes the label."""
     d_model = np.zeros((40, 40), np.float32)
     d_model[10:30, 10:30] = 1.0
-    ok = labels.depth_check(d_model, d_model + 0.002, CFG)
-    far, near = CFG.max_view_disagreement_m * 2, CFG.max_view_disagreement_m / 2
-    assert "local ICP pose" in labels.reject_reason(ok, CFG, CFG.view_check_min_fitness, far)
-    assert labels.reject_reason(ok, CFG, CFG.view_check_min_fitness, near) == ""
-    assert labels.reject_reason(ok, CFG, CFG.view_check_min_fitness - 0.1, far) == ""  # local ICP not confident
-    assert labels.reject_reason(ok, CFG) == ""  # no local ICP pose for this view
+    ok = labels.depth_check(d_model, d_model + 0.002, RCFG)
+    far, near = RCFG.max_view_disagreement_m * 2, RCFG.max_view_disagreement_m / 2
+    assert "local ICP pose" in labels.reject_reason(ok, RCFG, RCFG.view_check_min_fitness, far)
+    assert labels.reject_reason(ok, RCFG, RCFG.view_check_min_fitness, near) == ""
+    assert labels.reject_reason(ok, RCFG, RCFG.view_check_min_fitness - 0.1, far) == ""  # local ICP not confident
+    assert labels.reject_reason(ok, RCFG) == ""  # no local ICP pose for this view
 
 
 def test_a_label_with_a_fifth_of_its_pixels_off_the_depth_is_rejected():
     d_model = np.zeros((40, 40), np.float32)
     d_model[10:30, 10:30] = 1.0
     d_obs = d_model + 0.002
-    d_obs[10:14, 10:30] += 3 * CFG.agree_tolerance_m  # 20 % of the visible pixels lie behind the label's surface
-    chk = labels.depth_check(d_model, d_obs, CFG)
+    d_obs[10:14, 10:30] += 3 * RCFG.agree_tolerance_m  # 20 % of the visible pixels lie behind the label's surface
+    chk = labels.depth_check(d_model, d_obs, RCFG)
     assert chk["depth_inlier_fraction"] < CFG.min_depth_inlier_fraction
-    assert "disagrees with observed depth" in labels.reject_reason(chk, CFG)
+    assert "disagrees with observed depth" in labels.reject_reason(chk, RCFG)
 
 
 def _frames(scene_dir, tmp):

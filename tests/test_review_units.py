@@ -74,7 +74,7 @@ def test_selection_file_is_what_stage_4_reads_and_applies(tmp_path):
     pred = {"scene_id": "s", "inst_id": 0, "obj_id": 1, "confidence": 0.9, "mask_px": 5000,
             "mask_valid_depth_px": 5000}
     rows = select_predictions([pred | {"frame_id": 2}, pred | {"frame_id": 5, "confidence": 0.01},
-                               pred | {"frame_id": 7}], AnnotateConfig(), read_selection_file(path))
+                               pred | {"frame_id": 7}], AnnotateConfig(min_mask_px=150), read_selection_file(path))
     assert [(r["frame_id"], r["selected"]) for r in rows] == [(2, False), (5, True), (7, True)]
     assert rows[0]["reason"].startswith("manual: dropped") and rows[1]["reason"].startswith("manual: kept")
 

@@ -17,6 +17,7 @@ from selfpose.annotate.collect import frame_rows, load_frame
 from selfpose.annotate.modelset import PreparedModel
 from selfpose.annotate.protocols import BoxDetector
 from selfpose.annotate.records import StageRecord
+from selfpose.annotate.scale import focal_px, resolve_by_object
 from selfpose.camera import project_points
 from selfpose.config import AnnotateConfig
 from selfpose.errors import InputError
@@ -103,12 +104,16 @@ def run_boxes(
                 out.append({"scene_id": r["scene_id"], "frame_id": r["frame_id"], "obj_id": int(d.obj_id),
                             "bbox": [float(v) for v in d.bbox], "score": float(d.score), "source": "detector"})
     elif init_poses is not None:
+        cfgs = resolve_by_object(cfg, {oid: m.model.diameter_m for oid, m in models.items()},
+                                 ((i.obj_id, i.T_cam_obj) for insts in init_poses.values() for i in insts),
+                                 focal_px(rows_f)) if rows_f else {}
         for r in rows_f:
             K = np.asarray(r["cam_K"]).reshape(3, 3)
             for inst in init_poses.get(int(r["frame_id"]), []):
                 if inst.obj_id not in models:
                     continue
-                box = projected_box(models[inst.obj_id], inst.T_cam_obj, K, r["width"], r["height"], cfg.box_margin_px)
+                box = projected_box(models[inst.obj_id], inst.T_cam_obj, K, r["width"], r["height"],
+                                    cfgs[inst.obj_id].box_margin_px)
                 if box is not None:
                     out.append({"scene_id": r["scene_id"], "frame_id": r["frame_id"], "obj_id": inst.obj_id,
                                 "bbox": box, "score": 1.0, "source": "init_poses"})

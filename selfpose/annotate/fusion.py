@@ -18,6 +18,7 @@
 from __future__ import annotations
 
 import time
+from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -38,6 +39,7 @@ from selfpose.annotate.modelset import PreparedModel
 from selfpose.annotate.objectgraph import refine_with_objects
 from selfpose.annotate.records import StageRecord
 from selfpose.annotate.registration import open3d_single_threaded, ordered_map
+from selfpose.annotate.scale import resolve_for_rows
 from selfpose.annotate.slam import prepare_odometry_frames
 from selfpose.camera import backproject_depth
 from selfpose.config import AnnotateConfig
@@ -227,8 +229,8 @@ class FusionInputs:
     ``frames``: accepted frames table rows by frame_id. ``camera_rows``: every camera_poses
     row. ``cams``: ``T_world_cam`` (4x4 float64, metres; camera frame -> world frame) of the
     tracked frames. ``local_icp``: converged local ICP rows of tracked frames (``T_cam_obj``
-    as 16 row-major floats, metres). ``predictions``: frame_id, inst_id, obj_id, confidence,
-    mask_png of every prediction. ``device``: a tracked camera pose comes from the device."""
+    as 16 row-major floats, metres). ``predictions``: frame_id, inst_id, obj_id, T_cam_obj,
+    confidence, mask_png of every prediction. ``device``: a tracked camera pose comes from the device."""
 
     scene_id: str
     frames: Mapping[int, dict]
@@ -326,16 +328,19 @@ def view_points(r: dict, model: PreparedModel, frames: FrameCache, masks: Mappin
 
 
 def consensus_instances(inp: FusionInputs, models: Mapping[int, PreparedModel], frames: FrameCache,
-                        cfg: AnnotateConfig) -> FusionState:
+                        cfg: AnnotateConfig, cfgs: Mapping[int, AnnotateConfig] | None = None) -> FusionState:
     """Steps 1-4: the local ICP views' world estimates grouped into instances per object, each
     instance's robust first estimate, the fused cloud of its inlier views and Eq. 2 from it.
     An instance in fewer than ``cfg.min_instance_views`` views, or with too few fused points,
-    is rejected (its first estimate kept)."""
+    is rejected (its first estimate kept). ``cfgs``: each object's own lengths (obj_id ->
+    resolved config, :mod:`selfpose.annotate.scale`; default ``cfg`` for all)."""
     cams, masks = inp.cams, inp.masks
     rows: list[dict] = []
     fused: dict[int, FusedInstance] = {}
+    scene_cfg = cfg
     for oid in sorted({int(r["obj_id"]) for r in inp.local_icp}):
         model = models[oid]
+        cfg = (cfgs or {}).get(oid, scene_cfg)
         views = [r for r in inp.local_icp if int(r["obj_id"]) == oid]
         Tw = [cams[int(r["frame_id"])] @ transform_from_list(r["T_cam_obj"]) for r in views]
         groups = group_instances(Tw, model.model.diameter_m)
@@ -343,7 +348,7 @@ def consensus_instances(inp: FusionInputs, models: Mapping[int, PreparedModel], 
             idx = [i for i, gi in enumerate(groups) if gi == g]
             T_first, inl = robust_pose([Tw[i] for i in idx], cfg.outlier_rotation_deg, cfg.outlier_translation_m)
             views_pts: list[ViewPoints] = []  # the inlier views' points, on cfg.workers threads, in view order
-            for fid, P, C, f in ordered_map(lambda r, model=model: view_points(r, model, frames, masks, cfg),
+            for fid, P, C, f in ordered_map(lambda r, model=model, cfg=cfg: view_points(r, model, frames, masks, cfg),
                                             [views[i] for i, ok in zip(idx, inl, strict=True) if ok], cfg.workers):
                 frames.keep(fid, f)
                 views_pts.append((fid, P, C))
@@ -380,14 +385,17 @@ def consensus_is_strong(rows: Sequence[dict], obj_id: int, n_views: int, cfg: An
 
 
 def with_global_fallback(state: FusionState, inp: FusionInputs, models: Mapping[int, PreparedModel],
-                         frames: FrameCache, cfg: AnnotateConfig, force: frozenset[int] = frozenset()
-                         ) -> FusionState:
+                         frames: FrameCache, cfg: AnnotateConfig, force: frozenset[int] = frozenset(),
+                         cfgs: Mapping[int, AnnotateConfig] | None = None) -> FusionState:
     """Global registration (:func:`register_from_scratch`, at the unrefined cameras
     ``inp.cams``) for each object whose per-view consensus is weak, or that is in ``force``:
-    a new accepted instance replaces the object's accepted ones (rejected, with the reason)."""
+    a new accepted instance replaces the object's accepted ones (rejected, with the reason).
+    ``cfgs``: each object's own lengths (default ``cfg`` for all)."""
     rows, fused = state.copy_rows(), dict(state.fused)
     masks = inp.masks
+    scene_cfg = cfg
     for oid in sorted({int(p["obj_id"]) for p in inp.predictions} & set(models)):
+        cfg = (cfgs or {}).get(oid, scene_cfg)
         mine = best_prediction_per_view(inp.predictions, oid, inp.cams)
         if not mine or (oid not in force and consensus_is_strong(rows, oid, len(mine), cfg)):
             continue
@@ -549,11 +557,17 @@ class FusionResult:
 def fuse_scene(inp: FusionInputs, models: Mapping[int, PreparedModel], cfg: AnnotateConfig) -> FusionResult:
     """Stage 6b over records: consensus instances, the global-registration fall-back for weak
     consensus, the joint refinement, the confirmed-view check (with its retry), the final
-    acceptance and the fused cloud."""
+    acceptance and the fused cloud. Lengths (:mod:`selfpose.annotate.scale`): each object's own
+    in its consensus and fall-back registration, the most predicted object's in the joint steps."""
+    cfgs = resolve_for_rows(cfg, {oid: m.model.diameter_m for oid, m in models.items()}, inp.predictions,
+                            inp.frames.values())
+    if cfgs:  # the joint steps use the lengths of the object with most predictions
+        n_pred = Counter(int(p["obj_id"]) for p in inp.predictions if int(p["obj_id"]) in cfgs)
+        cfg = cfgs[max(sorted(n_pred), key=n_pred.__getitem__)]
     frames = FrameCache(inp.frames, cfg)
-    state = consensus_instances(inp, models, frames, cfg)
+    state = consensus_instances(inp, models, frames, cfg, cfgs)
     if cfg.global_registration_fallback:
-        state = with_global_fallback(state, inp, models, frames, cfg)
+        state = with_global_fallback(state, inp, models, frames, cfg, cfgs=cfgs)
     state = refine_jointly(state, inp, models, frames, cfg)
     state = replace(state, shares=view_shares(state, inp, models, cfg))
     state = retry_weakly_confirmed(state, inp, models, frames, cfg)
@@ -571,7 +585,7 @@ def read_fusion_inputs(frames_path: str | Path, predictions_path: str | Path, lo
     loc = [r for r in read_table(local_icp_path, LOCAL_ICP).to_pylist()
            if r["converged"] and int(r["frame_id"]) in cams]
     preds = read_table(predictions_path, PREDICTIONS).select(
-        ["frame_id", "inst_id", "obj_id", "confidence", "mask_png"]).to_pylist()
+        ["frame_id", "inst_id", "obj_id", "T_cam_obj", "confidence", "mask_png"]).to_pylist()
     return FusionInputs(next(iter(rows_f.values()))["scene_id"] if rows_f else "", rows_f, cam_rows, cams, loc,
                         preds, any(c["tracked"] and c["source"].startswith("device") for c in cam_rows))
 

@@ -29,6 +29,7 @@ from selfpose.annotate.masks import decode_mask
 from selfpose.annotate.modelset import PreparedModel
 from selfpose.annotate.records import StageRecord
 from selfpose.annotate.registration import open3d_single_threaded, ordered_map
+from selfpose.annotate.scale import resolve_for_rows
 from selfpose.camera import backproject_depth
 from selfpose.config import AnnotateConfig
 from selfpose.geometry import invert_transform, transform_from_list, transform_to_list
@@ -147,7 +148,8 @@ def local_icp(
     """Eq. 1 for one view: (T_cam_obj, ICP result or None, reject reason or ""). ``target``:
     the ICP target (default :func:`icp_target` with ``cfg.icp_target_points``), of which only
     the part facing the camera at the initial pose is used (:func:`facing_target`, unless
-    ``cfg.icp_facing_min_cos`` is None); fitness and RMSE are measured against all model samples."""
+    ``cfg.icp_facing_min_cos`` is None); fitness and RMSE are measured against all model samples.
+    ``cfg``: resolved for this object (:func:`selfpose.annotate.scale.resolve_lengths`)."""
     pts, _ = backproject_depth(depth, K, mask)
     if len(pts) >= cfg.icp_min_points:
         pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(cfg.icp_voxel_m)
@@ -189,13 +191,15 @@ def run_local_icp(
     cfg: AnnotateConfig,
     models: Mapping[int, PreparedModel],
 ) -> StageRecord:
-    """Stage 5: the local_icp table, one row per selected prediction."""
+    """Stage 5: the local_icp table, one row per selected prediction; each object's ICP
+    lengths resolved at its median range over the scene (:mod:`selfpose.annotate.scale`)."""
     t0 = time.perf_counter()
     rows_f = {int(r["frame_id"]): r for r in frame_rows(frames_path)}
     sel = {(int(s["frame_id"]), int(s["inst_id"])) for s in read_table(selection_path, SELECTION).to_pylist()
            if s["selected"]}
     preds = [p for p in read_table(predictions_path, PREDICTIONS).to_pylist()
              if (int(p["frame_id"]), int(p["inst_id"])) in sel]
+    cfgs = resolve_for_rows(cfg, {oid: m.model.diameter_m for oid, m in models.items()}, preds, rows_f.values())
     targets = {oid: icp_target(m, cfg.icp_target_points) for oid, m in models.items()}
     for m in models.values():  # built once here, not lazily inside the worker threads
         _ = m.kdtree, m.o3d_cloud
@@ -209,7 +213,7 @@ def run_local_icp(
         for p in by_frame[fid]:
             oid = int(p["obj_id"])
             T, res, reason = local_icp(f.depth, f.K, decode_mask(p["mask_png"]), models[oid],
-                                       transform_from_list(p["T_cam_obj"]), cfg, targets[oid])
+                                       transform_from_list(p["T_cam_obj"]), cfgs[oid], targets[oid])
             rows.append(icp_row(p, T, res, reason))
         return rows
 

@@ -4,7 +4,8 @@
 
 Without a predicted mask, the object mask is derived from the model at the initial pose and
 the observed depth: the pixels inside the object's box whose back-projected depth point lies
-within ``seg_distance_m`` of the posed model surface.
+within ``seg_distance_m`` of the posed model surface (the object's own lengths,
+:mod:`selfpose.annotate.scale`).
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from selfpose.annotate.modelset import PreparedModel
 from selfpose.annotate.protocols import Detection, PosePredictor
 from selfpose.annotate.records import StageRecord
 from selfpose.annotate.registration import ordered_map
+from selfpose.annotate.scale import focal_px, resolve_by_object, resolve_lengths
 from selfpose.camera import backproject_depth
 from selfpose.config import AnnotateConfig
 from selfpose.errors import InputError
@@ -31,6 +33,8 @@ from selfpose.io.bop import GtInstance
 from selfpose.io.schemas import DETECTIONS, PREDICTIONS
 from selfpose.io.store import read_table, to_table, write_table
 from selfpose.metrics import box_iou
+
+MIN_RANGE_M = 0.05  # a predicted pose nearer than this (or behind the camera) is sized as at this depth
 
 
 def segment_by_model(
@@ -89,6 +93,10 @@ def run_initial_pose(
     if init_poses is None and predictor is None:
         raise InputError("--init-poses", "stage 3 needs initial poses or a trained pose model")
 
+    cfgs = resolve_by_object(cfg, {oid: m.model.diameter_m for oid, m in models.items()},
+                             ((i.obj_id, i.T_cam_obj) for insts in init_poses.values() for i in insts),
+                             focal_px(rows_f)) if init_poses is not None and rows_f else {}
+
     def frame_predictions(r: dict) -> list[dict]:
         fid = int(r["frame_id"])
         f = load_frame(r, cfg, with_rgb=predictor is not None)
@@ -103,11 +111,14 @@ def run_initial_pose(
         out = []
         for k, (oid, T, conf, mask, box) in enumerate(preds):
             model = models[oid]
+            # lengths of this object: at its scene range (given poses) or at this pose's own
+            ocfg = cfgs.get(oid) or resolve_lengths(cfg, model.model.diameter_m, max(float(T[2, 3]), MIN_RANGE_M),
+                                                    float(f.K[0, 0]))
             if box is None:
-                proj = projected_box(model, T, f.K, r["width"], r["height"], cfg.box_margin_px)
+                proj = projected_box(model, T, f.K, r["width"], r["height"], ocfg.box_margin_px)
                 box = _best_box(dets, oid, proj)
             if mask is None:
-                mask = segment_by_model(f.depth, f.K, model, T, box, cfg.seg_distance_m)
+                mask = segment_by_model(f.depth, f.K, model, T, box, ocfg.seg_distance_m)
             mask = np.asarray(mask, dtype=bool)
             out.append({
                 "scene_id": r["scene_id"], "frame_id": fid, "inst_id": k, "obj_id": oid,

@@ -29,6 +29,7 @@ from selfpose.annotate.collect import frame_rows, load_frame
 from selfpose.annotate.modelset import PreparedModel
 from selfpose.annotate.records import StageRecord
 from selfpose.annotate.registration import ordered_map
+from selfpose.annotate.scale import focal_px, resolve_for_poses
 from selfpose.annotate.select import manual_override
 from selfpose.camera import camera_rays
 from selfpose.config import AnnotateConfig
@@ -118,6 +119,22 @@ def reject_reason(chk: dict, cfg: AnnotateConfig, view_fitness: float = NAN, vie
     return ""
 
 
+def instance_lengths(cfg: AnnotateConfig, insts: list[dict], cam_rows: Mapping[int, dict], rows_f: list[dict],
+                     models: Mapping[int, PreparedModel]) -> dict[int, AnnotateConfig]:
+    """{instance: ``cfg`` resolved for its object} for each accepted global_pose row, at the
+    median depth of the object in the tracked cameras (``cam_rows`` by frame_id) and the
+    frames' focal length (:mod:`selfpose.annotate.scale`)."""
+    cams = [transform_from_list(c["T_world_cam"]) for c in cam_rows.values() if c["tracked"]]
+    out = {}
+    for g in insts:
+        if g["accepted"] and cams and rows_f:
+            T_wo = transform_from_list(g["T_world_obj"])
+            out[int(g["instance"])] = resolve_for_poses(
+                cfg, models[int(g["obj_id"])].model.diameter_m, [invert_transform(T) @ T_wo for T in cams],
+                focal_px(rows_f))
+    return out
+
+
 def run_labels(
     frames_path: str | Path,
     camera_poses_path: str | Path,
@@ -149,6 +166,7 @@ def run_labels(
                 transform_points(transform_from_list(g["T_world_obj"]), m.vertices), m.faces)
     for sub in ("mask", "mask_visib"):
         shutil.rmtree(out_dir / sub, ignore_errors=True)
+    cfgs = instance_lengths(cfg, insts, cam_rows, rows_f, models)
     def frame_labels(r: dict) -> tuple[int, bop.FrameCamera, list[dict], list, list]:
         rows: list[dict] = []
         fid = int(r["frame_id"])
@@ -180,7 +198,8 @@ def run_labels(
             row["T_cam_obj"] = transform_to_list(T_co)
             box = projected_box(models[int(g["obj_id"])], T_co, K, r["width"], r["height"], 2)
             d_model = renderers[int(g["instance"])].depth(K, r["width"], r["height"], T_wc, box)
-            chk = depth_check(d_model, f.depth, cfg)
+            icfg = cfgs[int(g["instance"])]
+            chk = depth_check(d_model, f.depth, icfg)
             model = models[int(g["obj_id"])]
             same = [lr for lr in loc.get(fid, []) if int(lr["obj_id"]) == int(g["obj_id"]) and lr["converged"]]
             if same:
@@ -191,7 +210,7 @@ def run_labels(
             row.update({k: v for k, v in chk.items() if k in LABELS.names})
             row["bbox_obj"] = [float(v) for v in mask_bbox(chk["mask"])]
             row["bbox_visib"] = [float(v) for v in mask_bbox(chk["mask_visib"])]
-            reason = reject_reason(chk, cfg, row["local_icp_fitness"], row["multiview_agreement_m"])
+            reason = reject_reason(chk, icfg, row["local_icp_fitness"], row["multiview_agreement_m"])
             if manual_override(manual, fid, int(g["obj_id"])) is False:
                 reason = "manual: dropped" + (f" ({reason})" if reason else "")
             row["reject_reason"] = reason

@@ -12,13 +12,19 @@ from __future__ import annotations
 import time
 from collections.abc import Mapping
 from pathlib import Path
+from typing import TYPE_CHECKING
 
+from selfpose.annotate.collect import frame_rows
 from selfpose.annotate.records import StageRecord
+from selfpose.annotate.scale import resolve_for_rows
 from selfpose.config import AnnotateConfig
 from selfpose.errors import InputError
 from selfpose.io.files import read_json
 from selfpose.io.schemas import PREDICTIONS, SELECTION
 from selfpose.io.store import read_table, to_table, write_table
+
+if TYPE_CHECKING:
+    from selfpose.annotate.modelset import PreparedModel
 
 
 def read_selection_file(path: str | Path) -> dict[int, bool | dict[int, bool]]:
@@ -82,14 +88,19 @@ def select_predictions(
 
 
 def run_select(
-    predictions_path: str | Path, store_root: str | Path, cfg: AnnotateConfig, selection_file: str | Path | None = None
+    frames_path: str | Path, predictions_path: str | Path, store_root: str | Path, cfg: AnnotateConfig,
+    models: Mapping[int, PreparedModel], selection_file: str | Path | None = None
 ) -> StageRecord:
-    """Stage 4: the selection table."""
+    """Stage 4: the selection table; each object's pixel minimums from its expected image
+    size at its median range in the scene (:mod:`selfpose.annotate.scale`)."""
     t0 = time.perf_counter()
     preds = read_table(predictions_path, PREDICTIONS).select(
-        ["scene_id", "frame_id", "inst_id", "obj_id", "confidence", "mask_px", "mask_valid_depth_px"]).to_pylist()
+        ["scene_id", "frame_id", "inst_id", "obj_id", "T_cam_obj", "confidence", "mask_px",
+         "mask_valid_depth_px"]).to_pylist()
     override = read_selection_file(selection_file) if selection_file is not None else None
-    rows = select_predictions(preds, cfg, override)
+    cfgs = resolve_for_rows(cfg, {oid: m.model.diameter_m for oid, m in models.items()}, preds,
+                            frame_rows(frames_path))
+    rows = [row for p in preds for row in select_predictions([p], cfgs.get(int(p["obj_id"]), cfg), override)]
     ref = write_table(store_root, "selection", to_table(rows, SELECTION))
     n_sel = sum(r["selected"] for r in rows)
     return StageRecord("select", {"selection": ref}, time.perf_counter() - t0, len({r["frame_id"] for r in rows}),

@@ -129,7 +129,7 @@ def initial_pose(ctx: StageContext, t: Mapping[str, Path]) -> StageRecord:
 def select(ctx: StageContext, t: Mapping[str, Path]) -> StageRecord:
     from selfpose.annotate.select import run_select
 
-    return run_select(t["predictions"], ctx.store_root, ctx.cfg, ctx.selection_file)
+    return run_select(t["frames"], t["predictions"], ctx.store_root, ctx.cfg, ctx.models, ctx.selection_file)
 
 
 def local_icp(ctx: StageContext, t: Mapping[str, Path]) -> StageRecord:
@@ -169,7 +169,8 @@ STAGES: tuple[Stage, ...] = (
     Stage("initial_pose", "annotate-3-initial-pose", initial_pose, ("frames", "detections"), ("predictions",),
           ("init_poses_file", *LEARNED),
           "Stage 3: initial poses and masks (given, or from the trained 6DPoseCNN)."),
-    Stage("select", "annotate-4-select", select, ("predictions",), ("selection",), ("selection_file",),
+    Stage("select", "annotate-4-select", select, ("frames", "predictions"), ("selection",),
+          ("selection_file", "models_dir"),
           "Stage 4: automatic selection with the manual override."),
     Stage("local_icp", "annotate-5-local-icp", local_icp, ("frames", "predictions", "selection"), ("local_icp",),
           ("models_dir",), "Stage 5: local ICP (Eq. 1)."),

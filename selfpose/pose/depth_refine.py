@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 
 from selfpose.annotate.icp import local_icp
 from selfpose.annotate.modelset import PreparedModel, prepare_models
+from selfpose.annotate.scale import resolve_lengths
 from selfpose.config import AnnotateConfig
 from selfpose.pose.inference import PoseEstimate
 
@@ -27,7 +28,8 @@ class DepthRefiner:
     """ICP refinement of :class:`~selfpose.pose.inference.PoseEstimate` poses.
 
     ``models``: prepared models (surface samples with normals, object frame, metres) by
-    obj_id; ``cfg``: the ICP settings (``icp_*`` fields of the annotate config)."""
+    obj_id; ``cfg``: the ICP settings (``icp_*`` fields of the annotate config), resolved per
+    prediction for its object at its depth (:func:`selfpose.annotate.scale.resolve_lengths`)."""
 
     models: Mapping[int, PreparedModel]
     cfg: AnnotateConfig
@@ -48,8 +50,11 @@ class DepthRefiner:
         if model is None:
             return pred, f"no model for obj_id {pred.obj_id}"
         depth = np.where(np.isfinite(depth_m), depth_m, 0).astype(np.float32)
-        T, _, reason = local_icp(depth, np.asarray(K, np.float64), np.asarray(pred.mask, bool), model,
-                                 np.asarray(pred.T_cam_obj, np.float64), self.cfg)
+        T0 = np.asarray(pred.T_cam_obj, np.float64)
+        if not T0[2, 3] > 0:
+            return pred, "pose behind the camera"
+        cfg = resolve_lengths(self.cfg, model.model.diameter_m, float(T0[2, 3]), float(K[0][0]))
+        T, _, reason = local_icp(depth, np.asarray(K, np.float64), np.asarray(pred.mask, bool), model, T0, cfg)
         if reason:
             return pred, reason
         return replace(pred, T_cam_obj=T), ""
