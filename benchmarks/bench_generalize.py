@@ -19,8 +19,10 @@ ADD(-S) (mm and % of diameter), share of labels under max(1 cm, 3 % of diameter)
 rejection reasons, and the targets met (>= 95 % labelled, median <= max(1 mm, 0.3 % of
 diameter), >= 98 % of labels under max(1 cm, 3 %)). Cells with even seeds are the tune
 split, odd seeds the report split. ``SELFPOSE_BENCH_SPLIT`` = report | tune | all
-(default all), ``SELFPOSE_BENCH_CELLS`` (comma list of cell names) limits the cells.
-Results: ``benchmarks/results/generalize.{json,md}`` and ``generalize_errors.png``.
+(default all), ``SELFPOSE_BENCH_CELLS`` (comma list of cell names) limits the cells,
+``SELFPOSE_BENCH_CAMERA_POSES`` = slam | device overrides the config's camera poses.
+Results: ``benchmarks/results/generalize.{json,md}`` and ``generalize_errors.png``
+(``generalize_device.*`` when camera poses are overridden to device).
 """
 
 from __future__ import annotations
@@ -185,14 +187,14 @@ def score(labels: list[dict], scene_dir: Path, model: ObjectModel) -> dict:
     }
 
 
-def run_cell(cell: Cell, work: Path, base: SelfposeConfig) -> dict:
-    """Simulate, annotate and score one cell."""
+def run_cell(cell: Cell, work: Path, base: SelfposeConfig, camera_poses: str | None = None) -> dict:
+    """Simulate, annotate and score one cell (``camera_poses``: slam | device, None: the config's)."""
     sd, models_dir, sim_s = simulate(cell, work, base)
     model = next(iter(load_models(models_dir).values()))
     init = _init_poses(sd, work / "init" / f"{cell.name}.json", 100 + cell.seed)
-    out = work / "runs" / cell.name
+    out = work / "runs" / (cell.name if camera_poses is None else f"{cell.name}-{camera_poses}")
     t0 = time.perf_counter()
-    s = run_annotation(AnnotateInputs(sd, models_dir, out, init_poses=init), base.annotate)
+    s = run_annotation(AnnotateInputs(sd, models_dir, out, init_poses=init, camera_poses=camera_poses), base.annotate)
     ann_s = time.perf_counter() - t0
     labels = read_table(Path(s["tables"]["labels"]["path"]), LABELS).to_pylist()
     rec = {"cell": cell.name, "split": cell.split, "object": cell.obj, "motion": cell.motion, "sensor": cell.sensor,
@@ -256,24 +258,26 @@ def main() -> None:
     work = Path(os.environ.get("SELFPOSE_BENCH_DIR", REPO / "outputs" / "bench_generalize"))
     split = os.environ.get("SELFPOSE_BENCH_SPLIT", "all")
     names = [n for n in os.environ.get("SELFPOSE_BENCH_CELLS", "").split(",") if n]
+    camera_poses = os.environ.get("SELFPOSE_BENCH_CAMERA_POSES") or None
     base = load_config()
     records = []
     for cell in selected_cells(split, names):
-        rec = run_cell(cell, work, base)
+        rec = run_cell(cell, work, base, camera_poses)
         print({k: v for k, v in rec.items() if k != "errors_mm"}, flush=True)
         records.append(rec)
-    png = plot(records, RESULTS_DIR / "generalize_errors.png") if records else None
+    name = "generalize" if camera_poses is None else f"generalize_{camera_poses}"
+    png = plot(records, RESULTS_DIR / f"{name}_errors.png") if records else None
     rep = [r for r in records if r["split"] == "report"]
     tun = [r for r in records if r["split"] == "tune"]
     md = ("## Report cells (odd seeds; nothing tuned on them)\n\n" + markdown(rep, COLUMNS)
           + "\n\n## Tune cells (even seeds)\n\n" + markdown(tun, COLUMNS)
           + f"\n\nCells: object x motion x sensor x seed, {N_FRAMES} frames each (fast: 10 % dropped), annotated "
-            "with the shipped AnnotateConfig (camera poses from SLAM), initial poses 15 deg / 2 cm off. "
+            f"with the shipped AnnotateConfig (camera poses: {camera_poses or base.annotate.camera_poses}), initial poses 15 deg / 2 cm off. "
             "share_labelled: labelled / visible frames (GT visib_fract >= 0.1); errors ADD, ADD-S for the "
             "symmetric can; tol = max(1 cm, 3 % of diameter). Targets per cell: share_labelled >= 0.95, median "
             "<= max(1 mm, 0.3 % of diameter), share_under_tol >= 0.98 (meets_all). "
             + (f"Per-label errors: [{png.name}]({png.name})." if png else ""))
-    write_results("generalize", records, md)
+    write_results(name, records, md)
     print(md)
 
 
