@@ -41,6 +41,13 @@ from selfpose.annotate.records import StageRecord
 from selfpose.annotate.registration import open3d_single_threaded, ordered_map
 from selfpose.annotate.scale import resolve_for_rows
 from selfpose.annotate.slam import prepare_odometry_frames
+from selfpose.annotate.symmetry import (
+    NO_SYMMETRY,
+    Symmetries,
+    canonical_representative,
+    canonical_representatives,
+    symmetric_add,
+)
 from selfpose.camera import backproject_depth
 from selfpose.config import AnnotateConfig
 from selfpose.geometry import (
@@ -54,17 +61,19 @@ from selfpose.geometry import (
 from selfpose.io.files import atomic_write_bytes
 from selfpose.io.schemas import CAMERA_POSES, FUSED_CLOUD, GLOBAL_POSE, LOCAL_ICP, PREDICTIONS
 from selfpose.io.store import read_table, to_table, write_table
-from selfpose.metrics import add
 
 
-def group_instances(T_world: list[NDArray[np.float64]], diameter_m: float) -> list[int]:
+def group_instances(T_world: list[NDArray[np.float64]], diameter_m: float,
+                    centre: NDArray[np.float64] | None = None) -> list[int]:
     """Instance index per world estimate (greedy: joins the first group whose running mean
-    position is within half the diameter)."""
+    position is within half the diameter). The position is that of ``centre`` (3,), an
+    object-frame point in metres (default the origin; for a symmetric object the point its
+    symmetries leave in place, so that views turned by a symmetry group together)."""
     centres: list[NDArray] = []
     counts: list[int] = []
     out = []
     for T in T_world:
-        t = T[:3, 3]
+        t = T[:3, 3] if centre is None else T[:3, :3] @ centre + T[:3, 3]
         d = [np.linalg.norm(t - c) for c in centres]
         if d and min(d) < 0.5 * diameter_m:
             k = int(np.argmin(d))
@@ -79,31 +88,36 @@ def group_instances(T_world: list[NDArray[np.float64]], diameter_m: float) -> li
 
 
 def robust_pose(
-    T_world: list[NDArray[np.float64]], rot_deg: float, trans_m: float
+    T_world: list[NDArray[np.float64]], rot_deg: float, trans_m: float, syms: Symmetries = NO_SYMMETRY
 ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
-    """Consensus of (M) 4x4 estimates: (T_world_obj, inlier mask (M,))."""
-    Ts = np.asarray(T_world)
-    R, t = Ts[:, :3, :3], Ts[:, :3, 3]
+    """Consensus of (M) 4x4 estimates ``T_world_obj`` (metres): (T_world_obj, inlier mask (M,)).
 
-    def agree(Rc, tc):
-        ang = np.rad2deg(np.arccos(np.clip((np.einsum("ij,mij->m", Rc, R) - 1) / 2, -1, 1)))
-        return (ang < rot_deg) & (np.linalg.norm(t - tc, axis=1) < trans_m)
+    The medoid (the sampled estimate most others agree with: rotation within ``rot_deg``
+    degrees, translation within ``trans_m``) seeds it; the inliers' rotations are averaged
+    (chordal mean) and translations (median) up to three times. With ``syms``, each estimate
+    is first replaced by its symmetric equivalent nearest the current consensus
+    (:func:`~selfpose.annotate.symmetry.canonical_representatives`), so views that differ
+    only by a symmetry agree; the average is over those representatives."""
+    Ts = np.asarray(T_world)
+
+    def agree(T_c: NDArray) -> tuple[NDArray[np.bool_], NDArray]:
+        reps, ang = canonical_representatives(Ts, T_c, syms)
+        return (ang < rot_deg) & (np.linalg.norm(reps[:, :3, 3] - T_c[:3, 3], axis=1) < trans_m), reps
 
     sub = np.linspace(0, len(Ts) - 1, min(len(Ts), 60)).astype(int)
-    votes = [agree(R[i], t[i]).sum() for i in sub]
+    votes = [agree(Ts[i])[0].sum() for i in sub]
     seed = sub[int(np.argmax(votes))]
-    Rc, tc = R[seed], t[seed]
-    inl = agree(Rc, tc)
+    T_c = Ts[seed]
+    inl, reps = agree(T_c)
     for _ in range(3):
-        Rc = average_rotations(R[inl])
-        tc = np.median(t[inl], axis=0)
-        new = agree(Rc, tc)
+        T_c = make_transform(average_rotations(reps[inl, :3, :3]), np.median(reps[inl, :3, 3], axis=0))
+        new, new_reps = agree(T_c)
         if not new.any():
             break
         if np.array_equal(new, inl):
             break
-        inl = new
-    return make_transform(Rc, tc), inl
+        inl, reps = new, new_reps
+    return T_c, inl
 
 
 def fuse_views(views_pts: list[tuple[int, NDArray, NDArray]], cams: Mapping[int, NDArray],
@@ -191,7 +205,8 @@ def confirmed_view_share(g: Mapping, loc: list[dict], cams: Mapping[int, NDArray
     """How many of an instance's views confirm its global pose: (share, n). The views are those
     with a converged local ICP pose of the object at least ``cfg.view_check_min_fitness`` fit,
     within half the object's diameter of the instance in the world frame (n of them); a view
-    confirms when its local pose is within ``cfg.max_view_disagreement_m`` (ADD) of the label
+    confirms when its local pose is within ``cfg.max_view_disagreement_m`` (ADD, minimised over
+    the object's symmetries: :func:`~selfpose.annotate.symmetry.symmetric_add`) of the label
     ``inv(T_world_cam) @ T_world_obj`` that stage 7 would write. NaN share when n is 0."""
     T_wo = transform_from_list(g["T_world_obj"])
     per_view: dict[int, list[NDArray]] = {}
@@ -200,12 +215,13 @@ def confirmed_view_share(g: Mapping, loc: list[dict], cams: Mapping[int, NDArray
         if int(r["obj_id"]) != int(g["obj_id"]) or fid not in cams or r["fitness"] < cfg.view_check_min_fitness:
             continue
         T_co = transform_from_list(r["T_cam_obj"])
-        if np.linalg.norm((cams[fid] @ T_co)[:3, 3] - T_wo[:3, 3]) < 0.5 * model.model.diameter_m:
+        c = model.symmetries.fixed_point
+        if np.linalg.norm((cams[fid] @ T_co - T_wo)[:3, :] @ np.append(c, 1.0)) < 0.5 * model.model.diameter_m:
             per_view.setdefault(fid, []).append(T_co)
     if not per_view:
         return float("nan"), 0
-    ok = [min(add(T, invert_transform(cams[fid]) @ T_wo, model.eval_points) for T in Ts) <= cfg.max_view_disagreement_m
-          for fid, Ts in per_view.items()]
+    ok = [min(symmetric_add(T, invert_transform(cams[fid]) @ T_wo, model.eval_points, model.symmetries)
+              for T in Ts) <= cfg.max_view_disagreement_m for fid, Ts in per_view.items()]
     return float(np.mean(ok)), len(ok)
 
 
@@ -343,10 +359,12 @@ def consensus_instances(inp: FusionInputs, models: Mapping[int, PreparedModel], 
         cfg = (cfgs or {}).get(oid, scene_cfg)
         views = [r for r in inp.local_icp if int(r["obj_id"]) == oid]
         Tw = [cams[int(r["frame_id"])] @ transform_from_list(r["T_cam_obj"]) for r in views]
-        groups = group_instances(Tw, model.model.diameter_m)
+        syms = model.symmetries
+        groups = group_instances(Tw, model.model.diameter_m, None if syms.trivial else syms.fixed_point)
         for g in sorted(set(groups)):
             idx = [i for i, gi in enumerate(groups) if gi == g]
-            T_first, inl = robust_pose([Tw[i] for i in idx], cfg.outlier_rotation_deg, cfg.outlier_translation_m)
+            T_first, inl = robust_pose([Tw[i] for i in idx], cfg.outlier_rotation_deg, cfg.outlier_translation_m,
+                                       syms)
             views_pts: list[ViewPoints] = []  # the inlier views' points, on cfg.workers threads, in view order
             for fid, P, C, f in ordered_map(lambda r, model=model, cfg=cfg: view_points(r, model, frames, masks, cfg),
                                             [views[i] for i, ok in zip(idx, inl, strict=True) if ok], cfg.workers):
@@ -427,9 +445,9 @@ def refine_jointly(state: FusionState, inp: FusionInputs, models: Mapping[int, P
         return replace(state, cams=cams_refined, n_obs=0)
     loaded = ordered_map(lambda fid: frames.peek(fid, with_rgb=False), sorted(inp.cams), cfg.workers)
     od, infos = prepare_odometry_frames(loaded, cfg), {}
-    priors: dict[int, list] = {}  # the converged local ICP poses: rescue starts independent of the track
+    priors: dict[tuple[int, int], list] = {}  # the converged local ICP poses: rescue starts independent of the track
     for r in inp.local_icp:
-        priors.setdefault(int(r["frame_id"]), []).append(transform_from_list(r["T_cam_obj"]))
+        priors.setdefault((int(r["frame_id"]), int(r["obj_id"])), []).append(transform_from_list(r["T_cam_obj"]))
     motion_weight = cfg.graph_motion_weight_device if inp.device else cfg.graph_motion_weight_slam
     for k in range(cfg.graph_rounds):
         cams_refined, objs, obs = refine_with_objects(loaded, cams_refined, graph_in, cfg, wide=k == 0,
@@ -491,8 +509,15 @@ def retry_weakly_confirmed(state: FusionState, inp: FusionInputs, models: Mappin
 
 def final_pose_rows(state: FusionState, cfg: AnnotateConfig) -> list[dict]:
     """The global_pose rows: each checked instance's ``confirmed_view_share`` and
-    ``n_confident_views``; an accepted instance below ``cfg.global_min_fitness`` rejected."""
+    ``n_confident_views``; an accepted instance below ``cfg.global_min_fitness`` rejected.
+    A symmetric object's ``T_world_obj`` is the symmetric equivalent nearest its first
+    estimate (the views' consensus), the one pose every view's label is expressed in."""
     rows = state.copy_rows()
+    for g in rows:
+        syms = state.fused[g["instance"]].model.symmetries
+        if not syms.trivial:
+            g["T_world_obj"] = transform_to_list(canonical_representative(
+                transform_from_list(g["T_world_obj"]), transform_from_list(g["T_world_obj_first"]), syms))
     for g in rows:
         if g["instance"] in state.shares:
             share, n_conf = state.shares[g["instance"]]

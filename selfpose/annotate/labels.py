@@ -8,7 +8,8 @@ or no observed depth). Each label is checked against the observed depth and reje
 the reason, when the object is out of view, when too few visible pixels agree with the
 sensor, or when the sensor sees through the labelled object. Quality fields: global ICP
 fitness/RMSE, this view's local ICP fitness/RMSE, multi-view agreement (ADD between the
-label and this view's local ICP pose). A label is also rejected when the view's own confident
+label and this view's local ICP pose, minimised over the object's symmetries: a view that
+converged to a symmetric equivalent of the label agrees with it). A label is also rejected when the view's own confident
 local ICP pose (fitness >= ``view_check_min_fitness``) is more than ``max_view_disagreement_m``
 from it: a camera that drifted along the object's surface passes the depth check.
 """
@@ -31,6 +32,7 @@ from selfpose.annotate.records import StageRecord
 from selfpose.annotate.registration import ordered_map
 from selfpose.annotate.scale import focal_px, resolve_for_poses
 from selfpose.annotate.select import manual_override
+from selfpose.annotate.symmetry import symmetric_add
 from selfpose.camera import camera_rays
 from selfpose.config import AnnotateConfig
 from selfpose.geometry import (
@@ -42,7 +44,6 @@ from selfpose.geometry import (
 from selfpose.io import bop
 from selfpose.io.schemas import CAMERA_POSES, GLOBAL_POSE, LABELS, LOCAL_ICP
 from selfpose.io.store import read_table, to_table, write_table
-from selfpose.metrics import add
 from selfpose.render import mask_bbox
 
 NAN = float("nan")
@@ -203,7 +204,8 @@ def run_labels(
             model = models[int(g["obj_id"])]
             same = [lr for lr in loc.get(fid, []) if int(lr["obj_id"]) == int(g["obj_id"]) and lr["converged"]]
             if same:
-                adds_ = [add(transform_from_list(lr["T_cam_obj"]), T_co, model.eval_points) for lr in same]
+                adds_ = [symmetric_add(transform_from_list(lr["T_cam_obj"]), T_co, model.eval_points,
+                                       model.symmetries) for lr in same]
                 k = int(np.argmin(adds_))
                 row.update(local_icp_fitness=same[k]["fitness"], local_icp_rmse=same[k]["inlier_rmse"],
                            multiview_agreement_m=float(adds_[k]))

@@ -11,6 +11,7 @@ import open3d as o3d
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
+from selfpose.annotate.symmetry import Symmetries, model_symmetries
 from selfpose.errors import InputError
 from selfpose.io.models import ObjectModel, load_models, surface_points
 
@@ -49,6 +50,12 @@ class PreparedModel:
 
         return ModelRaycaster(self.model.vertices, self.model.faces)
 
+    @cached_property
+    def symmetries(self) -> Symmetries:
+        """The model's symmetry group (object frame, metres); only the identity for an
+        asymmetric model. ValueError for a models_info entry that is no symmetry group."""
+        return model_symmetries(self.model)
+
     @property
     def eval_points(self) -> NDArray[np.float64]:
         """Up to 2000 model points for ADD evaluation (a fixed subset of the samples)."""
@@ -64,4 +71,8 @@ def prepare_models(models_dir: str | Path, n_points: int, seed: int = 0) -> dict
     for oid, m in models.items():
         pts, nrm = surface_points(m, n_points, seed)
         out[oid] = PreparedModel(m, pts, nrm)
+        try:
+            _ = out[oid].symmetries
+        except ValueError as e:
+            raise InputError(Path(models_dir) / "models_info.json", f"obj_id {oid}: {e}") from None
     return out

@@ -35,6 +35,7 @@ from selfpose.annotate.registration import (
     projective_icp,
 )
 from selfpose.annotate.slam import OdoFrame, odometry_information, prepare_odometry_frames
+from selfpose.annotate.symmetry import canonical_representative, canonical_representatives
 from selfpose.camera import backproject_depth
 from selfpose.config import AnnotateConfig
 from selfpose.geometry import average_rotations, invert_transform, make_transform
@@ -70,7 +71,9 @@ def observe(f: Frame, model: PreparedModel, target: IndexedTarget, T_pred: NDArr
     subsampled points, nearest model samples).
     ``wide``: the first round's larger segmentation distance and ICP scales (predictions from
     unrefined cameras may be centimetres off). The ICP uses at most ``graph_icp_max_points``
-    of the voxelised points; the edge's information uses all of them."""
+    of the voxelised points; the edge's information uses all of them. The pose returned is
+    the symmetric equivalent of the ICP's nearest ``T_pred``
+    (:func:`~selfpose.annotate.symmetry.canonical_representative`)."""
     h, w = f.depth.shape
     box = projected_box(model, T_pred, f.K, w, h, 4)
     seg = cfg.graph_first_seg_distance_m if wide else cfg.graph_seg_distance_m
@@ -90,7 +93,9 @@ def observe(f: Frame, model: PreparedModel, target: IndexedTarget, T_pred: NDArr
                                              invert_transform(T_pred), thresholds, cfg.graph_icp_iterations)
     if fit < cfg.icp_min_fitness or not np.all(np.isfinite(T_oc)):
         return None
-    T_co = invert_transform(T_oc)
+    # a symmetric object's ICP slides freely along its symmetries (a can turns about its axis):
+    # the edge keeps the equivalent nearest the prediction, so the views' edges agree
+    T_co = canonical_representative(invert_transform(T_oc), T_pred, model.symmetries)
     return T_co, fit, rmse, information_matrix(src) * cfg.graph_object_weight
 
 
@@ -103,14 +108,14 @@ def refine_with_objects(
     odometry_frames: Mapping[int, OdoFrame] | None = None,
     motion_weight: float = 1.0,
     motion_information_cache: dict | None = None,
-    priors: Mapping[int, Sequence[NDArray[np.float64]]] | None = None,
+    priors: Mapping[tuple[int, int], Sequence[NDArray[np.float64]]] | None = None,
 ) -> tuple[dict[int, NDArray[np.float64]], dict[int, NDArray[np.float64]], list[Observation]]:
     """Optimise cameras and objects jointly. ``objects``: (instance, model, T_world_obj).
     ``odometry_frames``: the frames prepared for odometry (:func:`~selfpose.annotate.slam.prepare_odometry_frames`), reused
     across rounds; prepared here when None. ``motion_weight`` scales the camera-motion edges'
     information (how far the track's relative motion is trusted). ``motion_information_cache``:
     a dict that keeps the motion edges' information matrices from the first call for the
-    later rounds (the cameras move millimetres between rounds). ``priors`` {frame_id:
+    later rounds (the cameras move millimetres between rounds). ``priors`` {(frame_id, obj_id):
     [T_cam_obj]}: the first round's rescue starts (see :func:`follow_drift`). Returns (cameras {frame_id: T_world_cam},
     objects {instance: T_world_obj}, the observations used)."""
     fr = [f for f in frames if f.frame_id in cams]
@@ -205,7 +210,7 @@ def follow_drift(
     cams: Mapping[int, NDArray[np.float64]],
     objects: Sequence[tuple[int, PreparedModel, NDArray[np.float64]]],
     cfg: AnnotateConfig,
-    priors: Mapping[int, Sequence[NDArray[np.float64]]] | None = None,
+    priors: Mapping[tuple[int, int], Sequence[NDArray[np.float64]]] | None = None,
 ) -> tuple[list[Observation], dict[int, NDArray[np.float64]]]:
     """First-round observations of ``frames``, in order, following the track's drift.
 
@@ -217,8 +222,10 @@ def follow_drift(
 
     An observation whose fitness falls below ``cfg.graph_rescue_fitness_ratio`` x the median
     fitness so far has slid into a wrong minimum (and would drag the correction with it): the
-    frame is observed again from each of its ``priors`` (T_cam_obj estimates that do not
-    depend on the track, e.g. the local ICP's), and the fittest observation that keeps the
+    frame is observed again from each of its ``priors`` of that object ({(frame_id, obj_id):
+    [T_cam_obj]}, estimates that do not depend on the track, e.g. the local ICP's; each turned
+    to its symmetric equivalent nearest the prediction, so a view that converged to another
+    symmetric equivalent observes the same object pose), and the fittest observation that keeps the
     object within half its diameter of the prediction, and beats the first one's fitness by
     ``cfg.graph_rescue_min_gain``, is kept. The first chunk is also observed from the
     correction that the priors imply (the track may start far from the objects' first
@@ -233,12 +240,12 @@ def follow_drift(
     def observe_frame(f: Frame, C: NDArray[np.float64], ref: float | None) -> list[Observation]:
         T_wc = C @ cams[f.frame_id]
         got = {o.instance: o for o in frame_observations(f, T_wc, objects, cfg, True)}
-        cands = (priors or {}).get(f.frame_id, ())
         for i, m, _ in objects:
             o = got.get(i)
+            cands = (priors or {}).get((f.frame_id, m.model.obj_id), ())
             if not cands or ref is None or (o is not None and o.fitness >= cfg.graph_rescue_fitness_ratio * ref):
                 continue
-            for T_co in cands:
+            for T_co in canonical_representatives(cands, invert_transform(T_wc) @ T_wo[i], m.symmetries)[0]:
                 r = observe(f, m, m.indexed, T_co, cfg, False)
                 if r is None or (o is not None and r[1] <= o.fitness + cfg.graph_rescue_min_gain):
                     continue
@@ -262,9 +269,13 @@ def follow_drift(
         ref = float(np.median(fits)) if fits else None
         got = observe_chunk(part, C, ref)
         if k == 0 and priors:  # the track may start far from the objects' estimate: try the priors' correction
-            first = objects[0][0]
-            guess = camera_correction([Observation(f.frame_id, first, T, 0.0, 0.0, np.eye(6)) for f in part
-                                       for T in priors.get(f.frame_id, ())], cams, T_wo)
+            first, m_first, _ = objects[0]
+            guess = camera_correction(
+                [Observation(f.frame_id, first, T, 0.0, 0.0, np.eye(6)) for f in part
+                 if priors.get((f.frame_id, m_first.model.obj_id))
+                 for T in canonical_representatives(priors[(f.frame_id, m_first.model.obj_id)],
+                                                    invert_transform(cams[f.frame_id]) @ T_wo[first],
+                                                    m_first.symmetries)[0]], cams, T_wo)
             if guess is not None:
                 other = observe_chunk(part, guess, ref)
                 if median_fitness(other) > median_fitness(got) + cfg.graph_rescue_min_gain:

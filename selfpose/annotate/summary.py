@@ -12,11 +12,12 @@ import numpy as np
 
 from selfpose.annotate.modelset import PreparedModel
 from selfpose.annotate.records import StageRecord
+from selfpose.annotate.symmetry import symmetric_add
 from selfpose.geometry import transform_from_list
 from selfpose.io import bop
 from selfpose.io.schemas import LABELS, TIMINGS
 from selfpose.io.store import TableRef, read_table, to_table, write_table
-from selfpose.metrics import MIN_TARGET_VISIB_FRACT, box_iou, pose_error, vocap_auc
+from selfpose.metrics import MIN_TARGET_VISIB_FRACT, box_iou, vocap_auc
 
 TABLE2_ROWS = {
     "collect": "1 data collection",
@@ -45,7 +46,10 @@ def label_accuracy(
     labels: list[dict], scene_dir: str | Path, models: Mapping[int, PreparedModel]
 ) -> dict | None:
     """Accuracy of accepted labels against ``scene_dir/scene_gt.json`` (None if absent):
-    median ADD(-S) (m) and shares below 1 / 2 cm over labelled instances, mean box IoU
+    median ADD(-S) (m) and shares below 1 / 2 cm over labelled instances (for a symmetric object
+    the ADD to the ground truth's symmetric equivalent nearest the label,
+    :func:`~selfpose.annotate.symmetry.symmetric_add`: exact where ADD-S on sampled points
+    stays at about half the sample spacing for a label turned about a continuous axis), mean box IoU
     (bbox_visib and bbox_obj vs scene_gt_info.json), label AUC over all GT instances that
     are evaluation targets (visib_fract >= ``MIN_TARGET_VISIB_FRACT`` where scene_gt_info.json
     gives it; a target without a label counts as missed)."""
@@ -70,7 +74,7 @@ def label_accuracy(
             if not cands:
                 errs_all.append(np.inf)
                 continue
-            e = [pose_error(transform_from_list(c["T_cam_obj"]), g.T_cam_obj, m.eval_points, m.model.symmetric)
+            e = [symmetric_add(transform_from_list(c["T_cam_obj"]), g.T_cam_obj, m.eval_points, m.symmetries)
                  for c in cands]
             j = int(np.argmin(e))
             errs_all.append(e[j])
