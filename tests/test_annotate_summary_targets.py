@@ -1,0 +1,36 @@
+"""label_accuracy scores the labels against the GT instances that are evaluation targets
+(visib_fract >= MIN_TARGET_VISIB_FRACT where scene_gt_info gives it)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from selfpose.annotate.modelset import prepare_models
+from selfpose.annotate.summary import label_accuracy
+from selfpose.geometry import transform_to_list
+from selfpose.io import bop
+from selfpose.pose.toydata import write_toy_dataset
+
+
+def test_a_gt_instance_out_of_view_is_not_a_missed_label(tmp_path):
+    write_toy_dataset(tmp_path / "ds", {"stage1": 4}, width=96, height=80)
+    scene = tmp_path / "ds" / "scenes" / "stage1"
+    models = prepare_models(tmp_path / "ds" / "models", 500)
+    gt = bop.read_scene_gt(scene / "scene_gt.json")
+    fids = sorted(gt)
+    # exact labels on the first three frames, none on the last
+    labels = [{"frame_id": f, "obj_id": 1, "accepted": True, "T_cam_obj": transform_to_list(gt[f][0].T_cam_obj),
+               "bbox_visib": [0, 0, 1, 1], "bbox_obj": [0, 0, 1, 1]} for f in fids[:3]]
+    a = label_accuracy(labels, scene, models)
+    assert (a["n_gt_instances"], a["n_labelled"]) == (4, 3)
+    assert a["label_auc"] == pytest.approx(75.0, abs=0.01)  # the unlabelled target is a miss
+    # the last frame's object all but out of view: not a target, so not a miss
+    info_path = scene / "scene_gt_info.json"
+    info = json.loads(info_path.read_text())
+    info[str(fids[3])][0]["visib_fract"] = 0.05
+    info_path.write_text(json.dumps(info))
+    a = label_accuracy(labels, scene, models)
+    assert (a["n_gt_instances"], a["n_labelled"]) == (3, 3)
+    assert a["label_auc"] == pytest.approx(100.0, abs=0.01) and a["median_add_m"] == pytest.approx(0.0, abs=1e-9)
