@@ -27,8 +27,7 @@ round: {finetune_epochs_predict: 24, finetune_epochs_refine: 10, finetune_ema_de
 # Annotation at full quality.
 annotate: {camera_poses: slam, icp_model_points: 30000, refine_camera_poses: 0, fusion_voxel_m: 0.002}
 
-# Online phase (selfpose overlay): ICP tracking gates and the registration fall-back.
+# Online phase (selfpose overlay): ICP tracking gates and the registration fall-back (lengths: each object's own).
 online:
-  icp_distances_m: [0.04, 0.015]
   min_agreement: 0.55
   registration: {attempts: 3}

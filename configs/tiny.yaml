@@ -17,8 +17,7 @@ round: {finetune_epochs_predict: 8, finetune_epochs_refine: 3, finetune_ema_deca
 # Annotation on tiny scenes.
 annotate: {camera_poses: slam, icp_model_points: 8000, refine_camera_poses: 0}
 
-# Online phase (selfpose overlay): ICP tracking gates and the registration fall-back.
+# Online phase (selfpose overlay): ICP tracking gates and the registration fall-back (lengths: each object's own).
 online:
-  icp_distances_m: [0.04, 0.015]
   min_agreement: 0.55
   registration: {attempts: 2}

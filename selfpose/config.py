@@ -10,7 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal, Self
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -161,6 +161,46 @@ def _robot_relative(value: float | tuple[float | None, ...]) -> float | tuple[fl
     return value / ROBOT_DIAMETER_M
 
 
+def _one_form(data: Any, pairs: tuple[tuple[str, str], ...]) -> Any:
+    """Raw config ``data`` with each length of ``pairs`` ((relative, absolute) field names) in
+    one form: an absolute value given replaces the relative default; both given is an error
+    naming the key."""
+    if not isinstance(data, dict):
+        return data
+    data = dict(data)
+    for rel, absolute in pairs:
+        if data.get(absolute) is not None:
+            if data.get(rel) is not None:
+                raise ValueError(f"{rel} and {absolute} both set: give this length once, relative to the "
+                                 f"object ({rel}) or absolute ({absolute})")
+            data[rel] = None
+    return data
+
+
+def _check_set(model: BaseModel, pairs: tuple[tuple[str, str], ...], optional: frozenset[str] = frozenset()) -> None:
+    """ValueError naming the first length of ``pairs`` set in neither form (unless ``optional``)."""
+    for rel, absolute in pairs:
+        if getattr(model, rel) is None and getattr(model, absolute) is None and rel not in optional:
+            raise ValueError(f"set {rel} (relative to the object) or {absolute} (absolute)")
+
+
+class ScaledSection(Strict):
+    """A config section whose object-dependent lengths, ``SCALED`` ((relative, absolute) field
+    pairs), are each given once: relative to the object, or absolute (both: an error)."""
+
+    SCALED: ClassVar[tuple[tuple[str, str], ...]] = ()
+
+    @model_validator(mode="before")
+    @classmethod
+    def _length_once(cls, data: Any) -> Any:
+        return _one_form(data, cls.SCALED)
+
+    @model_validator(mode="after")
+    def _lengths_set(self) -> Self:
+        _check_set(self, self.SCALED)
+        return self
+
+
 class AnnotateConfig(Strict):
     """The annotation module (``selfpose annotate``, stages 1-7).
 
@@ -177,19 +217,20 @@ class AnnotateConfig(Strict):
     depth_max_m: float = Field(6.0, gt=0, description="depth above this counts as missing")
     # 2-3 boxes, initial pose, segmentation from the model at the initial pose
     box_margin: float | None = Field(
-        12 / ROBOT_IMAGE_PX, ge=0, description="boxes from initial poses grow by this share of the object's "
-        "image size (f x diameter / range; default: 12 px on the robot at 2.05 m with f = 252 px)")
-    box_margin_px: int | None = Field(None, ge=0, description="box_margin in pixels, instead (not both)")
+        12 / ROBOT_IMAGE_PX, ge=0, description="boxes from initial poses grow by this, in image sizes")
+    box_margin_px: int | None = Field(None, ge=0, description="box_margin in pixels")
     seg_distance: float | None = Field(
-        _robot_relative(0.08), gt=0, description="depth points this close to the posed model are segmented; object diameters (default: 0.08 m on the "
-        "robot)")
-    seg_distance_m: float | None = Field(None, gt=0, description="seg_distance in metres, instead (not both)")
+        _robot_relative(0.08), gt=0, description="depth points this close to the posed model are segmented, in object "
+        "diameters")
+    seg_distance_m: float | None = Field(None, gt=0, description="seg_distance in metres")
+    support_plane_sigmas: float | None = Field(
+        3.0, gt=0, description="segmentation from the model leaves out the dominant plane around the object (the "
+        "surface it stands on) within this many depth-noise sigmas of it (None: keeps it)")
     # 4 selection
     min_confidence: float = Field(0.15, ge=0, le=1, description="6DPoseCNN confidence x detector score below: not selected")
     min_mask_area: float | None = Field(
-        150 / ROBOT_IMAGE_PX**2, gt=0, description="masks smaller than this share of the object's squared image "
-        "size (f x diameter / range)^2 are not selected (default: 150 px on the robot at 2.05 m, f = 252 px)")
-    min_mask_px: int | None = Field(None, ge=1, description="min_mask_area in pixels, instead (not both)")
+        150 / ROBOT_IMAGE_PX**2, gt=0, description="masks smaller than this are not selected, in squared image sizes")
+    min_mask_px: int | None = Field(None, ge=1, description="min_mask_area in pixels")
     min_mask_depth_fraction: float = Field(0.3, ge=0, le=1, description="share of mask pixels with valid depth")
     # per-frame work of stages 5-6 (ICP, odometry, object observations)
     workers: int = Field(
@@ -205,21 +246,24 @@ class AnnotateConfig(Strict):
         -0.3, ge=-1, le=1, description="local ICP's target keeps the model samples whose normal faces the camera "
         "at the initial pose with a cosine above this (None: the whole model)")
     icp_voxel: float | None = Field(
-        _robot_relative(0.01), gt=0, description="observed points are voxel-downsampled by this; object diameters (default: 0.01 m on the robot)")
-    icp_voxel_m: float | None = Field(None, gt=0, description="icp_voxel in metres, instead (not both)")
+        _robot_relative(0.01), gt=0, description="observed points are voxel-downsampled by this, in object diameters")
+    icp_voxel_m: float | None = Field(None, gt=0, description="icp_voxel in metres")
     icp_scale_voxels: tuple[float, ...] | None = Field(
-        _robot_relative((0.025, 0.015, 0.01)), description="per ICP scale, a further voxel of the observed points: coarse scales on fewer points (None: "
-        "icp_voxel_m at every scale); object diameters (default: 0.025, 0.015, 0.01 m on the robot)")
-    icp_scale_voxels_m: tuple[float, ...] | None = Field(None, description="icp_scale_voxels in metres, instead (not both)")
+        _robot_relative((0.025, 0.015, 0.01)), description="per ICP scale, a further voxel of the observed points: "
+        "coarse scales on fewer points (None: icp_voxel_m at every scale), in object diameters")
+    icp_scale_voxels_m: tuple[float, ...] | None = Field(None, description="icp_scale_voxels in metres")
     icp_thresholds: tuple[float, ...] | None = Field(
-        _robot_relative((0.06, 0.025, 0.01)), description="correspondence distance per scale; object diameters (default: 0.06, 0.025, 0.01 m on the robot)")
-    icp_thresholds_m: tuple[float, ...] | None = Field(None, description="icp_thresholds in metres, instead (not both)")
+        _robot_relative((0.06, 0.025, 0.01)), description="correspondence distance per scale, in object diameters")
+    icp_thresholds_m: tuple[float, ...] | None = Field(None, description="icp_thresholds in metres")
     icp_iterations: tuple[int, ...] = Field((12, 8, 6), description="iterations per scale")
+    icp_capture_m: float | None = Field(
+        None, gt=0, description="local ICP's first scale matches at least this far (metres): the initial poses' "
+        "translation error, which is the pose source's, not the object's (None: the derived thresholds)")
     icp_min_points: int = Field(60, ge=3, description="fewer segmented points: the view is rejected")
     icp_min_fitness: float = Field(0.5, ge=0, le=1, description="lower final fitness: ICP failed")
     icp_max_rmse: float | None = Field(
-        _robot_relative(0.006), gt=0, description="local ICP fails with a larger inlier RMSE; object diameters (default: 0.006 m on the robot)")
-    icp_max_rmse_m: float | None = Field(None, gt=0, description="icp_max_rmse in metres, instead (not both)")
+        _robot_relative(0.006), gt=0, description="local ICP fails with a larger inlier RMSE, in object diameters")
+    icp_max_rmse_m: float | None = Field(None, gt=0, description="icp_max_rmse in metres")
     # 6 camera poses, fusion, global ICP (Eq. 2)
     camera_poses: Literal["slam", "device"] = "slam"
     odometry_method: Literal["point_to_plane", "hybrid", "intensity"] = "hybrid"
@@ -244,39 +288,42 @@ class AnnotateConfig(Strict):
     map_icp_iterations: int = Field(8, ge=1, description="frame-to-map ICP iterations per scale")
     map_source_voxel_m: float = Field(0.02, gt=0, description="frame points registered to the map: voxel")
     fusion_distance: float | None = Field(
-        _robot_relative(0.012), gt=0, description="view points this close to the local pose are fused; object diameters (default: 0.012 m on the robot)")
-    fusion_distance_m: float | None = Field(None, gt=0, description="fusion_distance in metres, instead (not both)")
+        _robot_relative(0.012), gt=0, description="view points this close to the local pose are fused, in object "
+        "diameters")
+    fusion_distance_m: float | None = Field(None, gt=0, description="fusion_distance in metres")
     fusion_voxel: float | None = Field(
-        _robot_relative(0.005), gt=0, description="voxel of the fused cloud; object diameters (default: 0.005 m on the robot)")
-    fusion_voxel_m: float | None = Field(None, gt=0, description="fusion_voxel in metres, instead (not both)")
+        _robot_relative(0.005), gt=0, description="voxel of the fused cloud, in object diameters")
+    fusion_voxel_m: float | None = Field(None, gt=0, description="fusion_voxel in metres")
     outlier_rotation_deg: float = Field(10.0, gt=0, description="views farther from the consensus are outliers")
     outlier_translation: float | None = Field(
-        _robot_relative(0.03), gt=0, description="views farther (translation) from the consensus are outliers; object diameters (default: 0.03 m on the "
-        "robot)")
-    outlier_translation_m: float | None = Field(None, gt=0, description="outlier_translation in metres, instead (not both)")
+        _robot_relative(0.03), gt=0, description="views farther (translation) from the consensus are outliers, in "
+        "object diameters")
+    outlier_translation_m: float | None = Field(None, gt=0, description="outlier_translation in metres")
     global_icp_thresholds: tuple[float, ...] | None = Field(
-        _robot_relative((0.02, 0.008, 0.004)), description="global ICP (Eq. 2) correspondence distance per scale; object diameters (default: 0.02, 0.008, 0.004 m "
-        "on the robot)")
-    global_icp_thresholds_m: tuple[float, ...] | None = Field(None, description="global_icp_thresholds in metres, instead (not both)")
+        _robot_relative((0.02, 0.008, 0.004)), description="global ICP (Eq. 2) correspondence distance per scale, in "
+        "object diameters")
+    global_icp_thresholds_m: tuple[float, ...] | None = Field(None, description="global_icp_thresholds in metres")
     global_icp_iterations: tuple[int, ...] = Field((8, 8, 8))
     global_icp_scale_voxels: tuple[float | None, ...] | None = Field(
-        None, description="per global-ICP scale, the fused cloud is voxel-downsampled by this (None: as fused); object diameters")
-    global_icp_scale_voxels_m: tuple[float | None, ...] | None = Field(None, description="global_icp_scale_voxels in metres, instead (not both)")
+        None, description="per global-ICP scale, the fused cloud is voxel-downsampled by this (None: as fused), in "
+        "object diameters")
+    global_icp_scale_voxels_m: tuple[float | None, ...] | None = Field(
+        None, description="global_icp_scale_voxels in metres")
     global_min_fitness: float = Field(0.3, ge=0, le=1)
     global_registration_fallback: bool = Field(
         True, description="register the model to all views' segmented points when the view consensus is weak")
     global_fallback_view_share: float = Field(
         0.2, ge=0, le=1, description="weak: fewer consensus views than this share of views with a prediction")
     global_registration_voxel: float | None = Field(
-        _robot_relative(0.015), gt=0, description="FPFH feature voxel of the fallback; object diameters (default: 0.015 m on the robot)")
-    global_registration_voxel_m: float | None = Field(None, gt=0, description="global_registration_voxel in metres, instead (not both)")
+        _robot_relative(0.015), gt=0, description="FPFH feature voxel of the fallback, in object diameters")
+    global_registration_voxel_m: float | None = Field(None, gt=0, description="global_registration_voxel in metres")
     global_registration_iterations: int = Field(20000, gt=0, description="RANSAC hypotheses of the fallback")
     global_registration_plane: float | None = Field(
-        _robot_relative(0.01), gt=0, description="floor-plane distance of the fallback; object diameters (default: 0.01 m on the robot)")
-    global_registration_plane_m: float | None = Field(None, gt=0, description="global_registration_plane in metres, instead (not both)")
+        _robot_relative(0.01), gt=0, description="floor-plane distance of the fallback, in object diameters")
+    global_registration_plane_m: float | None = Field(None, gt=0, description="global_registration_plane in metres")
     global_registration_cluster: float | None = Field(
-        _robot_relative(0.03), gt=0, description="DBSCAN radius of the fallback; object diameters (default: 0.03 m on the robot)")
-    global_registration_cluster_m: float | None = Field(None, gt=0, description="global_registration_cluster in metres, instead (not both)")
+        _robot_relative(0.03), gt=0, description="DBSCAN radius of the fallback, in object diameters")
+    global_registration_cluster_m: float | None = Field(None, gt=0, description="global_registration_cluster in metres")
     min_instance_views: int = Field(
         3, ge=1, description="an object instance in fewer consensus views is a false detection, rejected")
     graph_min_fitness: float = Field(0.2, ge=0, le=1, description="instances below this skip the pose graph")
@@ -285,28 +332,32 @@ class AnnotateConfig(Strict):
     graph_reregister: bool = Field(False, description="Eq. 2 again on the re-fused cloud after the graph")
     object_pose_graph: bool = Field(True, description="refine cameras and objects jointly (objects as landmarks)")
     graph_seg_distance: float | None = Field(
-        _robot_relative(0.02), gt=0, description="points this close to the predicted model are observed; object diameters (default: 0.02 m on the robot)")
-    graph_seg_distance_m: float | None = Field(None, gt=0, description="graph_seg_distance in metres, instead (not both)")
+        _robot_relative(0.02), gt=0, description="points this close to the predicted model are observed, in object "
+        "diameters")
+    graph_seg_distance_m: float | None = Field(None, gt=0, description="graph_seg_distance in metres")
     graph_icp_thresholds: tuple[float, ...] | None = Field(
-        _robot_relative((0.015, 0.006)), description="nearest-point association; object diameters (default: 0.015, 0.006 m on the robot)")
-    graph_icp_thresholds_m: tuple[float, ...] | None = Field(None, description="graph_icp_thresholds in metres, instead (not both)")
+        _robot_relative((0.015, 0.006)), description="nearest-point association, in object diameters")
+    graph_icp_thresholds_m: tuple[float, ...] | None = Field(None, description="graph_icp_thresholds in metres")
     graph_association: Literal["projective", "nearest"] = Field(
         "projective", description="object observations' ICP partners: where each pixel's ray hits the ray-cast model "
         "(unbiased under depth noise along the ray) or the nearest model sample")
     graph_projective_thresholds: tuple[float, ...] | None = Field(
-        _robot_relative((0.04, 0.015)), description="Tukey k per scale of the projective observation ICP (later rounds); object diameters (default: 0.04, "
-        "0.015 m on the robot)")
-    graph_projective_thresholds_m: tuple[float, ...] | None = Field(None, description="graph_projective_thresholds in metres, instead (not both)")
+        _robot_relative((0.04, 0.015)), description="Tukey k per scale of the projective observation ICP (later "
+        "rounds), in object diameters")
+    graph_projective_thresholds_m: tuple[float, ...] | None = Field(
+        None, description="graph_projective_thresholds in metres")
     graph_first_projective_thresholds: tuple[float, ...] | None = Field(
-        _robot_relative((0.05, 0.015)), description="the same, first round (unrefined cameras); object diameters (default: 0.05, 0.015 m on the robot)")
-    graph_first_projective_thresholds_m: tuple[float, ...] | None = Field(None, description="graph_first_projective_thresholds in metres, instead (not both)")
+        _robot_relative((0.05, 0.015)), description="the same, first round (unrefined cameras), in object diameters")
+    graph_first_projective_thresholds_m: tuple[float, ...] | None = Field(
+        None, description="graph_first_projective_thresholds in metres")
     graph_first_seg_distance: float | None = Field(
-        _robot_relative(0.05), gt=0, description="first round (unrefined cameras); object diameters (default: 0.05 m on the robot)")
-    graph_first_seg_distance_m: float | None = Field(None, gt=0, description="graph_first_seg_distance in metres, instead (not both)")
+        _robot_relative(0.05), gt=0, description="first round (unrefined cameras), in object diameters")
+    graph_first_seg_distance_m: float | None = Field(None, gt=0, description="graph_first_seg_distance in metres")
     graph_first_icp_thresholds: tuple[float, ...] | None = Field(
-        _robot_relative((0.04, 0.015, 0.006)), description="nearest-point association, first round (unrefined cameras); object diameters (default: 0.04, 0.015, "
-        "0.006 m on the robot)")
-    graph_first_icp_thresholds_m: tuple[float, ...] | None = Field(None, description="graph_first_icp_thresholds in metres, instead (not both)")
+        _robot_relative((0.04, 0.015, 0.006)), description="nearest-point association, first round (unrefined "
+        "cameras), in object diameters")
+    graph_first_icp_thresholds_m: tuple[float, ...] | None = Field(
+        None, description="graph_first_icp_thresholds in metres")
     graph_icp_iterations: int = Field(3, ge=1, description="per scale")
     graph_rescue_fitness_ratio: float = Field(
         0.9, ge=0, le=1, description="first round: an observation below this x the median fitness so far is "
@@ -323,26 +374,26 @@ class AnnotateConfig(Strict):
         "odometry information is far more certain than the track's relative motion is: at 1 they hold its drift)")
     graph_object_weight: float = Field(4.0, gt=0, description="scales the information of object observations")
     graph_voxel: float | None = Field(
-        _robot_relative(0.015), gt=0, description="observed points of the object edges: voxel; object diameters (default: 0.015 m on the robot)")
-    graph_voxel_m: float | None = Field(None, gt=0, description="graph_voxel in metres, instead (not both)")
+        _robot_relative(0.015), gt=0, description="observed points of the object edges: voxel, in object diameters")
+    graph_voxel_m: float | None = Field(None, gt=0, description="graph_voxel in metres")
     graph_icp_max_points: int = Field(
         800, ge=6, description="object-edge ICP uses at most this many of the voxelised points (a fixed "
         "subsample; the edge's information uses all of them)")
     # 7 labels (Eq. 3) and their checks against observed depth
     visib_delta: float | None = Field(
-        _robot_relative(0.015), gt=0, description="BOP depth test tolerance for mask_visib; object diameters (default: 0.015 m on the robot)")
-    visib_delta_m: float | None = Field(None, gt=0, description="visib_delta in metres, instead (not both)")
+        _robot_relative(0.015), gt=0, description="BOP depth test tolerance for mask_visib, in object diameters")
+    visib_delta_m: float | None = Field(None, gt=0, description="visib_delta in metres")
     agree_tolerance: float | None = Field(
-        _robot_relative(0.02), gt=0, description="|observed - rendered| within this agrees; object diameters (default: 0.02 m on the robot)")
-    agree_tolerance_m: float | None = Field(None, gt=0, description="agree_tolerance in metres, instead (not both)")
+        _robot_relative(0.02), gt=0, description="|observed - rendered| within this agrees, in object diameters")
+    agree_tolerance_m: float | None = Field(None, gt=0, description="agree_tolerance in metres")
     min_depth_inlier_fraction: float = Field(
         0.9, ge=0, le=1, description="a label with a smaller share of its visible pixels within "
         "agree_tolerance_m of the observed depth is rejected")
     max_view_disagreement: float | None = Field(
-        _robot_relative(0.01), gt=0, description="a label farther (ADD) than this from its view's own confident local ICP pose: rejected (the camera "
-        "track drifted along the surface, where the depth check cannot see it); object diameters (default: 0.01 "
-        "m on the robot)")
-    max_view_disagreement_m: float | None = Field(None, gt=0, description="max_view_disagreement in metres, instead (not both)")
+        _robot_relative(0.01), gt=0, description="a label farther (ADD) than this from its view's own confident local "
+        "ICP pose: rejected (the camera track drifted along the surface, where the depth check cannot see it), in "
+        "object diameters")
+    max_view_disagreement_m: float | None = Field(None, gt=0, description="max_view_disagreement in metres")
     view_check_min_fitness: float = Field(
         0.85, ge=0, le=1, description="local ICP poses at least this fit are confident enough to veto a label")
     min_confirmed_view_share: float = Field(
@@ -353,9 +404,9 @@ class AnnotateConfig(Strict):
     max_see_through_fraction: float = Field(0.25, ge=0, le=1, description="more px seen behind the model: rejected")
     min_visib_fract: float = Field(0.05, ge=0, le=1, description="less visible: object out of view, rejected")
     min_visib_area: float | None = Field(
-        50 / ROBOT_IMAGE_PX**2, gt=0, description="labels with fewer visible pixels than this share of the "
-        "object's squared image size are rejected (default: 50 px on the robot at 2.05 m, f = 252 px)")
-    min_visib_px: int | None = Field(None, ge=1, description="min_visib_area in pixels, instead (not both)")
+        50 / ROBOT_IMAGE_PX**2, gt=0, description="labels with fewer visible pixels are rejected, in squared image "
+        "sizes")
+    min_visib_px: int | None = Field(None, ge=1, description="min_visib_area in pixels")
     depth_noise: NoiseConfig = Field(
         NoiseConfig(), description="the sensor's depth noise; its axial sigma(z) sets the noise floor of the lengths")
     noise_diameter_sigmas: float = Field(
@@ -368,16 +419,7 @@ class AnnotateConfig(Strict):
     def _length_once(cls, data: Any) -> Any:
         """A length given in metres (``X_m``) or pixels (``X_px``) replaces its relative form
         ``X``; both given is an error naming the key."""
-        if not isinstance(data, dict):
-            return data
-        data = dict(data)
-        for rel, absolute in SCALED_FIELDS:
-            if data.get(absolute) is not None:
-                if data.get(rel) is not None:
-                    raise ValueError(f"{rel} and {absolute} both set: give this length once, relative to the "
-                                     f"object ({rel}) or absolute ({absolute})")
-                data[rel] = None
-        return data
+        return _one_form(data, SCALED_FIELDS)
 
     def scaled(self, rel: str) -> Any:
         """The length ``rel`` as given: the absolute value (``rel``'s ``_m``/``_px`` field) when
@@ -388,9 +430,7 @@ class AnnotateConfig(Strict):
 
     @model_validator(mode="after")
     def _scales_match(self) -> AnnotateConfig:
-        for rel, absolute in SCALED_FIELDS:
-            if getattr(self, rel) is None and getattr(self, absolute) is None and rel not in OPTIONAL_SCALED:
-                raise ValueError(f"set {rel} (relative to the object) or {absolute} (absolute)")
+        _check_set(self, SCALED_FIELDS, OPTIONAL_SCALED)
         thr, vox = self.scaled("icp_thresholds"), self.scaled("icp_scale_voxels")
         if len(thr) != len(self.icp_iterations) or not thr:
             raise ValueError("icp_thresholds and icp_iterations must be non-empty and of equal length")
@@ -507,7 +547,11 @@ class SimConfig(Strict):
 class DetectorConfig(Strict):
     """Compact YOLO-style anchor-free detector (``selfpose.pose.detector``)."""
 
-    input_scale: float = Field(0.5, gt=0, le=1, description="image is resized by this before the net")
+    input_scale: float = Field(0.5, gt=0, le=1, description="image is resized by this before the net (at least; "
+                               "see min_object_strides)")
+    min_object_strides: float | None = Field(
+        2.0, gt=0, description="training raises input_scale (up to 1) until the median training box's longer side "
+        "spans this many of the finest head stride in the net's input (None: input_scale as given)")
     widths: tuple[int, int, int, int] = (16, 32, 48, 64)
     strides: tuple[int, ...] = Field((8, 16), description="head strides, each one of 8, 16")
     center_radius: float = Field(1.5, gt=0, description="positives: cells within this many strides of the box centre")
@@ -569,7 +613,7 @@ class PoseModelConfig(Strict):
         "pass keeps the training density")
 
 
-class TrainConfig(Strict):
+class TrainConfig(ScaledSection):
     """Two-stage training of the pose model (prediction, then refinement) and the detector."""
 
     epochs_predict: int = Field(36, ge=0)
@@ -582,8 +626,10 @@ class TrainConfig(Strict):
     refine_lr: float = Field(1e-3, gt=0)
     refine_perturb_deg: float = Field(6.0, ge=0, le=90, description="refiner training: the net's estimates "
                                       "rotated by up to this angle (uniform; 0: the estimates as they are)")
-    refine_perturb_m: float = Field(0.008, ge=0, description="refiner training: Gaussian translation error "
-                                    "added to the net's estimates, sigma per axis, metres")
+    refine_perturb: float | None = Field(
+        _robot_relative(0.008), ge=0, description="refiner training: Gaussian translation error added to the net's "
+        "estimates, sigma per axis, in each object's diameters")
+    refine_perturb_m: float | None = Field(None, ge=0, description="refine_perturb in metres, for every object")
     lr_final_fraction: float = Field(0.1, gt=0, le=1, description="cosine decay of lr to this share")
     confidence_warmup_epochs: int = Field(
         24, ge=0, description="first epochs: plain ADD, confidence held at 1 (with the confidence term from the "
@@ -606,6 +652,8 @@ class TrainConfig(Strict):
     max_train_frames: int | None = Field(None, gt=0, description="cap on frames read (None: all)")
     seed: int = 0
 
+    SCALED: ClassVar[tuple[tuple[str, str], ...]] = (("refine_perturb", "refine_perturb_m"),)
+
 
 class PoseConfig(Strict):
     """Learned models: detector, pose network, training."""
@@ -615,36 +663,79 @@ class PoseConfig(Strict):
     train: TrainConfig = TrainConfig()
 
 
-class RegistrationConfig(Strict):
-    """GT-free global registration (FPFH + RANSAC) of a model against a depth frame."""
+class RegistrationConfig(ScaledSection):
+    """GT-free global registration (FPFH + RANSAC) of a model against a depth frame; lengths
+    relative to the object's diameter (``voxel``) or in metres (``voxel_m``), as in
+    :class:`OnlineConfig`."""
 
-    voxel_m: float = Field(0.02, gt=0, description="downsampling voxel for FPFH")
+    voxel: float | None = Field(_robot_relative(0.02), gt=0, description="FPFH downsampling voxel, in object "
+                                "diameters")
+    voxel_m: float | None = Field(None, gt=0, description="voxel in metres")
     remove_plane: bool = Field(True, description="drop the dominant plane (floor/table) first")
-    plane_distance_m: float = Field(0.012, gt=0)
+    plane_distance: float | None = Field(_robot_relative(0.012), gt=0, description="that plane's inlier distance, "
+                                         "in object diameters")
+    plane_distance_m: float | None = Field(None, gt=0, description="plane_distance in metres")
     max_range_m: float = Field(4.0, gt=0, description="ignore depth beyond this")
     ransac_iterations: int = Field(60000, gt=0)
     ransac_confidence: float = Field(0.999, gt=0, le=1)
     attempts: int = Field(3, ge=1, description="RANSAC runs (seeds); best by depth agreement")
     seed: int = 0
 
+    SCALED: ClassVar[tuple[tuple[str, str], ...]] = (("voxel", "voxel_m"), ("plane_distance", "plane_distance_m"))
 
-class OnlineConfig(Strict):
+
+class OnlineConfig(ScaledSection):
     """Per-frame tracking for the AR overlay (``selfpose overlay``): ICP from the previous
-    pose, quality gates that declare the track lost, and re-detection."""
+    pose, quality gates that declare the track lost, and re-detection.
 
-    model_spacing_m: float = Field(0.012, gt=0, description="spacing of the model's visible-surface ICP target points")
+    Each object-dependent length is given once, as in :class:`AnnotateConfig`: relative to the
+    object's diameter (``icp_distances``; the defaults are the robot's former metre values over
+    its diameter) or in metres (``icp_distances_m``); ``min_visible_area`` relative to the
+    object's squared image size, or ``min_visible_px``. :func:`selfpose.annotate.scale.
+    resolve_online` sizes them for one object at its range in each frame."""
+
+    model_spacing: float | None = Field(_robot_relative(0.012), gt=0, description="spacing of the model's "
+                                        "visible-surface ICP target points, in object diameters")
+    model_spacing_m: float | None = Field(None, gt=0, description="model_spacing in metres")
     max_source_points: int = Field(2500, gt=50, description="frame points used by ICP")
     roi_stride: int = Field(2, ge=1, description="pixel stride inside the object's image box")
-    crop_margin_m: float = Field(0.02, ge=0, description="bounding-box margin for frame points")
-    icp_distances_m: tuple[float, ...] = Field((0.04, 0.015), min_length=1)
+    crop_margin: float | None = Field(_robot_relative(0.02), ge=0, description="frame points are taken inside the "
+                                      "model's bounding box grown by this, in object diameters")
+    crop_margin_m: float | None = Field(None, ge=0, description="crop_margin in metres")
+    icp_distances: tuple[float, ...] | None = Field(
+        _robot_relative((0.04, 0.015)), min_length=1, description="ICP correspondence distance per level, in "
+        "object diameters")
+    icp_distances_m: tuple[float, ...] | None = Field(None, min_length=1, description="icp_distances in metres")
     icp_iterations: int = Field(15, gt=0, description="per distance level")
-    agree_tol_m: float = Field(0.02, gt=0, description="|measured - model| depth to agree")
-    min_visible_px: int = Field(300, ge=1, description="model pixels in view to track at all")
+    agree_tol: float | None = Field(_robot_relative(0.02), gt=0, description="|measured - model| depth within "
+                                    "this agrees, in object diameters")
+    agree_tol_m: float | None = Field(None, gt=0, description="agree_tol in metres")
+    min_visible_area: float | None = Field(
+        300 / ROBOT_IMAGE_PX**2, gt=0, description="fewer model pixels in view: not tracked, in squared image "
+        "sizes (f x diameter / range)^2")
+    min_visible_px: int | None = Field(None, ge=1, description="min_visible_area in pixels")
     min_agreement: float = Field(0.55, ge=0, le=1, description="agreeing share of valid model px")
-    min_fitness: float = Field(0.3, ge=0, le=1)
-    max_rmse_m: float = Field(0.012, gt=0)
+    min_fitness: float = Field(0.3, ge=0, le=1, description="lower ICP fitness: the pose is rejected")
+    max_rmse: float | None = Field(_robot_relative(0.012), gt=0, description="larger ICP inlier RMSE: the pose "
+                                   "is rejected, in object diameters")
+    max_rmse_m: float | None = Field(None, gt=0, description="max_rmse in metres")
     redetect_every: int = Field(1, ge=1, description="while lost, try detection every N frames")
     registration: RegistrationConfig = RegistrationConfig()
+    depth_noise: NoiseConfig = Field(
+        NoiseConfig(), description="the sensor's depth noise; its axial sigma(z) sets the noise floor of the lengths")
+    noise_diameter_sigmas: float = Field(
+        110.0, gt=0, description="relative lengths are taken of max(diameter, this x the depth noise sigma at the "
+        "object's range), as in AnnotateConfig")
+
+    SCALED: ClassVar[tuple[tuple[str, str], ...]] = tuple(
+        (n, f"{n}_m") for n in ("model_spacing", "crop_margin", "icp_distances", "agree_tol", "max_rmse")
+    ) + (("min_visible_area", "min_visible_px"),)
+
+
+ONLINE_SCALED = OnlineConfig.SCALED
+"""OnlineConfig's object-dependent lengths: (relative, absolute) field pairs."""
+REGISTRATION_SCALED = RegistrationConfig.SCALED
+"""RegistrationConfig's object-dependent lengths: (relative, absolute) field pairs."""
 
 
 class RoundConfig(Strict):

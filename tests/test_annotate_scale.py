@@ -5,10 +5,11 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 import pytest
+from small_objects import small_block
 
 from selfpose.annotate.boxes import projected_box
 from selfpose.annotate.icp import local_icp
-from selfpose.annotate.initial_pose import segment_by_model
+from selfpose.annotate.initial_pose import segment_by_model, support_band_m
 from selfpose.annotate.modelset import PreparedModel
 from selfpose.annotate.scale import depth_sigma_m, resolve_lengths
 from selfpose.camera import camera_rays
@@ -23,7 +24,7 @@ from selfpose.config import (
 )
 from selfpose.errors import InputError
 from selfpose.geometry import axis_angle_to_matrix, make_transform, perturb_pose
-from selfpose.io.models import ObjectModel, surface_points
+from selfpose.io.models import surface_points
 from selfpose.metrics import add
 from selfpose.sim.noise import axial_sigma
 
@@ -91,14 +92,8 @@ def test_a_length_given_twice_is_an_error_naming_the_key():
 
 
 def _small_object() -> PreparedModel:
-    """An asymmetric 8 x 5 x 3 cm block with a 3 cm bump on one end (metres, object frame)."""
-    body = o3d.geometry.TriangleMesh.create_box(0.08, 0.05, 0.03).translate((-0.04, -0.025, -0.015))
-    bump = o3d.geometry.TriangleMesh.create_box(0.03, 0.03, 0.03).translate((0.01, -0.025, 0.015))
-    mesh = body + bump
-    mesh.compute_vertex_normals()
-    v, f = np.asarray(mesh.vertices), np.asarray(mesh.triangles, np.int32)
-    diameter = float(np.max(np.linalg.norm(v[:, None] - v[None], axis=-1)))
-    model = ObjectModel(1, v, f, np.full((len(v), 3), 0.5), np.asarray(mesh.vertex_normals), diameter)
+    """The asymmetric 8 x 5 x 3 cm block with a bump (tests/small_objects.py), prepared."""
+    model = small_block()
     pts, nrm = surface_points(model, 8000, 0)
     return PreparedModel(model, pts, nrm)
 
@@ -121,9 +116,9 @@ def _render(model: PreparedModel, T_cam_obj, K, width: int, height: int, rng) ->
 
 
 def _icp_from_perturbed(cfg: AnnotateConfig, n: int = 6) -> list[tuple[str, float]]:
-    """(reject reason, ADD metres) of local ICP (stage 3's segmentation, then stage 5) from
-    ``n`` initial poses 15 deg / 2 cm off, on a 320 x 240 Kinect-like frame (f = 525 px) of
-    the small object 0.5 m away on a table."""
+    """(reject reason, ADD metres) of local ICP (stage 3's segmentation, its support plane
+    removed as ``cfg`` says, then stage 5) from ``n`` initial poses 15 deg / 2 cm off, on a
+    320 x 240 Kinect-like frame (f = 525 px) of the small object 0.5 m away on a table."""
     model = _small_object()
     K = np.array([[525.0, 0, 159.5], [0, 525.0, 119.5], [0, 0, 1]])
     T_gt = make_transform(axis_angle_to_matrix([2.2, 0.3, 0.2]), [0.01, -0.01, 0.5])
@@ -134,20 +129,30 @@ def _icp_from_perturbed(cfg: AnnotateConfig, n: int = 6) -> list[tuple[str, floa
     for _ in range(n):
         T0 = perturb_pose(T_gt, rng, 15.0, 0.02)
         box = projected_box(model, T0, K, 320, 240, ocfg.box_margin_px)
-        mask = segment_by_model(depth, K, model, T0, box, ocfg.seg_distance_m)
+        mask = segment_by_model(depth, K, model, T0, box, ocfg.seg_distance_m, support_band_m(cfg, 0.5))
         T, _, reason = local_icp(depth, K, mask, model, T0, ocfg)
         out.append((reason, add(T, T_gt, model.eval_points)))
     return out
 
 
-def test_local_icp_on_a_small_object_passes_with_derived_lengths_and_fails_with_the_robots():
-    derived = _icp_from_perturbed(AnnotateConfig(icp_model_points=8000))
-    passed = [a for reason, a in derived if reason == ""]
-    # measured: 4 of 6 pass (ADD 0.11-0.22 mm); the others end at fitness 0.50 and 0.38 (table
-    # points inside the segmentation distance), one of them 2 cm off: the gate holds it back
-    assert len(passed) >= 4, derived
-    assert max(passed) < 0.004, derived
-    robot = resolve_lengths(AnnotateConfig(icp_model_points=8000), ROBOT_DIAMETER_M, ROBOT_RANGE_M, ROBOT_FOCAL_PX)
-    old = _icp_from_perturbed(robot)  # the former absolute values, sized for the robot
-    # measured: 5 of 6 fail the fitness gate (0.43-0.49), the one that passes is 5.7 mm off
+def test_local_icp_on_a_small_object_on_a_table_passes_once_the_table_is_removed():
+    # the initial poses are 2 cm off: local ICP's first scale must reach that far
+    # (icp_capture_m), whatever the object's size
+    derived = _icp_from_perturbed(AnnotateConfig(icp_model_points=8000, icp_capture_m=0.02))
+    # measured: 6 of 6 pass, ADD 0.08-0.22 mm
+    assert all(reason == "" for reason, _ in derived), derived
+    assert max(a for _, a in derived) < 0.001, derived
+    # without the support plane removed the segmentation takes in the table around the block's base:
+    # measured, one view is rejected (fitness 0.50) and one passes 6.9 mm off
+    kept = _icp_from_perturbed(AnnotateConfig(icp_model_points=8000, icp_capture_m=0.02, support_plane_sigmas=None))
+    assert not all(reason == "" and a < 0.001 for reason, a in kept), kept
+    # without the capture range the view that starts 2 cm off ends 2 cm off (fitness 0.38, rejected)
+    near = _icp_from_perturbed(AnnotateConfig(icp_model_points=8000))
+    assert sum(reason == "" for reason, _ in near) == 5, near
+    # the former code: the robot's absolute values, the table kept. Measured: 5 of 6 fail the
+    # fitness gate (0.43-0.49), the one that passes is 5.7 mm off. (With the table removed the
+    # robot's lengths pass 6 of 6 at 0.17-0.48 mm, the block's own at 0.08-0.22 mm.)
+    robot = resolve_lengths(AnnotateConfig(icp_model_points=8000, support_plane_sigmas=None), ROBOT_DIAMETER_M,
+                            ROBOT_RANGE_M, ROBOT_FOCAL_PX)
+    old = _icp_from_perturbed(robot)
     assert sum(reason == "" for reason, _ in old) <= 1, old

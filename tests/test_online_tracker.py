@@ -7,14 +7,25 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from small_objects import small_block
 
+from selfpose.annotate.scale import depth_sigma_m, resolve_online
 from selfpose.camera import Intrinsics
-from selfpose.config import NoiseConfig, OnlineConfig, RegistrationConfig
+from selfpose.config import (
+    ROBOT_DIAMETER_M,
+    ROBOT_FOCAL_PX,
+    ROBOT_RANGE_M,
+    NoiseConfig,
+    OnlineConfig,
+    RegistrationConfig,
+    config_from_dict,
+)
+from selfpose.errors import InputError
 from selfpose.geometry import invert_transform, look_at, make_transform
 from selfpose.io.models import ObjectModel, load_model
 from selfpose.metrics import add
 from selfpose.online.registration import RegistrationEstimator
-from selfpose.online.tracker import FrameEstimator, Tracker, depth_check
+from selfpose.online.tracker import FrameEstimator, Tracker, depth_check, model_spacing_m
 from selfpose.render import SceneRenderer
 from selfpose.sim.noise import apply_depth_noise
 
@@ -111,3 +122,61 @@ def test_lost_without_an_estimator_and_depth_check_rejects_a_wrong_pose(robot: O
     bad = depth_check(tracker.geometry, shifted, depth, INTR.K, 0.02, 1)
     assert good.agreement > 0.9 and bad.agreement < 0.3
     assert good.model_px > 500
+
+
+def test_the_robot_resolves_to_the_former_tracker_values_and_a_length_is_given_once() -> None:
+    c = resolve_online(OnlineConfig(), ROBOT_DIAMETER_M, ROBOT_RANGE_M, ROBOT_FOCAL_PX)
+    assert (c.model_spacing_m, c.crop_margin_m, c.icp_distances_m, c.agree_tol_m, c.max_rmse_m, c.min_visible_px) == (
+        0.012, 0.02, (0.04, 0.015), 0.02, 0.012, 300)
+    assert (c.registration.voxel_m, c.registration.plane_distance_m) == (0.02, 0.012)
+    assert model_spacing_m(OnlineConfig(), ROBOT_DIAMETER_M) == 0.012
+    assert resolve_online(c, 0.05, 0.5, 525.0) == c  # resolved once: absolute values stay
+    small = resolve_online(OnlineConfig(), 0.05, 0.5, 525.0)  # noise floor: sized as 110 sigmas (0.134 m)
+    assert small.icp_distances_m[0] == pytest.approx(0.04 / ROBOT_DIAMETER_M * 110 * depth_sigma_m(0.5, NoiseConfig()))
+    with pytest.raises(InputError, match="agree_tol and agree_tol_m both set"):
+        config_from_dict({"online": {"agree_tol": 0.05, "agree_tol_m": 0.01}})
+    with pytest.raises(InputError, match="voxel and voxel_m both set"):
+        config_from_dict({"online": {"registration": {"voxel": 0.05, "voxel_m": 0.01}}})
+
+
+K_SMALL = Intrinsics.from_fov(320, 240, 525.0)  # Kinect-like
+T_WORLD_BLOCK = make_transform(np.eye(3), [0.0, 0.0, 0.015])  # the 3 cm high block on a table z = 0
+
+
+def _small_block_frames(model: ObjectModel, n: int, seed: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """(rgb, noisy depth m, T_cam_obj) of the block on a table, the camera walking an arc 0.5 m away."""
+    r = SceneRenderer()
+    r.add_posed_mesh(model.vertices, model.faces, T_WORLD_BLOCK)
+    r.add_mesh(np.array([[-2, -2, 0], [2, -2, 0], [2, 2, 0], [-2, 2, 0]], float), np.array([[0, 1, 2], [0, 2, 3]]))
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        az = 0.5 + 0.02 * i
+        T_wc = look_at([0.35 * np.cos(az), 0.35 * np.sin(az), 0.35], [0.0, 0.0, 0.015])
+        res = r.render(K_SMALL.K, K_SMALL.width, K_SMALL.height, T_wc)
+        depth = apply_depth_noise(res.depth, np.ones_like(res.depth), np.full(res.depth.shape, 0.5), NoiseConfig(), rng)
+        out.append((np.zeros((*depth.shape, 3), np.uint8), depth, invert_transform(T_wc) @ T_WORLD_BLOCK))
+    return out
+
+
+def test_a_small_object_on_a_table_is_tracked_with_its_own_lengths_not_the_robots() -> None:
+    block = small_block(7)
+    frames = _small_block_frames(block, 6, seed=1)
+    pts = block.sample_points(300)
+    start = make_transform(np.eye(3), [0.004, -0.003, 0.003])  # 6 mm off
+
+    def errors(cfg: OnlineConfig) -> list[float]:
+        tracker = Tracker(block, None, cfg)
+        tracker._T = frames[0][2] @ start
+        out = []
+        for rgb, depth, T_gt in frames[1:]:
+            step = tracker.step(rgb, depth, K_SMALL.K)
+            assert step.quality == "tracked", step.reason
+            out.append(add(step.T_cam_obj, T_gt, pts))
+        return out
+
+    # measured: 0.11-0.17 mm with the block's own lengths (ICP 1.7 / 0.6 cm at 0.5 m, noise-floored)
+    assert max(errors(FAST)) < 0.001
+    # the robot's 4 / 1.5 cm and 2 cm margin take in the table: measured 2.1-7.5 mm off, and accepted
+    robot = resolve_online(FAST, ROBOT_DIAMETER_M, ROBOT_RANGE_M, ROBOT_FOCAL_PX)
+    assert max(errors(robot)) > 0.002

@@ -3,15 +3,16 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from selfpose.config import DetectorConfig, named_config
 from selfpose.metrics import box_iou
 from selfpose.pose.checkpoint import detector_from_checkpoint, load_checkpoint
 from selfpose.pose.data import build_detection_items
-from selfpose.pose.detector import average_precision, detector_targets
-from selfpose.pose.toydata import render_toy_frames
-from selfpose.pose.train import evaluate_detector, train_detector
+from selfpose.pose.detector import average_precision, detector_targets, input_scale_for
+from selfpose.pose.toydata import render_toy_frames, toy_object_model
+from selfpose.pose.train import evaluate_detector, sized_detector_config, train_detector
 
 torch.set_num_threads(1)
 
@@ -46,3 +47,29 @@ def test_detector_finds_the_object_in_held_out_frames(tmp_path):
 
     dets = decode_detections(det(prepare_images([test[0].rgb])), cfg, [1], 1.0)[0]
     assert dets and dets[0].obj_id == 1 and box_iou(dets[0].bbox, test[0].instances[0].box) > 0.5
+
+
+def test_input_scale_follows_the_object_size_in_pixels():
+    cfg = DetectorConfig()  # input_scale 0.5, strides (8, 16), 2 strides across at least
+    assert input_scale_for(cfg, 49.5) == 0.5  # the robot in the tiny 160 x 144 stages: as before
+    assert input_scale_for(cfg, 20.0) == pytest.approx(0.8)  # 16 px in the net
+    assert input_scale_for(cfg, 8.0) == 1.0 and input_scale_for(cfg, None) == 0.5
+    assert input_scale_for(DetectorConfig(min_object_strides=None), 8.0) == 0.5
+
+
+def test_detector_finds_a_small_object_about_20_px_across(tmp_path):
+    # the toy object at 1/5 scale (0.12 m) 0.55-0.75 m away: boxes 17.5 px (median longer side); at the
+    # default input_scale 0.5 it is ~9 px in the net, about one stride-8 cell, and measured AP50 0.57
+    # (1.0 at input_scale 1.0)
+    small = toy_object_model(scale=0.2)
+    train, _ = render_toy_frames(48, seed=21, width=128, height=112, model=small, distance_m=(0.55, 0.75))
+    test, _ = render_toy_frames(12, seed=99, width=128, height=112, model=small, distance_m=(0.55, 0.75))
+    base = DetectorConfig(widths=(8, 16, 24, 32), epochs=20, batch_size=8, lr=5e-3)
+    cfg = sized_detector_config(base, train, [1])
+    assert 0.9 < cfg.input_scale < 1.0
+    tr, te = build_detection_items(train, [1], cfg.input_scale), build_detection_items(test, [1], cfg.input_scale)
+    det = detector_from_checkpoint(load_checkpoint(
+        train_detector(tr, te, [1], cfg, named_config("tiny").pose.train, tmp_path / "det.pt"), "selfpose-detector-v1"))
+    assert det.cfg.input_scale == cfg.input_scale  # inference resizes as training did
+    m = evaluate_detector(det, te)
+    assert m["ap50"] >= 0.9, m

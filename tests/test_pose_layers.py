@@ -363,3 +363,22 @@ def test_nearest_model_point_is_the_brute_force_nearest_and_follows_the_model_bu
     assert torch.equal(other.nearest_model_point(p, oi), torch.cdist(p, ref.model_xyz[oi]).argmin(-1))
     p[1, 5] = float("nan")  # searched at the origin: a valid index
     assert int(ref.nearest_model_point(p, oi)[1, 5]) == int(ref.model_xyz[1].norm(dim=-1).argmin())
+
+
+def test_refiner_perturbations_are_sized_to_each_objects_diameter():
+    from selfpose.config import ROBOT_DIAMETER_M, TrainConfig, config_from_dict
+    from selfpose.errors import InputError
+    from selfpose.pose.train import refine_perturbations_m
+
+    sigma = refine_perturbations_m(TrainConfig(), [ROBOT_DIAMETER_M, 0.05])
+    assert sigma.tolist() == [0.008, pytest.approx(0.008 * 0.05 / ROBOT_DIAMETER_M, abs=1e-9)]  # robot: its former 8 mm
+    assert refine_perturbations_m(TrainConfig(refine_perturb_m=0.01), [ROBOT_DIAMETER_M, 0.05]).tolist() == [0.01, 0.01]
+    with pytest.raises(InputError, match="refine_perturb and refine_perturb_m both set"):
+        config_from_dict({"pose": {"train": {"refine_perturb": 0.01, "refine_perturb_m": 0.01}}})
+    # one batch of robot and 5 cm crops (obj_index 0, 1): each gets its own spread, as _refine_step draws it
+    obj_index = torch.arange(1000) % 2
+    T = torch.eye(4, dtype=torch.float64).repeat(1000, 1, 1)
+    P = perturb_poses(T, 0.0, sigma[obj_index], generator=torch.Generator().manual_seed(0))
+    dt = P[:, :3, 3]
+    assert abs(float(dt[obj_index == 0].std()) - 0.008) < 0.0008
+    assert abs(float(dt[obj_index == 1].std()) - 0.0005) < 0.00005  # 1 % of 5 cm, not the robot's 8 mm

@@ -5,7 +5,10 @@
 Without a predicted mask, the object mask is derived from the model at the initial pose and
 the observed depth: the pixels inside the object's box whose back-projected depth point lies
 within ``seg_distance_m`` of the posed model surface (the object's own lengths,
-:mod:`selfpose.annotate.scale`).
+:mod:`selfpose.annotate.scale`), less the points of the surface it stands on: the dominant
+plane of the depth around the object (RANSAC, a band of ``support_plane_sigmas`` depth-noise
+sigmas), when that plane is wider than the object. A small object's segmentation distance
+otherwise takes in the table around its base, and ICP then fits the table.
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ from selfpose.annotate.modelset import PreparedModel
 from selfpose.annotate.protocols import Detection, PosePredictor
 from selfpose.annotate.records import StageRecord
 from selfpose.annotate.registration import ordered_map
-from selfpose.annotate.scale import focal_px, resolve_by_object, resolve_lengths
+from selfpose.annotate.scale import depth_sigma_m, focal_px, resolve_by_object, resolve_lengths
 from selfpose.camera import backproject_depth
 from selfpose.config import AnnotateConfig
 from selfpose.errors import InputError
@@ -37,6 +40,74 @@ from selfpose.metrics import box_iou
 MIN_RANGE_M = 0.05  # a predicted pose nearer than this (or behind the camera) is sized as at this depth
 
 
+PLANE_REGION_GROWTH = 0.5  # the support plane is fitted in the box grown by this share of its size per side
+PLANE_MIN_EXTENT = 1.5  # a plane wider than this many object diameters is a support, not a face of the object
+PLANE_ITERATIONS = 200  # RANSAC hypotheses
+PLANE_SAMPLE_POINTS = 4000  # hypotheses are scored on at most this many points (seeded subsample)
+
+
+def _box_roi(shape: tuple[int, ...], box: list[float], grow: float = 0.0) -> NDArray[np.bool_]:
+    """(H, W) bool: the pixels of ``box`` ([x, y, w, h]) grown by ``grow`` x its size per side."""
+    x0, y0, w, h = (int(round(v)) for v in box)
+    gx, gy = int(round(grow * w)), int(round(grow * h))
+    x0, y0, x1, y1 = x0 - gx, y0 - gy, x0 + w + gx, y0 + h + gy
+    roi = np.zeros(shape[:2], dtype=bool)
+    roi[max(y0, 0) : max(y1, 0), max(x0, 0) : max(x1, 0)] = True
+    return roi
+
+
+def dominant_plane(points: NDArray[np.float64], distance_m: float, seed: int = 0,
+                   iterations: int = PLANE_ITERATIONS) -> NDArray[np.bool_]:
+    """(N,) bool inliers of the plane with most of the (N, 3) ``points`` (metres) within
+    ``distance_m``: RANSAC over 3-point hypotheses scored on a seeded subsample, then the
+    plane refitted (least squares) to its inliers. Seeded numpy, so deterministic on the
+    annotation's worker threads (Open3D's ``segment_plane`` draws from one global generator)."""
+    n = len(points)
+    if n < 3:
+        return np.zeros(n, dtype=bool)
+    rng = np.random.default_rng(seed)
+    sample = points[rng.choice(n, PLANE_SAMPLE_POINTS, replace=False)] if n > PLANE_SAMPLE_POINTS else points
+    tri = sample[rng.integers(0, len(sample), (iterations, 3))]
+    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    norm = np.linalg.norm(normals, axis=1)
+    ok = norm > 1e-12
+    if not ok.any():
+        return np.zeros(n, dtype=bool)
+    normals, tri = normals[ok] / norm[ok, None], tri[ok]
+    offsets = -np.einsum("hd,hd->h", normals, tri[:, 0])
+    scores = (np.abs(sample @ normals.T + offsets) < distance_m).sum(0)
+    best = int(np.argmax(scores))
+    inl = np.abs(points @ normals[best] + offsets[best]) < distance_m
+    if inl.sum() >= 3:  # refit: the plane through the inliers' centroid, normal = least-variance axis
+        c = points[inl].mean(0)
+        normal = np.linalg.svd(points[inl] - c, full_matrices=False)[2][-1]
+        inl = np.abs((points - c) @ normal) < distance_m
+    return inl
+
+
+def support_plane_pixels(depth: NDArray[np.float32], K: NDArray[np.float64], box: list[float],
+                         distance_m: float, diameter_m: float) -> NDArray[np.bool_]:
+    """(H, W) bool: the pixels on the surface the object stands on. The dominant plane of the
+    depth points in ``box`` ([x, y, w, h]) grown by :data:`PLANE_REGION_GROWTH` per side
+    (:func:`dominant_plane`, inlier band ``distance_m``), kept only when its inliers span more
+    than :data:`PLANE_MIN_EXTENT` x ``diameter_m`` (a face of the object cannot); none else."""
+    pts, pix = backproject_depth(depth, K, _box_roi(depth.shape, box, PLANE_REGION_GROWTH))
+    out = np.zeros(depth.shape, dtype=bool)
+    inl = dominant_plane(pts, distance_m)
+    if inl.sum() < 3 or np.linalg.norm(pts[inl].max(0) - pts[inl].min(0)) <= PLANE_MIN_EXTENT * diameter_m:
+        return out
+    out[pix[inl, 0], pix[inl, 1]] = True
+    return out
+
+
+def support_band_m(cfg: AnnotateConfig, range_m: float) -> float | None:
+    """The support plane's inlier band (metres) at depth ``range_m``: ``support_plane_sigmas``
+    x the depth noise sigma there (None when the config keeps the plane)."""
+    if cfg.support_plane_sigmas is None:
+        return None
+    return cfg.support_plane_sigmas * depth_sigma_m(max(range_m, MIN_RANGE_M), cfg.depth_noise)
+
+
 def segment_by_model(
     depth: NDArray[np.float32],
     K: NDArray[np.float64],
@@ -44,15 +115,18 @@ def segment_by_model(
     T_cam_obj: NDArray[np.float64],
     box: list[float] | None,
     distance_m: float,
+    plane_distance_m: float | None = None,
 ) -> NDArray[np.bool_]:
     """(H, W) bool mask: valid-depth pixels inside ``box`` ([x, y, w, h]) whose 3D point lies
-    within ``distance_m`` of the model surface placed at ``T_cam_obj``."""
+    within ``distance_m`` of the model surface placed at ``T_cam_obj``; with
+    ``plane_distance_m`` (metres), less the pixels of the support plane around the object
+    (:func:`support_plane_pixels` with that inlier band)."""
     mask = np.zeros(depth.shape, dtype=bool)
     if box is None or box[2] <= 0 or box[3] <= 0:
         return mask
-    x0, y0, w, h = (int(round(v)) for v in box)
-    roi = np.zeros(depth.shape, dtype=bool)
-    roi[max(y0, 0) : y0 + h, max(x0, 0) : x0 + w] = True
+    roi = _box_roi(depth.shape, box)
+    if plane_distance_m is not None:
+        roi &= ~support_plane_pixels(depth, K, box, plane_distance_m, model.model.diameter_m)
     pts, pix = backproject_depth(depth, K, roi)
     if len(pts) == 0:
         return mask
@@ -118,7 +192,8 @@ def run_initial_pose(
                 proj = projected_box(model, T, f.K, r["width"], r["height"], ocfg.box_margin_px)
                 box = _best_box(dets, oid, proj)
             if mask is None:
-                mask = segment_by_model(f.depth, f.K, model, T, box, ocfg.seg_distance_m)
+                mask = segment_by_model(f.depth, f.K, model, T, box, ocfg.seg_distance_m,
+                                        support_band_m(cfg, float(T[2, 3])))
             mask = np.asarray(mask, dtype=bool)
             out.append({
                 "scene_id": r["scene_id"], "frame_id": fid, "inst_id": k, "obj_id": oid,

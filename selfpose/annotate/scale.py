@@ -16,6 +16,11 @@ stages read (``cfg.icp_thresholds_m``, ``cfg.min_mask_px``).
   ``round(p x s^2)`` for an area, with ``s = focal_px x diameter / range`` the object's image
   size; the defaults give the former 12 / 150 / 50 px on the robot at 2.05 m with f = 252 px.
 - Absolute values are kept as given.
+
+The online tracker's lengths (:class:`~selfpose.config.OnlineConfig`, its registration
+fall-back included) resolve the same way (:func:`resolve_online`), at the object's range in
+each frame; the refiner's training perturbation is relative to the diameter alone
+(:func:`diameter_length_m`).
 """
 
 from __future__ import annotations
@@ -26,10 +31,17 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from selfpose.config import SCALED_FIELDS, AnnotateConfig, NoiseConfig
+from selfpose.config import (
+    ONLINE_SCALED,
+    REGISTRATION_SCALED,
+    SCALED_FIELDS,
+    AnnotateConfig,
+    NoiseConfig,
+    OnlineConfig,
+)
 
 PIXEL_LENGTHS = frozenset({"box_margin"})
-PIXEL_AREAS = frozenset({"min_mask_area", "min_visib_area"})
+PIXEL_AREAS = frozenset({"min_mask_area", "min_visib_area", "min_visible_area"})
 
 
 def depth_sigma_m(range_m: float, noise: NoiseConfig) -> float:
@@ -38,7 +50,7 @@ def depth_sigma_m(range_m: float, noise: NoiseConfig) -> float:
     return float(noise.axial_base_m + noise.axial_quadratic * (range_m - 0.4) ** 2)
 
 
-def length_scale_m(cfg: AnnotateConfig, diameter_m: float, range_m: float) -> float:
+def length_scale_m(cfg: AnnotateConfig | OnlineConfig, diameter_m: float, range_m: float) -> float:
     """The length (metres) relative lengths are multiplied by: ``max(diameter_m,
     cfg.noise_diameter_sigmas x sigma_z(range_m))``."""
     _check(diameter_m, range_m, 1.0)
@@ -69,12 +81,21 @@ def resolve_lengths(cfg: AnnotateConfig, diameter_m: float, range_m: float, foca
     camera's focal length (pixels). ValueError unless all three are finite and > 0. A config
     resolved already comes back unchanged (its absolute values are kept)."""
     _check(diameter_m, range_m, focal_px)
-    scale_m = length_scale_m(cfg, diameter_m, range_m)
-    image_px = focal_px * diameter_m / range_m
+    update = _absolute(cfg, SCALED_FIELDS, length_scale_m(cfg, diameter_m, range_m), focal_px * diameter_m / range_m)
+    thr = update.get("icp_thresholds_m", cfg.icp_thresholds_m)
+    if cfg.icp_capture_m is not None and thr[0] < cfg.icp_capture_m:  # the first scale covers the initial error
+        update["icp_thresholds_m"] = (cfg.icp_capture_m, *thr[1:])
+    return cfg.model_copy(update=update)
+
+
+def _absolute(cfg: Any, pairs: tuple[tuple[str, str], ...], scale_m: float, image_px: float) -> dict[str, Any]:
+    """The update that sets each (relative, absolute) field pair of ``cfg`` in its absolute
+    form: lengths x ``scale_m`` (metres), pixel lengths x ``image_px``, pixel areas x its square;
+    an absolute value given is kept; the relative form becomes None."""
     update: dict[str, Any] = {}
-    for rel, absolute in SCALED_FIELDS:
+    for rel, absolute in pairs:
         value = getattr(cfg, rel)
-        if getattr(cfg, absolute) is not None or (value is None and getattr(cfg, absolute) is None):
+        if getattr(cfg, absolute) is not None or value is None:
             update[rel] = None
             continue
         if rel in PIXEL_LENGTHS:
@@ -84,7 +105,31 @@ def resolve_lengths(cfg: AnnotateConfig, diameter_m: float, range_m: float, foca
         else:
             update[absolute] = _times(value, scale_m)
         update[rel] = None
-    return cfg.model_copy(update=update)
+    return update
+
+
+def resolve_online(cfg: OnlineConfig, diameter_m: float, range_m: float, focal_px: float) -> OnlineConfig:
+    """:func:`resolve_lengths` for the online tracker: ``cfg`` with every length of
+    :data:`~selfpose.config.ONLINE_SCALED` and of its registration
+    (:data:`~selfpose.config.REGISTRATION_SCALED`) in metres / pixels for an object of
+    ``diameter_m`` at ``range_m`` (metres) seen with ``focal_px``; ValueError unless all three
+    are finite and > 0. The robot's defaults give its former values (0.04 / 0.015 m ICP
+    distances, 300 px at 2.05 m with f = 252 px)."""
+    _check(diameter_m, range_m, focal_px)
+    scale_m, image_px = length_scale_m(cfg, diameter_m, range_m), focal_px * diameter_m / range_m
+    reg = cfg.registration.model_copy(update=_absolute(cfg.registration, REGISTRATION_SCALED, scale_m, image_px))
+    return cfg.model_copy(update={**_absolute(cfg, ONLINE_SCALED, scale_m, image_px), "registration": reg})
+
+
+def diameter_length_m(relative: float | None, absolute_m: float | None, diameter_m: float) -> float:
+    """A length given once, for an object of ``diameter_m`` metres: ``absolute_m`` when set,
+    else ``relative`` x the diameter (metres, rounded to 1 nm, so the robot's former values
+    come back exactly). ValueError when neither is set."""
+    if absolute_m is not None:
+        return float(absolute_m)
+    if relative is None:
+        raise ValueError("a length needs its relative or its absolute form")
+    return _times(relative, diameter_m)
 
 
 def object_range_m(T_cam_obj: Iterable[NDArray[np.float64]]) -> float:

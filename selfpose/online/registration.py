@@ -4,6 +4,9 @@ model against the frame's depth cloud, then point-to-plane ICP.
 It needs no training, so it serves as the fall-back per-frame estimator of the online
 tracker (:class:`selfpose.online.tracker.FrameEstimator`) when no trained 6DPoseCNN is
 available. Geometry only: it cannot tell apart poses related by a model symmetry.
+
+Lengths are each model's own (:func:`selfpose.annotate.scale.resolve_online`): before a
+pose is known, at the frame's median depth; ICP and its checks at the found pose's depth.
 """
 
 from __future__ import annotations
@@ -18,7 +21,15 @@ from numpy.typing import NDArray
 from selfpose.camera import backproject_depth
 from selfpose.config import OnlineConfig
 from selfpose.io.models import ObjectModel
-from selfpose.online.tracker import ModelGeometry, depth_check, frame_points_near, icp_refine
+from selfpose.online.tracker import (
+    MIN_RANGE_M,
+    ModelGeometry,
+    depth_check,
+    frame_points_near,
+    icp_refine,
+    model_spacing_m,
+    sized_for,
+)
 
 _REG = o3d.pipelines.registration
 
@@ -42,16 +53,32 @@ class RegistrationEstimator:
 
     def __init__(self, models: Sequence[ObjectModel], config: OnlineConfig | None = None) -> None:
         self.config = config or OnlineConfig()
-        r = self.config.registration
-        self._geoms = {m.obj_id: ModelGeometry.from_model(m, self.config.model_spacing_m) for m in models}
-        self._model_feats = {}
-        for oid, g in self._geoms.items():
-            down = g.cloud.voxel_down_sample(r.voxel_m)
-            down.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.5 * r.voxel_m, max_nn=30))
-            self._model_feats[oid] = (down, _fpfh(down, r.voxel_m))
+        self._geoms = {m.obj_id: ModelGeometry.from_model(m, model_spacing_m(self.config, m.diameter_m))
+                       for m in models}
+        self._model_feats: dict[tuple[int, float], tuple[o3d.geometry.PointCloud, _REG.Feature]] = {}
 
-    def _scene_cloud(self, depth_m: NDArray[np.float32], K: NDArray[np.float64]) -> o3d.geometry.PointCloud:
-        r = self.config.registration
+    def _model_features(self, oid: int, voxel_m: float) -> tuple[o3d.geometry.PointCloud, _REG.Feature]:
+        """Model ``oid``'s cloud downsampled by ``voxel_m`` with normals, and its FPFH (cached)."""
+        key = (oid, voxel_m)
+        if key not in self._model_feats:
+            down = self._geoms[oid].cloud.voxel_down_sample(voxel_m)
+            down.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.5 * voxel_m, max_nn=30))
+            self._model_feats[key] = (down, _fpfh(down, voxel_m))
+        return self._model_feats[key]
+
+    def _sized(self, oid: int, depth_m: NDArray[np.float32], K: NDArray[np.float64]) -> OnlineConfig:
+        """The config resolved for model ``oid`` at the frame's median valid depth (within
+        ``registration.max_range_m``): its range before a pose is known."""
+        z = depth_m[(depth_m > 0) & (depth_m < self.config.registration.max_range_m)]
+        T = np.eye(4)
+        T[2, 3] = float(np.median(z)) if z.size else MIN_RANGE_M
+        return sized_for(self.config, self._geoms[oid].diameter_m, T, K)
+
+    def _scene_cloud(self, depth_m: NDArray[np.float32], K: NDArray[np.float64],
+                     c: OnlineConfig) -> o3d.geometry.PointCloud:
+        """The frame's depth points (camera frame), downsampled, less the dominant plane, with
+        normals: lengths of ``c`` (resolved for one model)."""
+        r = c.registration
         d = np.where(depth_m < r.max_range_m, depth_m, 0).astype(np.float32)
         pts, _ = backproject_depth(d, K)
         pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(r.voxel_m)
@@ -69,16 +96,21 @@ class RegistrationEstimator:
         """Poses of each model in one frame (at most one instance per model).
 
         rgb is unused (geometry only); depth (H, W) float32 metres; K (3, 3)."""
-        r, c = self.config.registration, self.config
         K = np.asarray(K, dtype=np.float64)
         depth_m = np.asarray(depth_m, dtype=np.float32)
-        scene = self._scene_cloud(depth_m, K)
-        if len(scene.points) < 30:
-            return []
-        scene_feat = _fpfh(scene, r.voxel_m)
+        scenes: dict[tuple[float, float], tuple[o3d.geometry.PointCloud, _REG.Feature]] = {}
         out = []
         for oid, geom in self._geoms.items():
-            model_down, model_feat = self._model_feats[oid]
+            c = self._sized(oid, depth_m, K)
+            r = c.registration
+            key = (r.voxel_m, r.plane_distance_m)
+            if key not in scenes:
+                cloud = self._scene_cloud(depth_m, K, c)
+                scenes[key] = (cloud, _fpfh(cloud, r.voxel_m))
+            scene, scene_feat = scenes[key]
+            if len(scene.points) < 30:
+                continue
+            model_down, model_feat = self._model_features(oid, r.voxel_m)
             best: tuple[float, NDArray[np.float64]] | None = None
             for attempt in range(r.attempts):
                 o3d.utility.random.seed(r.seed + attempt)
@@ -91,7 +123,8 @@ class RegistrationEstimator:
                 )
                 T = np.asarray(res.transformation, dtype=np.float64)
                 T = self._refine_geom(geom, depth_m, K, T)
-                score = depth_check(geom, T, depth_m, K, c.agree_tol_m, c.roi_stride).visible_fraction
+                ct = sized_for(self.config, geom.diameter_m, T, K)
+                score = depth_check(geom, T, depth_m, K, ct.agree_tol_m, ct.roi_stride).visible_fraction
                 if best is None or score > best[0]:
                     best = (score, T)
             assert best is not None
@@ -100,7 +133,7 @@ class RegistrationEstimator:
         return out
 
     def _refine_geom(self, geom: ModelGeometry, depth_m, K, T_cam_obj: NDArray[np.float64]) -> NDArray[np.float64]:
-        c = self.config
+        c = sized_for(self.config, geom.diameter_m, T_cam_obj, K)
         pts = frame_points_near(geom, T_cam_obj, depth_m, K, c.crop_margin_m, c.roi_stride, c.max_source_points)
         return icp_refine(geom, pts, T_cam_obj, c.icp_distances_m, c.icp_iterations).T_cam_obj
 

@@ -10,6 +10,10 @@ with ICP and check it the same way.
 
 Frames: ``T_cam_obj`` (4, 4) float64 maps object points (metres) into the OpenCV
 camera frame; depth images are (H, W) float32 metres (0 = missing), K is (3, 3).
+
+The tracker's distances and pixel minimums are sized for its object at the range of the pose
+being checked (:func:`selfpose.annotate.scale.resolve_online`, docs/architecture.md §8); the
+model's target spacing for its diameter once.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ import numpy as np
 import open3d as o3d
 from numpy.typing import ArrayLike, NDArray
 
+from selfpose.annotate.scale import diameter_length_m, resolve_online
 from selfpose.config import OnlineConfig
 from selfpose.geometry import invert_transform, transform_points
 from selfpose.io.models import ObjectModel
@@ -31,6 +36,20 @@ Quality = Literal["tracked", "redetected", "lost"]
 QUALITIES: tuple[Quality, ...] = ("tracked", "redetected", "lost")
 
 _REG = o3d.pipelines.registration
+MIN_RANGE_M = 0.05  # a pose nearer than this (or behind the camera) is sized as at this depth
+
+
+def sized_for(cfg: OnlineConfig, diameter_m: float, T_cam_obj: ArrayLike, K: ArrayLike) -> OnlineConfig:
+    """``cfg`` resolved (metres, pixels) for an object of ``diameter_m`` at the depth of
+    ``T_cam_obj`` (4, 4; at least :data:`MIN_RANGE_M`) seen through ``K`` (3, 3)."""
+    z = float(np.asarray(T_cam_obj, dtype=np.float64)[2, 3])
+    return resolve_online(cfg, diameter_m, max(z, MIN_RANGE_M) if np.isfinite(z) else MIN_RANGE_M,
+                          float(np.asarray(K, dtype=np.float64)[0, 0]))
+
+
+def model_spacing_m(cfg: OnlineConfig, diameter_m: float) -> float:
+    """The ICP target's point spacing (metres) for an object of ``diameter_m``."""
+    return diameter_length_m(cfg.model_spacing, cfg.model_spacing_m, diameter_m)
 
 
 @runtime_checkable
@@ -323,7 +342,7 @@ class Tracker:
     refine_with_estimator: bool = False
 
     def __post_init__(self) -> None:
-        self.geometry = ModelGeometry.from_model(self.model, self.config.model_spacing_m)
+        self.geometry = ModelGeometry.from_model(self.model, model_spacing_m(self.config, self.model.diameter_m))
         self._T: NDArray[np.float64] | None = None
         self._T_before: NDArray[np.float64] | None = None  # pose two frames back, if tracked
         self._cam_prev: NDArray[np.float64] | None = None  # last frame's device T_world_cam
@@ -358,8 +377,8 @@ class Tracker:
         self._T_before = self._T if T is not None else None
         self._T = T
 
-    def _verify(self, depth_m, K, T, levels: Sequence[float]) -> tuple[IcpResult, DepthCheck, str]:
-        c = self.config
+    def _verify(self, depth_m, K, T, c: OnlineConfig, levels: Sequence[float]) -> tuple[IcpResult, DepthCheck, str]:
+        """ICP from ``T`` over ``levels`` and the quality gates, ``c`` resolved for the object."""
         margin = max(c.crop_margin_m, levels[0])
         pts = frame_points_near(self.geometry, T, depth_m, K, margin, c.roi_stride, c.max_source_points)
         icp = icp_refine(self.geometry, pts, T, levels, c.icp_iterations)
@@ -398,15 +417,16 @@ class Tracker:
         if self._T is not None:
             # The predicted pose first; if that fails, the last pose with a
             # wider capture range; only then the (slow) detector.
-            starts = [(T_pred, self.config.icp_distances_m)]
+            c = sized_for(self.config, self.geometry.diameter_m, T_pred, K)
+            starts = [(T_pred, c.icp_distances_m)]
             if self._T_before is not None:
-                starts.append((self._T, (2 * self.config.icp_distances_m[0], *self.config.icp_distances_m)))
+                starts.append((self._T, (2 * c.icp_distances_m[0], *c.icp_distances_m)))
             for T0, levels in starts:
                 if self.refine_with_estimator and self.estimator is not None:
                     td = time.perf_counter()
                     T0 = np.asarray(self.estimator.refine(rgb, depth_m, K, self.model.obj_id, T0), dtype=np.float64)
                     detect_s += time.perf_counter() - td
-                icp, check, reason = self._verify(depth_m, K, T0, levels)
+                icp, check, reason = self._verify(depth_m, K, T0, c, levels)
                 if not reason:
                     self._accept(icp.T_cam_obj)
                     return TrackStep(icp.T_cam_obj, "tracked", time.perf_counter() - t0, detect_s,
@@ -418,9 +438,9 @@ class Tracker:
             preds = [p for p in self.estimator.predict(rgb, depth_m, K) if int(p.obj_id) == self.model.obj_id]
             detect_s += time.perf_counter() - td
             for p in sorted(preds, key=lambda p: -float(p.confidence)):
-                icp, check, why = self._verify(
-                    depth_m, K, np.asarray(p.T_cam_obj, dtype=np.float64), self.config.icp_distances_m
-                )
+                T0 = np.asarray(p.T_cam_obj, dtype=np.float64)
+                c = sized_for(self.config, self.geometry.diameter_m, T0, K)
+                icp, check, why = self._verify(depth_m, K, T0, c, c.icp_distances_m)
                 if not why:
                     self._accept(icp.T_cam_obj)
                     self._lost_for = 0

@@ -340,6 +340,14 @@ class DetectionItem:
     classes: NDArray[np.int64]
 
 
+def object_size_px(frames: Iterable[Frame], obj_ids: list[int], min_visible_px: int = 30) -> float | None:
+    """The median longer side (pixels) of the GT boxes of ``obj_ids`` in ``frames`` (instances
+    with at least ``min_visible_px`` visible pixels, as the detector trains on); None if none."""
+    sides = [max(float(i.box[2]), float(i.box[3])) for f in frames for i in f.instances
+             if i.obj_id in obj_ids and int(i.mask_visib.sum()) >= min_visible_px]
+    return float(np.median(sides)) if sides else None
+
+
 def build_detection_items(
     frames: Iterable[Frame], obj_ids: list[int], scale: float, min_visible_px: int = 30
 ) -> list[DetectionItem]:

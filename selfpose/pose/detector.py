@@ -67,6 +67,19 @@ class Detector(nn.Module):
         return {s: self.heads[str(s)](feats[s]) for s in self.cfg.strides}
 
 
+def input_scale_for(cfg: DetectorConfig, object_px: float | None) -> float:
+    """The net's input scale for objects about ``object_px`` pixels across (longer box side, in
+    the full-resolution image; None: unknown): ``cfg.input_scale``, raised (to at most 1) so
+    that such an object spans ``cfg.min_object_strides`` cells of the finest head stride.
+
+    An object narrower than about two cells of stride 8 gets one positive cell or none and a
+    feature that mixes it with its surroundings: at input_scale 0.5 a 20 px object is 10 px in
+    the net, about one cell (docs/experiments.md)."""
+    if cfg.min_object_strides is None or object_px is None or not object_px > 0:
+        return cfg.input_scale
+    return float(min(1.0, max(cfg.input_scale, cfg.min_object_strides * min(cfg.strides) / object_px)))
+
+
 def cell_centres(h: int, w: int, stride: int) -> Tensor:
     """(h * w, 2) pixel (x, y) centres of the cells of a stride-``stride`` map (row-major)."""
     ys, xs = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")

@@ -143,16 +143,19 @@ def invert_pose(T: Tensor) -> Tensor:
     return compose_pose(Rt, -(Rt @ T[..., :3, 3:4])[..., 0])
 
 
-def perturb_poses(T: Tensor, max_angle_deg: float, sigma_m: float, generator: torch.Generator | None = None) -> Tensor:
+def perturb_poses(T: Tensor, max_angle_deg: float, sigma_m: float | Tensor,
+                  generator: torch.Generator | None = None) -> Tensor:
     """Random pose errors around T (B, 4, 4): a rotation about the object's origin by an angle
     uniform in [0, max_angle_deg] about a uniform random axis (camera frame), and a Gaussian
-    translation with ``sigma_m`` metres per axis. Returns (B, 4, 4)."""
+    translation with ``sigma_m`` metres per axis (one for all, or (B,) one per pose). Returns
+    (B, 4, 4)."""
     B = T.shape[0]
     axis = torch.randn(B, 3, generator=generator, dtype=T.dtype)
     axis = axis / axis.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     angle = torch.rand(B, 1, generator=generator, dtype=T.dtype) * torch.pi * max_angle_deg / 180.0
     dR = quaternion_to_rotation(torch.cat([(angle / 2).cos(), (angle / 2).sin() * axis], dim=-1))
-    dt = torch.randn(B, 3, generator=generator, dtype=T.dtype) * sigma_m
+    sigma = sigma_m[:, None].to(T.dtype) if isinstance(sigma_m, Tensor) else sigma_m
+    dt = torch.randn(B, 3, generator=generator, dtype=T.dtype) * sigma
     return compose_pose(dR @ T[:, :3, :3], T[:, :3, 3] + dt)
 
 

@@ -32,6 +32,7 @@ import torch
 from torch import nn
 from torch.utils.data import DataLoader
 
+from selfpose.annotate.scale import diameter_length_m
 from selfpose.config import DetectorConfig, PoseModelConfig, TrainConfig
 from selfpose.errors import InputError
 from selfpose.io.models import ObjectModel
@@ -42,13 +43,21 @@ from selfpose.pose.checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )
-from selfpose.pose.data import CropItem, DetectionItem, PoseCropDataset, collate_pose
+from selfpose.pose.data import (
+    CropItem,
+    DetectionItem,
+    Frame,
+    PoseCropDataset,
+    collate_pose,
+    object_size_px,
+)
 from selfpose.pose.detector import (
     Detection,
     Detector,
     average_precision,
     decode_detections,
     detector_loss,
+    input_scale_for,
     prepare_images,
 )
 from selfpose.pose.layers import masked_mean, perturb_poses
@@ -192,6 +201,7 @@ def train_pose(
             raise InputError(init_checkpoint, f"refiner weights do not fit this config: missing {missing}, "
                              f"unexpected {unexpected}")
     system.set_models(models)
+    perturb_m = refine_perturbations_m(tcfg, [models[o].diameter_m for o in obj_ids])
     hashes = dict(data_hashes or {})
     meta = {"format": POSE_FORMAT, "kind": kind, "obj_ids": obj_ids, "model_config": mcfg.model_dump(mode="json"),
             "train_config": tcfg.model_dump(mode="json"), "data_hashes": hashes,
@@ -253,7 +263,7 @@ def train_pose(
             total, n_seen = 0.0, 0
             for batch in loader:
                 if refine:
-                    loss = _refine_step(system, batch, tcfg.refine_perturb_deg, tcfg.refine_perturb_m)
+                    loss = _refine_step(system, batch, tcfg.refine_perturb_deg, perturb_m)
                 elif stage == "segment":
                     loss = _segment_step(system, batch, mcfg.focal_gamma)
                 else:
@@ -320,17 +330,28 @@ def _predict_step(
     return parts.total
 
 
+def refine_perturbations_m(tcfg: TrainConfig, diameters_m: list[float]) -> torch.Tensor:
+    """(n_objects,) float64: the refiner's training translation sigma (metres) per object, in
+    the order of ``diameters_m`` (the pose system's obj_ids): ``refine_perturb`` x each
+    diameter, or ``refine_perturb_m`` for all (the robot's defaults give its former 8 mm)."""
+    return torch.tensor([diameter_length_m(tcfg.refine_perturb, tcfg.refine_perturb_m, d) for d in diameters_m],
+                        dtype=torch.float64)
+
+
 def _refine_step(system: PoseSystem, batch: dict[str, torch.Tensor], perturb_deg: float = 0.0,
-                 perturb_m: float = 0.0) -> torch.Tensor:
+                 perturb_m: float | torch.Tensor = 0.0) -> torch.Tensor:
     """Mean ADD(-S) over the refiner's iterations from the frozen net's estimates; with
     ``perturb_deg`` / ``perturb_m`` the estimates get random extra errors first, so the
-    refiner sees a wider spread of errors than the net's own on its training crops."""
+    refiner sees a wider spread of errors than the net's own on its training crops.
+    ``perturb_m``: metres for every crop, or (n_objects,) per object (indexed by the batch's
+    ``obj_index``, :func:`refine_perturbations_m`)."""
     mcfg = system.mcfg
+    sigma = perturb_m[batch["obj_index"]] if isinstance(perturb_m, torch.Tensor) else perturb_m
     with torch.no_grad():
         out, batch, _ = system.forward_net(batch)
         T0, _, target = select_pose(out, batch["mask"], mcfg.seg_threshold, mcfg.pose_top_k)
-        if perturb_deg > 0 or perturb_m > 0:
-            T0 = perturb_poses(T0, perturb_deg, perturb_m)
+        if perturb_deg > 0 or float(torch.as_tensor(sigma).max()) > 0:
+            T0 = perturb_poses(T0, perturb_deg, sigma)
     # ADD of every step; a refiner that predicts the points' model coordinates also pays their
     # error on the target points against T_gt^-1 p (dense supervision)
     T_gt = batch["T_gt"]
@@ -363,6 +384,14 @@ def _flip_item(it: DetectionItem) -> DetectionItem:
     b = it.boxes.copy()
     b[:, 0] = w - b[:, 0] - b[:, 2]
     return DetectionItem(np.ascontiguousarray(it.image[:, ::-1]), b, it.classes)
+
+
+def sized_detector_config(dcfg: DetectorConfig, frames: list[Frame], obj_ids: list[int]) -> DetectorConfig:
+    """``dcfg`` with the input scale for the training frames' objects
+    (:func:`~selfpose.pose.detector.input_scale_for` of their median box side,
+    :func:`~selfpose.pose.data.object_size_px`); the detector's checkpoint keeps it, so
+    inference resizes as training did."""
+    return dcfg.model_copy(update={"input_scale": input_scale_for(dcfg, object_size_px(frames, obj_ids))})
 
 
 def train_detector(
@@ -517,9 +546,10 @@ def train_from_dataset(
     history: dict[str, list[dict[str, Any]]] = {}
     det_path = None
     if detector:
-        tr_d = build_detection_items(train_frames, obj_ids, pc.detector.input_scale)
-        va_d = build_detection_items(val_frames, obj_ids, pc.detector.input_scale)
-        det_path = train_detector(tr_d, va_d, obj_ids, pc.detector, pc.train, out_dir / "detector.pt",
+        dcfg = sized_detector_config(pc.detector, train_frames, obj_ids)
+        tr_d = build_detection_items(train_frames, obj_ids, dcfg.input_scale)
+        va_d = build_detection_items(val_frames, obj_ids, dcfg.input_scale)
+        det_path = train_detector(tr_d, va_d, obj_ids, dcfg, pc.train, out_dir / "detector.pt",
                                   callback, hashes, resume)
         history["detector"] = load_checkpoint(det_path, DETECTOR_FORMAT)["history"]
         del tr_d, va_d
