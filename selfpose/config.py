@@ -281,6 +281,42 @@ class AnnotateConfig(Strict):
     loop_closure_min_gap: int = Field(30, ge=2, description="frames apart for a loop-closure edge")
     loop_closure_max_distance_m: float = Field(0.5, gt=0)
     loop_closure_max_angle_deg: float = Field(30.0, gt=0)
+    slam_method: Literal["odometry", "model"] = Field(
+        "odometry", description="SLAM camera poses: 'odometry' (frame-to-frame odometry chain, loop closures, pose "
+        "graph) or 'model' (frame-to-model tracking against a TSDF model, constant-velocity prior, relocalisation; "
+        "selfpose/annotate/model_track.py)")
+    model_max_width: int = Field(320, ge=32, description="frame-to-model tracking: images subsampled to at most this width")
+    model_voxel_m: float = Field(0.01, gt=0, description="frame-to-model tracking: TSDF voxel")
+    model_block_resolution: int = Field(16, ge=4, description="TSDF voxel blocks of this many voxels a side")
+    model_block_count: int = Field(10000, ge=100, description="TSDF voxel blocks allocated at first")
+    model_trunc_voxels: float = Field(8.0, gt=0, description="TSDF truncation distance in voxels")
+    model_depth_max_m: float = Field(3.0, gt=0, description="frame-to-model tracking and the model: farther depth is unused")
+    model_depth_diff_m: float = Field(0.07, gt=0, description="frame-to-model correspondences: depth difference")
+    model_iterations: tuple[int, ...] = Field((6, 3, 1), description="frame-to-model iterations per level, coarse first")
+    model_min_fitness: float = Field(0.3, ge=0, le=1, description="lower overlap with the ray-cast model: step failed")
+    model_max_step_m: float = Field(
+        0.15, gt=0, description="a step farther than this per frame interval from its prediction is implausible")
+    model_max_step_deg: float = Field(20.0, gt=0, description="the same, rotation")
+    model_velocity_max_gap: int = Field(
+        3, ge=1, description="after a gap of more frame intervals the motion prior is dropped (no motion)")
+    model_velocity_damping: float = Field(
+        0.5, ge=0, le=1, description="the motion prior is this share of the last step (1: constant velocity; less "
+        "keeps a weakly constrained direction from running away)")
+    relocalise: bool = Field(True, description="a failed step is relocalised against keyframes")
+    keyframe_stride: int = Field(10, ge=1, description="every this many tracked frames a keyframe is kept")
+    relocalise_keyframes: int = Field(8, ge=1, description="keyframes tried per relocalisation")
+    relocalise_accept_fitness: float = Field(
+        0.9, ge=0, le=1, description="a relocalisation with this agreement ends the search")
+    relocalise_depth_tolerance_m: float = Field(
+        0.03, gt=0, description="relocalisation check: frame depth this close to the ray-cast model agrees")
+    relocalise_min_coverage: float = Field(
+        0.5, ge=0, le=1, description="relocalisation check: least share of the frame's depth the model sees")
+    relocalise_min_agreement: float = Field(
+        0.75, ge=0, le=1, description="relocalisation check: least share of the covered depth that agrees")
+    relocalise_global_every: int = Field(
+        5, ge=1, description="global registration (FPFH + RANSAC) on every this-many-th failed frame in a row")
+    relocalise_global_voxel_m: float = Field(0.05, gt=0, description="global registration voxel")
+    relocalise_global_iterations: int = Field(100000, ge=100, description="global registration RANSAC hypotheses")
     refine_camera_poses: int = Field(0, ge=0, description="rounds of frame-to-map ICP after the pose graph")
     map_voxel_m: float = Field(0.01, gt=0, description="voxel of the scene map used to refine camera poses")
     map_pixel_stride: int = Field(3, ge=1, description="depth pixels sampled per frame for the map")

@@ -355,10 +355,19 @@ def track_to_rows(scene_id: str, frame_ids: Sequence[int], track: CameraTrack) -
 
 def estimate_camera_poses(frames: Sequence[Frame], cfg: AnnotateConfig, source: str,
                           progress: Callable[[int, int], None] | None = None) -> CameraTrack:
-    """Camera poses of a sequence from ``source`` ("slam" or "device"), then refined."""
+    """Camera poses of a sequence from ``source`` ("slam" or "device"), then refined. SLAM
+    by ``cfg.slam_method``: the odometry chain (:func:`slam_track`) or frame-to-model
+    tracking (:func:`selfpose.annotate.model_track.model_track`)."""
     if len(frames) == 1:
         return CameraTrack({frames[0].frame_id: np.eye(4)}, {frames[0].frame_id: 1.0}, {}, "identity")
-    track = device_track(frames) if source == "device" else slam_track(frames, cfg, progress)
+    if source == "device":
+        track = device_track(frames)
+    elif cfg.slam_method == "model":
+        from selfpose.annotate.model_track import model_track
+
+        track = model_track(frames, cfg, progress)
+    else:
+        track = slam_track(frames, cfg, progress)
     return refine_track(frames, track, cfg)
 
 
