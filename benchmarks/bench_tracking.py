@@ -149,11 +149,11 @@ def main() -> None:
             reasons = Counter(r.split(" (")[0].split(":")[0] for r in track.lost.values())
             for seg, (lo, hi) in (("500-999", (500, 999)), ("500-749 (chosen on)", CHOOSE),
                                   ("750-999 (reported)", REPORT)):
-                rec = {"variant": vname, "method": mname, "frames": seg, **score(track, fr, ref, lo, hi, vname == "covered50"),
+                rec = {"variant": vname, "method": mname, "segment": seg, **score(track, fr, ref, lo, hi, vname == "covered50"),
                        "ms_per_frame": round(ms, 1), "lost_reasons": dict(reasons) if seg == "500-999" else {}}
                 print(rec, flush=True)
                 records.append(rec)
-    cols = ["variant", "method", "frames", "tracked", "placeable", "covered_given_a_pose", "ate_rmse_mm", "rpe_mm",
+    cols = ["variant", "method", "segment", "frames", "tracked", "placeable", "covered_given_a_pose", "ate_rmse_mm", "rpe_mm",
             "rpe_deg", "ms_per_frame"]
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     lines += ["| " + " | ".join(str(r[c]) for c in cols) + " |" for r in records]
