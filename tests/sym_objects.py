@@ -70,8 +70,10 @@ def make_multi_scene(
 ) -> MultiScene:
     """Write ``root/scenes/<scene_name>`` and ``root/models`` (BOP). ``turn(frame_id, k)``
     gives a (4, 4) symmetry applied (``T_cam_obj @ S``) to instance k's initial pose in that
-    frame, or None. Ground truth (scene_gt, scene_gt_info with boxes clipped to the image) and
-    initial poses list every instance in every frame, in ``objects`` order."""
+    frame, or None. Ground truth and initial poses list every instance in every frame, in
+    ``objects`` order; scene_gt_info as BOP's: boxes and masks inside the image,
+    ``px_count_all`` and ``visib_fract`` over the whole silhouette (a canvas three times the
+    image), so an object partly out of view has a small ``visib_fract``."""
     rng = np.random.default_rng(seed)
     root = Path(root)
     models_dir, scene_dir = root / "models", root / "scenes" / scene_name
@@ -87,6 +89,7 @@ def make_multi_scene(
         one.add_posed_mesh(p.model.vertices, p.model.faces, p.T_world_obj)
         alone.append(one)
     K = np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]])
+    K_large = K + [[0, 0, width], [0, 0, height], [0, 0, 0]]
     scale_m = 0.0001
     palette = np.array([[120, 120, 110]] + [[200 - 40 * k, 120, 50 + 50 * k] for k in range(len(objects))], float)
     cams_json, gt, info, init = {}, {}, {}, {}
@@ -103,11 +106,12 @@ def make_multi_scene(
         gt[i], info[i], init[i] = [], [], []
         for k, p in enumerate(objects):
             T_co = invert_transform(T_wc) @ p.T_world_obj
-            full = alone[k].render(K, width, height, T_wc).depth > 0
+            large = alone[k].render(K_large, 3 * width, 3 * height, T_wc).depth > 0  # BOP's canvas
+            full = large[height:2 * height, width:2 * width]
             visib = res.mask(k + 1)
             gt[i].append(bop.GtInstance(p.model.obj_id, T_co))
-            info[i].append(bop.GtInfo(mask_bbox(full), mask_bbox(visib), int(full.sum()), int((full & hit).sum()),
-                                      int(visib.sum()), float(visib.sum() / max(full.sum(), 1))))
+            info[i].append(bop.GtInfo(mask_bbox(full), mask_bbox(visib), int(large.sum()), int((full & hit).sum()),
+                                      int(visib.sum()), float(visib.sum() / max(large.sum(), 1))))
             bop.write_mask(scene_dir, i, k, full, visib=False)
             bop.write_mask(scene_dir, i, k, visib, visib=True)
             T0 = perturb_pose(T_co, rng, init_rot_deg, init_trans_m)

@@ -4,7 +4,9 @@ model: ``T_cami_obj = inv(T_world_cami) @ T_world_obj``.
 Per frame and instance the model is ray-cast at the label pose (rays from K through pixel
 centres the OpenCV way, as selfpose.render; cast only inside the model's projected box): ``mask`` is every model pixel, ``mask_visib`` the ones that pass
 the BOP depth test against the observed depth (object depth <= observed + ``visib_delta_m``,
-or no observed depth). Each label is checked against the observed depth and rejected, with
+or no observed depth). An object partly out of view keeps its masks and boxes inside the
+image, while ``px_count_all`` and ``visib_fract`` count its whole silhouette, outside the
+image too (BOP's ``scene_gt_info``, on a canvas three times the image). Each label is checked against the observed depth and rejected, with
 the reason, when the object is out of view, when too few visible pixels agree with the
 sensor, or when the sensor sees through the labelled object. Quality fields: global ICP
 fitness/RMSE, this view's local ICP fitness/RMSE, multi-view agreement (ADD between the
@@ -33,7 +35,7 @@ from selfpose.annotate.registration import ordered_map
 from selfpose.annotate.scale import focal_px, resolve_for_poses
 from selfpose.annotate.select import manual_override
 from selfpose.annotate.symmetry import symmetric_add
-from selfpose.camera import camera_rays
+from selfpose.camera import camera_rays, project_points
 from selfpose.config import AnnotateConfig
 from selfpose.geometry import (
     invert_transform,
@@ -77,6 +79,45 @@ class BoxRenderer:
         out[y0:y0 + h, x0:x0 + w] = np.where(np.isfinite(t), t, 0.0).reshape(h, w)
         return out
 
+    def silhouette_px(self, K: NDArray, T_world_cam: NDArray, box: tuple[int, int, int, int]) -> int:
+        """Pixels of the model's silhouette inside the pixel box ``(x0, y0, x1, y1)`` (end
+        exclusive), which may reach outside the image: rays through those pixel centres."""
+        x0, y0, x1, y1 = box
+        K_box = np.asarray(K, dtype=np.float64).copy()
+        K_box[:2, 2] -= (x0, y0)
+        d_cam = camera_rays(K_box, x1 - x0, y1 - y0).reshape(-1, 3)
+        rays = np.empty((len(d_cam), 6), np.float32)
+        rays[:, :3] = T_world_cam[:3, 3]
+        rays[:, 3:] = d_cam @ T_world_cam[:3, :3].T
+        return int(np.isfinite(self.scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()).sum())
+
+
+def truncated_box(model: PreparedModel, T_cam_obj: NDArray, K: NDArray, width: int, height: int
+                  ) -> tuple[int, int, int, int] | None:
+    """The model's projected box ``(x0, y0, x1, y1)`` (pixels, end exclusive, 2 px margin) on
+    BOP's canvas of three times the image around it, when it reaches outside the image
+    (None: inside the image, or nothing in front of the camera)."""
+    p = transform_points(T_cam_obj, model.points)
+    p = p[p[:, 2] > 1e-3]
+    if len(p) == 0:
+        return None
+    uv = project_points(p, K)
+    x0, y0 = np.floor(uv.min(0)).astype(int) - 2
+    x1, y1 = np.ceil(uv.max(0)).astype(int) + 3
+    if x0 >= 0 and y0 >= 0 and x1 <= width and y1 <= height:
+        return None
+    x0, y0, x1, y1 = max(x0, -width), max(y0, -height), min(x1, 2 * width), min(y1, 2 * height)
+    return (int(x0), int(y0), int(x1), int(y1)) if x1 > x0 and y1 > y0 else None
+
+
+def with_truncation(chk: dict, n_silhouette_px: int) -> dict:
+    """:func:`depth_check`'s result for an object that reaches outside the image, as BOP's
+    ``scene_gt_info`` counts it: ``px_count_all`` is the whole silhouette (``n_silhouette_px``,
+    in and outside the image) and ``visib_fract`` the visible pixels' share of it; the masks
+    and boxes stay inside the image."""
+    n_all = max(int(n_silhouette_px), chk["px_count_all"])
+    return chk | {"px_count_all": n_all, "visib_fract": chk["px_count_visib"] / n_all if n_all else 0.0}
+
 
 def depth_check(
     d_model: NDArray[np.float32], d_obs: NDArray[np.float32], cfg: AnnotateConfig
@@ -104,7 +145,7 @@ def reject_reason(chk: dict, cfg: AnnotateConfig, view_fitness: float = NAN, vie
     """Why a rendered label must not be written ("" when it passes). ``view_fitness`` and
     ``view_disagreement_m`` (metres, ADD): the view's own converged local ICP pose nearest the
     label, its fitness and its distance to the label (NaN without one)."""
-    if chk["px_count_all"] == 0:
+    if chk["px_count_all"] == 0 or not chk["mask"].any():
         return "object out of view"
     if chk["px_count_visib"] < cfg.min_visib_px or chk["visib_fract"] < cfg.min_visib_fract:
         return f"object barely visible ({chk['px_count_visib']} px, visib_fract {chk['visib_fract']:.2f})"
@@ -202,6 +243,9 @@ def run_labels(
             icfg = cfgs[int(g["instance"])]
             chk = depth_check(d_model, f.depth, icfg)
             model = models[int(g["obj_id"])]
+            outside = truncated_box(model, T_co, K, r["width"], r["height"])
+            if outside is not None:  # partly out of view: visib_fract over the whole silhouette
+                chk = with_truncation(chk, renderers[int(g["instance"])].silhouette_px(K, T_wc, outside))
             same = [lr for lr in loc.get(fid, []) if int(lr["obj_id"]) == int(g["obj_id"]) and lr["converged"]]
             if same:
                 adds_ = [symmetric_add(transform_from_list(lr["T_cam_obj"]), T_co, model.eval_points,

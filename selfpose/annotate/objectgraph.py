@@ -38,7 +38,7 @@ from selfpose.annotate.slam import OdoFrame, odometry_information, prepare_odome
 from selfpose.annotate.symmetry import canonical_representative, canonical_representatives
 from selfpose.camera import backproject_depth
 from selfpose.config import AnnotateConfig
-from selfpose.geometry import average_rotations, invert_transform, make_transform
+from selfpose.geometry import average_rotations, invert_transform, make_transform, transform_points
 
 reg = o3d.pipelines.registration
 
@@ -96,7 +96,9 @@ def observe(f: Frame, model: PreparedModel, target: IndexedTarget, T_pred: NDArr
     # a symmetric object's ICP slides freely along its symmetries (a can turns about its axis):
     # the edge keeps the equivalent nearest the prediction, so the views' edges agree
     T_co = canonical_representative(invert_transform(T_oc), T_pred, model.symmetries)
-    return T_co, fit, rmse, information_matrix(src) * cfg.graph_object_weight
+    # the edge's misalignment is Open3D's X^-1 T_target^-1 T_source, a motion of the source
+    # node's frame (the object's): its information comes from the points in that frame
+    return T_co, fit, rmse, information_matrix(transform_points(invert_transform(T_co), src)) * cfg.graph_object_weight
 
 
 def refine_with_objects(

@@ -213,7 +213,8 @@ def projective_icp(
 
 def information_matrix(points: NDArray[np.float64]) -> NDArray[np.float64]:
     """(6, 6) information of a registration from its (N, 3) inlier points in the frame of the
-    pose-graph edge's target node, Open3D's convention: sum of G^T G with G = [-[p]x, I]."""
+    pose-graph edge's source node: Open3D's edge misalignment ``X^-1 T_target^-1 T_source`` is a
+    motion of that frame. Sum of G^T G with G = [-[p]x, I]."""
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     G = np.zeros((len(p), 3, 6))
     x, y, z = p[:, 0], p[:, 1], p[:, 2]

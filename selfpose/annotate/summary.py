@@ -42,6 +42,27 @@ def write_timings(store_root: str | Path, records: Sequence[StageRecord]) -> Tab
     return write_table(store_root, "timings", to_table(rows, TIMINGS))
 
 
+def match_labels(gts: Sequence[bop.GtInstance], labels: Sequence[dict], models: Mapping[int, PreparedModel]
+                 ) -> dict[int, tuple[dict, float]]:
+    """One frame's accepted labels matched one to one to its ground-truth instances of the same
+    obj_id, smallest error first (:func:`~selfpose.annotate.symmetry.symmetric_add`, metres):
+    {GT index: (label, error)}. A GT instance left without a label (two copies of an object,
+    one labelled) is missing from the result, never given the other copy's label."""
+    pairs = []
+    for k, g in enumerate(gts):
+        if g.obj_id in models:
+            m = models[g.obj_id]
+            pairs += [(symmetric_add(transform_from_list(lab["T_cam_obj"]), g.T_cam_obj, m.eval_points, m.symmetries),
+                       k, j) for j, lab in enumerate(labels) if int(lab["obj_id"]) == g.obj_id]
+    out: dict[int, tuple[dict, float]] = {}
+    used: set[int] = set()
+    for e, k, j in sorted(pairs, key=lambda p: p[0]):
+        if k not in out and j not in used:
+            out[k] = (labels[j], e)
+            used.add(j)
+    return out
+
+
 def label_accuracy(
     labels: list[dict], scene_dir: str | Path, models: Mapping[int, PreparedModel]
 ) -> dict | None:
@@ -52,7 +73,8 @@ def label_accuracy(
     stays at about half the sample spacing for a label turned about a continuous axis), mean box IoU
     (bbox_visib and bbox_obj vs scene_gt_info.json), label AUC over all GT instances that
     are evaluation targets (visib_fract >= ``MIN_TARGET_VISIB_FRACT`` where scene_gt_info.json
-    gives it; a target without a label counts as missed)."""
+    gives it; a target without a label counts as missed). Labels are matched to GT instances
+    one to one (:func:`match_labels`)."""
     scene_dir = Path(scene_dir)
     if not (scene_dir / "scene_gt.json").is_file():
         return None
@@ -64,24 +86,21 @@ def label_accuracy(
             by_frame.setdefault(int(lab["frame_id"]), []).append(lab)
     errs_all, errs_lab, iou_v, iou_o = [], [], [], []
     for fid, insts in gt.items():
+        match = match_labels(insts, by_frame.get(fid, []), models)
         for k, g in enumerate(insts):
             if g.obj_id not in models:
                 continue
             if fid in info and k < len(info[fid]) and info[fid][k].visib_fract < MIN_TARGET_VISIB_FRACT:
                 continue  # out of view or nearly: not a target
-            m = models[g.obj_id]
-            cands = [lab for lab in by_frame.get(fid, []) if int(lab["obj_id"]) == g.obj_id]
-            if not cands:
+            if k not in match:
                 errs_all.append(np.inf)
                 continue
-            e = [symmetric_add(transform_from_list(c["T_cam_obj"]), g.T_cam_obj, m.eval_points, m.symmetries)
-                 for c in cands]
-            j = int(np.argmin(e))
-            errs_all.append(e[j])
-            errs_lab.append(e[j])
+            lab, e = match[k]
+            errs_all.append(e)
+            errs_lab.append(e)
             if fid in info and k < len(info[fid]):
-                iou_v.append(box_iou(cands[j]["bbox_visib"], info[fid][k].bbox_visib))
-                iou_o.append(box_iou(cands[j]["bbox_obj"], info[fid][k].bbox_obj))
+                iou_v.append(box_iou(lab["bbox_visib"], info[fid][k].bbox_visib))
+                iou_o.append(box_iou(lab["bbox_obj"], info[fid][k].bbox_obj))
     el = np.asarray(errs_lab)
     return {
         "n_gt_instances": len(errs_all),
