@@ -7,7 +7,8 @@ real pipeline (:func:`selfpose.annotate.pipeline.run_annotation`, the shipped
 ``AnnotateConfig``, its camera poses: SLAM), initial poses = ground truth perturbed by
 exactly 15 deg / 2 cm (``bench_annotate._init_poses``). Objects: the shipped robot
 (0.80 m), a 5 cm block, a symmetric can (continuous symmetry in models_info.json, scored
-with ADD-S), a 1 m cart (``selfpose.sim.objects``) and a user mesh: a bracket PLY written
+with the ADD to the ground truth's symmetric equivalent nearest the label, never below
+ADD-S), a 1 m cart (``selfpose.sim.objects``) and a user mesh: a bracket PLY written
 by Open3D in millimetres with a hand-made models_info.json, as a user would bring it.
 Motions: ``walk`` (the shipped slow walk at 15 fps, an 80 deg arc in 100 frames: about
 today's 0.8 deg of azimuth per frame) and ``fast`` (a 300 deg arc at a 3 fps cadence, 10 deg head turns
@@ -39,13 +40,13 @@ import numpy as np
 from benchmarks.bench_annotate import _init_poses
 from benchmarks.common import RESULTS_DIR, markdown, write_results
 from selfpose.annotate.pipeline import AnnotateInputs, run_annotation
+from selfpose.annotate.symmetry import model_symmetries, symmetric_add
 from selfpose.config import AppearanceConfig, SelfposeConfig, StageConfig, load_config
 from selfpose.geometry import rotation_angle, transform_from_list
 from selfpose.io import bop
 from selfpose.io.models import MM_PER_M, ObjectModel, load_models
 from selfpose.io.schemas import LABELS
 from selfpose.io.store import read_table
-from selfpose.metrics import pose_error
 from selfpose.sim.objects import OBJECTS, bracket_mesh, write_models_folder
 from selfpose.sim.sensors import with_sensor
 
@@ -159,6 +160,7 @@ def score(labels: list[dict], scene_dir: Path, model: ObjectModel) -> dict:
     info = bop.read_scene_gt_info(scene_dir / "scene_gt_info.json")
     visible = {f for f, v in info.items() if v and v[0].visib_fract >= VISIBLE_FRACTION}
     pts = model.sample_points(2000, seed=0)
+    syms = model_symmetries(model)
     errs = []
     labelled = set()
     for lab in labels:
@@ -166,7 +168,9 @@ def score(labels: list[dict], scene_dir: Path, model: ObjectModel) -> dict:
             continue
         fid = int(lab["frame_id"])
         labelled.add(fid)
-        errs.append(pose_error(transform_from_list(lab["T_cam_obj"]), gt[fid][0].T_cam_obj, pts, model.symmetric))
+        # symmetric ADD (ADD to the GT's symmetric equivalent nearest the label; plain ADD without
+        # symmetries): ADD-S on these 2000 samples stays ~2 mm for a can label turned about its axis
+        errs.append(symmetric_add(transform_from_list(lab["T_cam_obj"]), gt[fid][0].T_cam_obj, pts, syms))
     e = np.asarray(errs)
     d = model.diameter_m
     tol = max(0.01, 0.03 * d)
@@ -199,7 +203,7 @@ def run_cell(cell: Cell, work: Path, base: SelfposeConfig, camera_poses: str | N
     labels = read_table(Path(s["tables"]["labels"]["path"]), LABELS).to_pylist()
     rec = {"cell": cell.name, "split": cell.split, "object": cell.obj, "motion": cell.motion, "sensor": cell.sensor,
            "seed": cell.seed, "diameter_mm": 1000 * model.diameter_m, "symmetric": model.symmetric,
-           "metric": "ADD-S" if model.symmetric else "ADD", "camera_poses": s.get("camera_poses"),
+           "metric": "ADD over symmetries" if model.symmetric else "ADD", "camera_poses": s.get("camera_poses"),
            "mean_rot_deg_per_frame": frame_motion_deg(sd), "sim_s": sim_s, "annotate_s": ann_s,
            "frames_per_min_2_7": s["frames_per_min_stages_2_7"],
            "reject_reasons": s["label_quality"]["reject_reasons"]} | score(labels, sd, model)
@@ -273,8 +277,8 @@ def main() -> None:
           + "\n\n## Tune cells (even seeds)\n\n" + markdown(tun, COLUMNS)
           + f"\n\nCells: object x motion x sensor x seed, {N_FRAMES} frames each (fast: 10 % dropped), annotated "
             f"with the shipped AnnotateConfig (camera poses: {camera_poses or base.annotate.camera_poses}), initial poses 15 deg / 2 cm off. "
-            "share_labelled: labelled / visible frames (GT visib_fract >= 0.1); errors ADD, ADD-S for the "
-            "symmetric can; tol = max(1 cm, 3 % of diameter). Targets per cell: share_labelled >= 0.95, median "
+            "share_labelled: labelled / visible frames (GT visib_fract >= 0.1); errors ADD, for the "
+            "symmetric can ADD over its symmetries (>= ADD-S); tol = max(1 cm, 3 % of diameter). Targets per cell: share_labelled >= 0.95, median "
             "<= max(1 mm, 0.3 % of diameter), share_under_tol >= 0.98 (meets_all). "
             + (f"Per-label errors: [{png.name}]({png.name})." if png else ""))
     write_results(name, records, md)

@@ -28,6 +28,7 @@ from selfpose.geometry import (
 )
 from selfpose.io.schemas import GLOBAL_POSE, LABELS
 from selfpose.io.store import read_table
+from selfpose.metrics import pose_error
 
 CFG = AnnotateConfig(icp_model_points=8000)
 N_FRAMES = 14
@@ -89,3 +90,23 @@ def test_without_the_symmetries_the_turned_views_are_rejected(can_scene, tmp_pat
     assert sum(g["n_outlier_views"] for g in poses) >= N_FRAMES // 4
     assert len(poses) == 2
     assert sum(lab["accepted"] for lab in labels) != N_FRAMES
+
+
+def test_bench_scores_a_label_turned_about_the_axis_as_exact(can_scene):
+    """benchmarks/bench_generalize.score: labels that are the ground truth turned 70 deg about
+    the can's axis score 0, where ADD-S on the same 2000 samples (half their spacing on this
+    0.34 m can) gives millimetres; labels 3 mm off score 3 mm."""
+    from benchmarks.bench_generalize import score
+
+    model = can_scene.objects[0].model
+    off = can_scene.objects[0].T_world_obj @ axis_rotation(np.array([0.0, 0.0, 1.0]),
+                                                           np.array(model.symmetries_continuous[0]["offset"]),
+                                                           np.deg2rad(70))
+    shift = make_transform(np.eye(3), [0.003, 0.0, 0.0])
+    for T_wo, want in ((off, 0.0), (shift @ can_scene.objects[0].T_world_obj, 3.0)):
+        labels = [{"accepted": True, "frame_id": i, "T_cam_obj": list((np.linalg.inv(T) @ T_wo).reshape(16))}
+                  for i, T in enumerate(can_scene.cams)]
+        rec = score(labels, can_scene.scene_dir, model)
+        assert rec["median_err_mm"] == pytest.approx(want, abs=1e-3)
+    pts = model.sample_points(2000, seed=0)
+    assert pose_error(off, can_scene.objects[0].T_world_obj, pts, symmetric=True) > 0.003
