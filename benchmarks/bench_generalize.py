@@ -211,6 +211,19 @@ def run_cell(cell: Cell, work: Path, base: SelfposeConfig, camera_poses: str | N
     return rec
 
 
+def code_version() -> str:
+    """``git describe --always --dirty`` of the checkout and how many tracked files differ from
+    HEAD (the benchmark runs against whatever the working tree holds)."""
+    import subprocess
+
+    def git(*args: str) -> str:
+        r = subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True, check=False)
+        return r.stdout.strip()
+
+    changed = [ln for ln in git("status", "--porcelain", "--untracked-files=no").splitlines() if ln]
+    return f"{git('describe', '--always', '--dirty') or 'unknown'} ({len(changed)} tracked files changed)"
+
+
 def selected_cells(split: str, names: Iterable[str] | None) -> list[Cell]:
     """The cells of ``split`` (report | tune | all), limited to ``names`` if given."""
     if split not in ("report", "tune", "all"):
@@ -264,9 +277,10 @@ def main() -> None:
     names = [n for n in os.environ.get("SELFPOSE_BENCH_CELLS", "").split(",") if n]
     camera_poses = os.environ.get("SELFPOSE_BENCH_CAMERA_POSES") or None
     base = load_config()
+    code = code_version()
     records = []
     for cell in selected_cells(split, names):
-        rec = run_cell(cell, work, base, camera_poses)
+        rec = run_cell(cell, work, base, camera_poses) | {"code": code}
         print({k: v for k, v in rec.items() if k != "errors_mm"}, flush=True)
         records.append(rec)
     name = "generalize" if camera_poses is None else f"generalize_{camera_poses}"
@@ -280,7 +294,7 @@ def main() -> None:
             "share_labelled: labelled / visible frames (GT visib_fract >= 0.1); errors ADD, for the "
             "symmetric can ADD over its symmetries (>= ADD-S); tol = max(1 cm, 3 % of diameter). Targets per cell: share_labelled >= 0.95, median "
             "<= max(1 mm, 0.3 % of diameter), share_under_tol >= 0.98 (meets_all). "
-            + (f"Per-label errors: [{png.name}]({png.name})." if png else ""))
+            + (f"Per-label errors: [{png.name}]({png.name}). " if png else "") + f"Code: {code}.")
     write_results(name, records, md)
     print(md)
 
