@@ -224,8 +224,9 @@ class AnnotateConfig(Strict):
         "diameters")
     seg_distance_m: float | None = Field(None, gt=0, description="seg_distance in metres")
     support_plane_sigmas: float | None = Field(
-        3.0, gt=0, description="segmentation from the model leaves out the dominant plane around the object (the "
-        "surface it stands on) within this many depth-noise sigmas of it (None: keeps it)")
+        None, gt=0, description="segmentation from the model leaves out the dominant plane around the object (the "
+        "surface it stands on) within this many depth-noise sigmas of it, e.g. 3 for small objects on a table "
+        "(None: keeps it; removing it costs the robot labels: docs/experiments.md)")
     # 4 selection
     min_confidence: float = Field(0.15, ge=0, le=1, description="6DPoseCNN confidence x detector score below: not selected")
     min_mask_area: float | None = Field(

@@ -138,7 +138,7 @@ def _icp_from_perturbed(cfg: AnnotateConfig, n: int = 6) -> list[tuple[str, floa
 def test_local_icp_on_a_small_object_on_a_table_passes_once_the_table_is_removed():
     # the initial poses are 2 cm off: local ICP's first scale must reach that far
     # (icp_capture_m), whatever the object's size
-    derived = _icp_from_perturbed(AnnotateConfig(icp_model_points=8000, icp_capture_m=0.02))
+    derived = _icp_from_perturbed(AnnotateConfig(icp_model_points=8000, icp_capture_m=0.02, support_plane_sigmas=3.0))
     # measured: 6 of 6 pass, ADD 0.08-0.22 mm
     assert all(reason == "" for reason, _ in derived), derived
     assert max(a for _, a in derived) < 0.001, derived
@@ -147,7 +147,7 @@ def test_local_icp_on_a_small_object_on_a_table_passes_once_the_table_is_removed
     kept = _icp_from_perturbed(AnnotateConfig(icp_model_points=8000, icp_capture_m=0.02, support_plane_sigmas=None))
     assert not all(reason == "" and a < 0.001 for reason, a in kept), kept
     # without the capture range the view that starts 2 cm off ends 2 cm off (fitness 0.38, rejected)
-    near = _icp_from_perturbed(AnnotateConfig(icp_model_points=8000))
+    near = _icp_from_perturbed(AnnotateConfig(icp_model_points=8000, support_plane_sigmas=3.0))
     assert sum(reason == "" for reason, _ in near) == 5, near
     # the former code: the robot's absolute values, the table kept. Measured: 5 of 6 fail the
     # fitness gate (0.43-0.49), the one that passes is 5.7 mm off. (With the table removed the

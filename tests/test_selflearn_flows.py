@@ -199,7 +199,11 @@ def test_round_with_too_few_labels_keeps_the_champion(bootstrapped: dict, tiny_y
                             str(tiny_yaml), str(out), camera_poses="device", init_poses=[str(init)])
     ann = json.loads((out / "annotations" / "stage2" / "summary.json").read_text())
     rejects = ann["label_quality"]["reject_reasons"]
-    assert ann["frames_labelled"] == 0 and sum(rejects.values()) == 12  # all 12 instances rejected
+    # every label row of the 12 frames rejected, none accepted (the wrong poses may fuse into one
+    # instance or split into several: a row per instance and frame)
+    q = ann["label_quality"]
+    assert ann["frames_labelled"] == 0 and q["n_labels"] == 0
+    assert sum(rejects.values()) == q["n_rejected"] >= 12
     assert s["n_labelled"] == 0 and s["split"] is None and s["registered"] == []
     assert s["auc_before"] is None and s["auc_after"] is None
     top = ", ".join(f"{r} ({n})" for r, n in sorted(rejects.items(), key=lambda kv: -kv[1])[:3])
