@@ -27,7 +27,10 @@ from selfpose.io import bop
 from selfpose.io.schemas import LABELS
 from selfpose.io.store import read_table
 
-CFG = AnnotateConfig(icp_model_points=8000)
+# the review workflow needs every frame labelled first: with the floor left out of the
+# segmentation (support_plane_sigmas) no view's local ICP vetoes its accurate label here
+# (with the floor kept, 2 of the 12 are vetoed: docs/experiments.md, 2026-12-16 evening)
+CFG = AnnotateConfig(icp_model_points=8000, support_plane_sigmas=3.0)
 REPO = Path(__file__).resolve().parent.parent
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
