@@ -232,15 +232,16 @@ def _run(cfg, cfg_path: Path, work: Path, env: dict[str, str], env_temporary_ser
     records = []
     for k, (st, r) in enumerate(zip(stages, rounds, strict=True), start=1):
         paper = PAPER_TABLE1.get(f"round {k}", (None, None))
-        sp = r["split"]
+        sp = r["split"] or {}  # None: the round ended before its split (too few labels), its reason recorded
         records.append({"table": 1, "round": k, "stage": st, "auc_no_finetune": r["test_auc_before"],
                         "auc_finetune": r["test_auc_after"], "acc2cm_no_finetune": r["test_acc_2cm_before"],
                         "acc2cm_finetune": r["test_acc_2cm_after"], "val_auc_no_finetune": r["val_auc_before"],
-                        "val_auc_finetune": r["val_auc_after"], "n_train": sp["n_train"], "n_val": sp["n_val"],
-                        "n_test": sp["n_test"], "n_test_unlabelled": sp["n_test_unlabelled"],
-                        "block_order": "/".join(sp["block_order"]), "test_labels": sp["test_labels"],
+                        "val_auc_finetune": r["val_auc_after"], "n_train": sp.get("n_train"), "n_val": sp.get("n_val"),
+                        "n_test": sp.get("n_test"), "n_test_unlabelled": sp.get("n_test_unlabelled"),
+                        "block_order": "/".join(sp.get("block_order", [])), "test_labels": sp.get("test_labels"),
                         "figures_from": "test block", "promotion_decided_on": r.get("decided_on", "validation"),
-                        "promoted": r["decision"]["promote"], "paper_no_finetune": paper[0],
+                        "promoted": r["decision"]["promote"], "decision_reason": r["decision"].get("reason"),
+                        "n_labelled": r.get("n_labelled"), "paper_no_finetune": paper[0],
                         "paper_finetune": paper[1], "round_s": times[k]})
     t2 = []
     for k, (st, r) in enumerate(zip(stages, rounds, strict=True), start=1):
@@ -261,7 +262,7 @@ def _run(cfg, cfg_path: Path, work: Path, env: dict[str, str], env_temporary_ser
           + markdown(records, ["round", "stage", "n_train", "n_val", "n_test", "n_test_unlabelled", "block_order",
                                "auc_no_finetune", "auc_finetune", "paper_no_finetune", "paper_finetune",
                                "acc2cm_no_finetune", "acc2cm_finetune", "val_auc_no_finetune", "val_auc_finetune",
-                               "promotion_decided_on", "promoted", "round_s"])
+                               "promotion_decided_on", "promoted", "n_labelled", "round_s"])
           + "\n\n## Choices and the split each was made on\n\n" + markdown(choices, ["choice", "made_on"])
           + "\n\n## Table 2: annotation seconds per stage (detector boxes from the champion)\n\n"
           + markdown(t2, list(t2[0].keys())[1:])
