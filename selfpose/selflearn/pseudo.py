@@ -79,7 +79,9 @@ def labelled_frames(labels_dir: Path) -> list[int]:
     return sorted(int(k) for k, v in gt.items() if v)
 
 
-def _link(target: Path, link: Path) -> None:
+def link_path(target: Path, link: Path) -> None:
+    """Make ``link`` a symbolic link to ``target`` (kept if it is one already; a file, link or
+    folder there is replaced)."""
     if link.is_symlink() or link.exists():
         if link.is_symlink() and Path(os.readlink(link)) == target:
             return
@@ -101,14 +103,14 @@ def _write_scene(scene: AnnotatedScene, frames: list[int], label_dir: Path, dst:
     dst.mkdir(parents=True, exist_ok=True)
     src = scene.scene_dir.resolve()
     for sub in ("rgb", "depth"):
-        _link(src / sub, dst / sub)
+        link_path(src / sub, dst / sub)
     shutil.copyfile(src / "scene_camera.json", dst / "scene_camera.json")
     for name in ("scene_gt.json", "scene_gt_info.json"):
         if (label_dir / name).is_file():
             _subset_json(label_dir / name, frames, dst / name)
     for sub in ("mask", "mask_visib"):
         if (label_dir / sub).is_dir():
-            _link(label_dir.resolve() / sub, dst / sub)
+            link_path(label_dir.resolve() / sub, dst / sub)
 
 
 def scene_frames(scene_dir: Path) -> list[int]:
@@ -131,7 +133,7 @@ def build_pseudo_dataset(
     order = block_order(seed)
     ds = round_dir / "pseudo"
     (ds / "scenes").mkdir(parents=True, exist_ok=True)
-    _link(Path(models_dir).resolve(), ds / "models")
+    link_path(Path(models_dir).resolve(), ds / "models")
     ids: dict[str, list[str]] = {b: [] for b in BLOCKS}
     n = {b: 0 for b in BLOCKS}
     unlabelled = {b: 0 for b in BLOCKS}

@@ -23,7 +23,7 @@ from selfpose import registry
 from selfpose.config import SelfposeConfig
 from selfpose.io.files import file_digest
 from selfpose.selflearn import mlflow_log
-from selfpose.selflearn.pseudo import AnnotatedScene, build_pseudo_dataset
+from selfpose.selflearn.pseudo import AnnotatedScene, build_pseudo_dataset, link_path
 from selfpose.tasks.caching import content_cache_key, scene_token
 
 HEAVY = dict(persist_result=True, retries=0)
@@ -143,7 +143,7 @@ def split_task(annotated: list[dict], label_versions: list[str], models_dir: str
 @task(name="replay-scenes")
 def replay_task(sim_dataset_dir: str, dataset_dir: str) -> list[str]:
     """Link the simulated training scenes of ``sim_dataset_dir`` (``scenes/sim_*``) into the
-    round's dataset ``dataset_dir/scenes`` (symbolic links; a link already there is replaced);
+    round's dataset ``dataset_dir/scenes`` (symbolic links, selflearn.pseudo.link_path);
     returns their scene ids, sorted. Raises InputError when there are none."""
     from selfpose.errors import InputError
 
@@ -151,13 +151,8 @@ def replay_task(sim_dataset_dir: str, dataset_dir: str) -> list[str]:
     ids = sorted(d.name for d in src.glob("sim_*") if (d / "scene_gt.json").is_file())
     if not ids:
         raise InputError(src, "no simulated training scenes (sim_*) to replay")
-    dst = Path(dataset_dir) / "scenes"
     for sid in ids:
-        link = dst / sid
-        tmp = dst / f".{sid}.link"
-        tmp.unlink(missing_ok=True)
-        tmp.symlink_to((src / sid).resolve(), target_is_directory=True)
-        os.replace(tmp, link)
+        link_path((src / sid).resolve(), Path(dataset_dir) / "scenes" / sid)
     return ids
 
 
