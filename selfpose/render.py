@@ -104,6 +104,35 @@ def render_object_depth(
     return r.render(K, width, height, np.eye(4)).depth
 
 
+def canvas_box(
+    corners_cam: ArrayLike, K: ArrayLike, width: int, height: int, margin_px: int = 1
+) -> tuple[int, int, int, int] | None:
+    """The pixel box ``(u0, v0, u1, v1)`` (end exclusive, ``margin_px`` margin) of the
+    projection of (N, 3) camera-frame ``corners_cam`` (metres) on BOP's canvas of three times
+    the image around it (``[-width, 2 width) x [-height, 2 height)``), when it reaches outside
+    the image; None when it lies inside the image, is empty, or a point is behind the camera."""
+    pc = np.asarray(corners_cam, dtype=np.float64)
+    if len(pc) == 0 or np.any(pc[:, 2] <= 1e-3):
+        return None
+    Km = np.asarray(K, dtype=np.float64)
+    uv = pc[:, :2] / pc[:, 2:3] @ Km[:2, :2].T + Km[:2, 2]
+    u0, v0 = np.floor(uv.min(0)).astype(int) - margin_px
+    u1, v1 = np.ceil(uv.max(0)).astype(int) + margin_px + 1
+    if u0 >= 0 and v0 >= 0 and u1 <= width and v1 <= height:
+        return None
+    u0, v0, u1, v1 = max(u0, -width), max(v0, -height), min(u1, 2 * width), min(v1, 2 * height)
+    return (int(u0), int(v0), int(u1), int(v1)) if u1 > u0 and v1 > v0 else None
+
+
+def box_intrinsics(K: ArrayLike, box: tuple[int, int, int, int]) -> NDArray[np.float64]:
+    """K (3, 3) of the sub-image ``box`` ``(u0, v0, u1, v1)`` (pixels; may reach outside the
+    image): the principal point shifted by ``(u0, v0)``, the same pixel centres."""
+    Kb = np.asarray(K, dtype=np.float64).copy()
+    Kb[0, 2] -= box[0]
+    Kb[1, 2] -= box[1]
+    return Kb
+
+
 def mask_bbox(mask: ArrayLike) -> list[int]:
     """BOP box ``[x, y, w, h]`` (pixels, inclusive extent) of a (H, W) mask; [-1,-1,-1,-1] if empty."""
     m = np.asarray(mask, dtype=bool)

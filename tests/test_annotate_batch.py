@@ -10,7 +10,7 @@ from annotate_scene import make_scene
 
 from selfpose.config import AnnotateConfig
 
-LABELLED_AT_LEAST = 7  # of the scene's 8 frames
+LABELLED_AT_LEAST = 8  # of the scene's 8 frames
 
 
 @pytest.fixture(scope="module")
@@ -38,8 +38,8 @@ def test_batch_on_a_dask_cluster_one_failure_stays_alone(prefect_server, scenes,
                                   init_poses=str(init), camera_poses="device",
                                   cfg=AnnotateConfig(icp_model_points=4000), dask_address=cluster.scheduler_address)
     by = {r["scene"]: r for r in res}
-    # 7 or 8 of the 8 frames: one accurate label (0.04 mm) can be vetoed by its view's own confident
-    # but wrong local ICP pose (docs/experiments.md, 2026-12-16 evening)
+    # all 8 frames: frame 6's local ICP pose is fit (0.86) but 32 mm off; it explains the depth
+    # worse than the 0.04 mm label and vetoes nothing (stage 7's view veto)
     assert by["good"]["ok"] and by["good"]["frames_labelled"] >= LABELLED_AT_LEAST
     assert by["good"]["median_add_m"] < 0.005
     assert not by["broken"]["ok"] and "scene_camera.json" in by["broken"]["reason"]

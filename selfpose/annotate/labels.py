@@ -13,7 +13,10 @@ fitness/RMSE, this view's local ICP fitness/RMSE, multi-view agreement (ADD betw
 label and this view's local ICP pose, minimised over the object's symmetries: a view that
 converged to a symmetric equivalent of the label agrees with it). A label is also rejected when the view's own confident
 local ICP pose (fitness >= ``view_check_min_fitness``) is more than ``max_view_disagreement_m``
-from it: a camera that drifted along the object's surface passes the depth check.
+from it and explains the observed depth better (:func:`explains_depth_better`): a camera that
+drifted along the object's surface passes the depth check. A local pose that is fit but wrong
+(ICP pulled onto the support surface, or slid along the object) explains the depth worse than
+an accurate label and vetoes nothing.
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ from selfpose.annotate.registration import ordered_map
 from selfpose.annotate.scale import focal_px, resolve_for_poses
 from selfpose.annotate.select import manual_override
 from selfpose.annotate.symmetry import symmetric_add
-from selfpose.camera import camera_rays, project_points
+from selfpose.camera import camera_rays
 from selfpose.config import AnnotateConfig
 from selfpose.geometry import (
     invert_transform,
@@ -46,7 +49,7 @@ from selfpose.geometry import (
 from selfpose.io import bop
 from selfpose.io.schemas import CAMERA_POSES, GLOBAL_POSE, LABELS, LOCAL_ICP
 from selfpose.io.store import read_table, to_table, write_table
-from selfpose.render import mask_bbox
+from selfpose.render import canvas_box, mask_bbox
 
 NAN = float("nan")
 
@@ -96,18 +99,10 @@ def truncated_box(model: PreparedModel, T_cam_obj: NDArray, K: NDArray, width: i
                   ) -> tuple[int, int, int, int] | None:
     """The model's projected box ``(x0, y0, x1, y1)`` (pixels, end exclusive, 2 px margin) on
     BOP's canvas of three times the image around it, when it reaches outside the image
-    (None: inside the image, or nothing in front of the camera)."""
+    (None: inside the image, or nothing in front of the camera): :func:`selfpose.render.canvas_box`
+    of the model's samples in front of the camera."""
     p = transform_points(T_cam_obj, model.points)
-    p = p[p[:, 2] > 1e-3]
-    if len(p) == 0:
-        return None
-    uv = project_points(p, K)
-    x0, y0 = np.floor(uv.min(0)).astype(int) - 2
-    x1, y1 = np.ceil(uv.max(0)).astype(int) + 3
-    if x0 >= 0 and y0 >= 0 and x1 <= width and y1 <= height:
-        return None
-    x0, y0, x1, y1 = max(x0, -width), max(y0, -height), min(x1, 2 * width), min(y1, 2 * height)
-    return (int(x0), int(y0), int(x1), int(y1)) if x1 > x0 and y1 > y0 else None
+    return canvas_box(p[p[:, 2] > 1e-3], K, width, height, margin_px=2)
 
 
 def with_truncation(chk: dict, n_silhouette_px: int) -> dict:
@@ -140,11 +135,27 @@ def depth_check(
     }
 
 
-def reject_reason(chk: dict, cfg: AnnotateConfig, view_fitness: float = NAN, view_disagreement_m: float = NAN
-                  ) -> str:
+def explains_depth_better(chk: dict, other: dict) -> bool:
+    """Whether the pose behind :func:`depth_check` result ``chk`` agrees with the observed depth
+    better than the one behind ``other``: at least as large a share of its visible pixels within
+    ``agree_tolerance_m`` and a smaller median absolute residual (metres). A pose without visible
+    observed pixels explains nothing."""
+    if not np.isfinite(chk["depth_median_abs_residual_m"]):
+        return False
+    if not np.isfinite(other["depth_median_abs_residual_m"]):
+        return True
+    return (chk["depth_inlier_fraction"] >= other["depth_inlier_fraction"]
+            and chk["depth_median_abs_residual_m"] < other["depth_median_abs_residual_m"])
+
+
+def reject_reason(chk: dict, cfg: AnnotateConfig, view_fitness: float = NAN, view_disagreement_m: float = NAN,
+                  view_chk: dict | None = None) -> str:
     """Why a rendered label must not be written ("" when it passes). ``view_fitness`` and
     ``view_disagreement_m`` (metres, ADD): the view's own converged local ICP pose nearest the
-    label, its fitness and its distance to the label (NaN without one)."""
+    label, its fitness and its distance to the label (NaN without one). ``view_chk``: that
+    local pose's :func:`depth_check` against the same observed depth; the local pose vetoes the
+    label only when it :func:`explains_depth_better` (None: not rendered, the local pose is
+    taken to explain it better)."""
     if chk["px_count_all"] == 0 or not chk["mask"].any():
         return "object out of view"
     if chk["px_count_visib"] < cfg.min_visib_px or chk["visib_fract"] < cfg.min_visib_fract:
@@ -155,10 +166,24 @@ def reject_reason(chk: dict, cfg: AnnotateConfig, view_fitness: float = NAN, vie
     if chk["depth_see_through_fraction"] > cfg.max_see_through_fraction:
         return (f"label disagrees with observed depth: sensor sees behind the object on "
                 f"{chk['depth_see_through_fraction']:.2f} of its px")
-    if view_fitness >= cfg.view_check_min_fitness and view_disagreement_m > cfg.max_view_disagreement_m:
+    if (view_fitness >= cfg.view_check_min_fitness and view_disagreement_m > cfg.max_view_disagreement_m
+            and (view_chk is None or explains_depth_better(view_chk, chk))):
         return (f"label disagrees with the view's own local ICP pose: {1000 * view_disagreement_m:.1f} mm apart "
-                f"(> {1000 * cfg.max_view_disagreement_m:.0f} mm, local ICP fitness {view_fitness:.2f})")
+                f"(> {1000 * cfg.max_view_disagreement_m:.0f} mm, local ICP fitness {view_fitness:.2f}), which "
+                "explains the observed depth better")
     return ""
+
+
+def view_depth_check(renderer: BoxRenderer, model: PreparedModel, T_world_obj: NDArray, T_cam_obj: NDArray,
+                     K: NDArray, frame_row: dict, depth_obs: NDArray[np.float32], cfg: AnnotateConfig) -> dict:
+    """:func:`depth_check` of the object at a view's own pose ``T_cam_obj`` (4x4, metres, e.g.
+    its local ICP pose) against that view's observed depth (H, W), metres. ``renderer`` holds the
+    model at the label pose ``T_world_obj``; it is cast from the camera pose that puts the object
+    at ``T_cam_obj``: ``T_world_obj @ inv(T_cam_obj)``."""
+    w, h = frame_row["width"], frame_row["height"]
+    box = projected_box(model, T_cam_obj, K, w, h, 2)
+    d = renderer.depth(K, w, h, T_world_obj @ invert_transform(T_cam_obj), box)
+    return depth_check(d, depth_obs, cfg)
 
 
 def instance_lengths(cfg: AnnotateConfig, insts: list[dict], cam_rows: Mapping[int, dict], rows_f: list[dict],
@@ -247,16 +272,20 @@ def run_labels(
             if outside is not None:  # partly out of view: visib_fract over the whole silhouette
                 chk = with_truncation(chk, renderers[int(g["instance"])].silhouette_px(K, T_wc, outside))
             same = [lr for lr in loc.get(fid, []) if int(lr["obj_id"]) == int(g["obj_id"]) and lr["converged"]]
+            view_chk = None
             if same:
                 adds_ = [symmetric_add(transform_from_list(lr["T_cam_obj"]), T_co, model.eval_points,
                                        model.symmetries) for lr in same]
                 k = int(np.argmin(adds_))
                 row.update(local_icp_fitness=same[k]["fitness"], local_icp_rmse=same[k]["inlier_rmse"],
                            multiview_agreement_m=float(adds_[k]))
+                if same[k]["fitness"] >= icfg.view_check_min_fitness and adds_[k] > icfg.max_view_disagreement_m:
+                    view_chk = view_depth_check(renderers[int(g["instance"])], model, T_wo,
+                                                transform_from_list(same[k]["T_cam_obj"]), K, r, f.depth, icfg)
             row.update({k: v for k, v in chk.items() if k in LABELS.names})
             row["bbox_obj"] = [float(v) for v in mask_bbox(chk["mask"])]
             row["bbox_visib"] = [float(v) for v in mask_bbox(chk["mask_visib"])]
-            reason = reject_reason(chk, icfg, row["local_icp_fitness"], row["multiview_agreement_m"])
+            reason = reject_reason(chk, icfg, row["local_icp_fitness"], row["multiview_agreement_m"], view_chk)
             if manual_override(manual, fid, int(g["obj_id"])) is False:
                 reason = "manual: dropped" + (f" ({reason})" if reason else "")
             row["reject_reason"] = reason
