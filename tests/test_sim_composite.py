@@ -292,7 +292,14 @@ def test_gt_pose_masks_and_occlusion_agree_with_the_composite(kitchen_stage: dic
         both = visib & (depth > 0)
         assert both.sum() > 0.5 * visib.sum()
         assert np.median(np.abs(depth[both] - rend[both])) < 0.01
-        assert info[fid][0].px_count_visib == int(visib.sum()) and info[fid][0].px_count_all == int(mask.sum())
+        # BOP's px_count_all: the whole silhouette, on a canvas three times the image
+        K3 = cam.K.copy()
+        K3[:2, 2] += (320, 240)
+        whole = int((render_object_depth(model.vertices, model.faces, gt[fid][0].T_cam_obj, K3, 960, 720) > 0).sum())
+        assert info[fid][0].px_count_visib == int(visib.sum())
+        assert info[fid][0].px_count_all == pytest.approx(whole, rel=0.003, abs=2)
+        assert info[fid][0].px_count_all >= int(mask.sum())
+        assert info[fid][0].visib_fract == pytest.approx(visib.sum() / info[fid][0].px_count_all)
 
 
 def test_object_stands_on_the_real_surface(kitchen_stage: dict) -> None:

@@ -120,18 +120,30 @@ def test_clean_depth_within_1mm() -> None:
 
 def test_masks_and_gt_info_consistent(dataset: tuple[Path, Path]) -> None:
     out, _ = dataset
+    model = load_model(out / "models", 1)
+    n_cut = 0  # frames whose object reaches outside the image
     for sd in _scenes(out):
         info = read_scene_gt_info(sd / "scene_gt_info.json")
         cams = read_scene_camera(sd)
+        gts = read_scene_gt(sd / "scene_gt.json")
         assert set(info) == set(cams)
         for fid, (gi,) in info.items():
             full, vis = read_mask(sd, fid, 0, False), read_mask(sd, fid, 0, True)
             depth = read_depth(sd, fid, cams[fid].depth_scale_m)
             assert not (vis & ~full).any()
-            assert gi.px_count_all == full.sum() > 0
+            # BOP: px_count_all is the whole silhouette, outside the image too (a 3x canvas)
+            T = gts[fid][0].T_cam_obj
+            K3 = cams[fid].K.copy()
+            K3[:2, 2] += (160, 144)
+            whole = int((render_object_depth(model.vertices, model.faces, T, K3, 480, 432) > 0).sum())
+            assert gi.px_count_all == pytest.approx(whole, rel=0.003, abs=2) and gi.px_count_all >= full.sum() > 0
+            if full[0].any() or full[-1].any() or full[:, 0].any() or full[:, -1].any():
+                n_cut += gi.px_count_all > full.sum()
+            else:
+                assert gi.px_count_all == full.sum()
             assert gi.px_count_visib == vis.sum()
             assert gi.px_count_valid == (full & (depth > 0)).sum()
-            assert gi.visib_fract == pytest.approx(vis.sum() / full.sum())
+            assert gi.visib_fract == pytest.approx(vis.sum() / gi.px_count_all)
             assert gi.bbox_obj == mask_bbox(full) and gi.bbox_visib == mask_bbox(vis)
             assert read_rgb(sd, fid).shape == (144, 160, 3)
 
@@ -162,3 +174,20 @@ def test_same_seed_same_bytes(tmp_path: Path, dataset: tuple[Path, Path]) -> Non
         assert depth_path(again, fid).read_bytes() == depth_path(out / "scenes" / "stage1", fid).read_bytes()
     other = generate_stage(CFG, stage.model_copy(update={"seed": 99}), out / "models", tmp_path / "b")
     assert depth_path(other, 0).read_bytes() != depth_path(again, 0).read_bytes()
+
+
+def test_an_object_half_out_of_view_counts_its_whole_silhouette() -> None:
+    """BOP's scene_gt_info: px_count_all is the whole silhouette (outside the image too), so an
+    object with about half its silhouette outside the image has visib_fract about 0.5."""
+    model = load_model(SHIPPED_MODELS_DIR, 1)
+    world = build_world([model], [np.eye(4)], [], [], np.random.default_rng(0), CFG.sim.stages[0].appearance, 3.0)
+    K, w, h = camera_matrix(CFG)
+    T_wc = np.eye(4)
+    T_wc[:3, 3] = [0.0, 0.0, -1.5]  # looking along +z at the object, 1.5 m away
+    whole = render_frame(world, K, w, h, T_wc, CFG.sim.noise, np.random.default_rng(1)).gt_info[0]
+    assert whole.visib_fract == pytest.approx(1.0) and whole.px_count_all == whole.px_count_visib
+    K_cut = K.copy()
+    K_cut[0, 2] = 0.0  # the principal point on the left edge: the left half of the view is cut off
+    cut = render_frame(world, K_cut, w, h, T_wc, CFG.sim.noise, np.random.default_rng(1)).gt_info[0]
+    assert cut.px_count_all == pytest.approx(whole.px_count_all, rel=0.01)
+    assert 0.3 < cut.visib_fract < 0.7 and cut.px_count_visib < 0.7 * whole.px_count_visib

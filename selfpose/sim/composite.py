@@ -53,7 +53,7 @@ from selfpose.geometry import invert_transform, transform_points, transform_to_l
 from selfpose.io.bop import GtInfo, GtInstance
 from selfpose.io.files import atomic_write_json
 from selfpose.io.models import ObjectModel
-from selfpose.render import SceneRenderer, mask_bbox
+from selfpose.render import SceneRenderer, box_intrinsics, canvas_box, mask_bbox
 from selfpose.sim.backgrounds import (
     RealSequence,
     downscale_intrinsics,
@@ -410,7 +410,22 @@ class CompositeWriter(SceneWriter):
         self.shading = ShadingScene.build(meshes)
         self.corners = np.concatenate(corners)
         self.T_world_obj = [p.T_world_obj for p in placements]
+        self.model_corners = [bbox_corners(m.vertices) for m in models]  # object frame
         self.lights: dict[int, NDArray[np.float64]] = {}
+
+    def silhouettes_outside(self, T_world_cam: NDArray[np.float64]) -> dict[int, int]:
+        """{model index: pixels of its silhouette on BOP's canvas of three times the image}
+        for the models whose projected box reaches outside the image (BOP's ``px_count_all``
+        counts the whole silhouette, so ``visib_fract`` of an object half out of view is at
+        most about 0.5)."""
+        out: dict[int, int] = {}
+        T_cw = invert_transform(T_world_cam)
+        for j, T_wo in enumerate(self.T_world_obj):
+            box = canvas_box(transform_points(T_cw @ T_wo, self.model_corners[j]), self.K, self.width, self.height)
+            if box is not None:
+                res = self.renderer.render(box_intrinsics(self.K, box), box[2] - box[0], box[3] - box[1], T_world_cam)
+                out[j] = int((res.geometry == j).sum())
+        return out
 
     def _frame(self, fid: int, T_world_cam: NDArray[np.float64]) -> tuple[CompositeFrame, float]:  # type: ignore[override]
         from selfpose.camera import depth_to_png
@@ -427,8 +442,9 @@ class CompositeWriter(SceneWriter):
                                                            self.stage.exposure)
         T_cam_world = invert_transform(T_world_cam)
         gts, infos = [], []
-        for m, T_wo, mask, vis in zip(self.models, self.T_world_obj, masks, visibs, strict=True):
-            n_all, n_vis = int(mask.sum()), int(vis.sum())
+        outside = self.silhouettes_outside(T_world_cam)
+        for j, (m, T_wo, mask, vis) in enumerate(zip(self.models, self.T_world_obj, masks, visibs, strict=True)):
+            n_all, n_vis = max(int(mask.sum()), outside.get(j, 0)), int(vis.sum())
             infos.append(GtInfo(bbox_obj=mask_bbox(mask), bbox_visib=mask_bbox(vis), px_count_all=n_all,
                                 px_count_valid=int((mask & (depth > 0)).sum()), px_count_visib=n_vis,
                                 visib_fract=n_vis / n_all if n_all else 0.0))

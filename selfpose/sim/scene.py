@@ -41,7 +41,7 @@ from selfpose.io.files import atomic_write_bytes, atomic_write_json
 from selfpose.io.models import ObjectModel, load_models, load_models_info, model_path
 from selfpose.io.schemas import FRAMES
 from selfpose.io.store import TableRef, to_table, write_table
-from selfpose.render import RenderResult, SceneRenderer, mask_bbox
+from selfpose.render import RenderResult, SceneRenderer, box_intrinsics, canvas_box, mask_bbox
 from selfpose.sim.noise import apply_depth_noise
 from selfpose.sim.physics import drop_objects
 from selfpose.sim.robot import make_distractor
@@ -156,6 +156,19 @@ def build_world(
     )
 
 
+def _silhouette_px_outside(
+    world: World, j: int, K: NDArray[np.float64], width: int, height: int, T_world_cam: NDArray[np.float64]
+) -> int:
+    """Pixels of target j's silhouette on BOP's canvas of three times the image when its
+    projection reaches outside the image (BOP's ``px_count_all``), else 0."""
+    pc = transform_points(invert_transform(T_world_cam), world.target_vertices_world[j])
+    box = canvas_box(pc, K, width, height)
+    if box is None:
+        return 0
+    return int(_silhouette(world, j, camera_rays(box_intrinsics(K, box), box[2] - box[0], box[3] - box[1]),
+                           box_intrinsics(K, box), T_world_cam).sum())
+
+
 def _silhouette(
     world: World, j: int, rays_cam: NDArray[np.float64], K: NDArray[np.float64], T_world_cam: NDArray[np.float64]
 ) -> NDArray[np.bool_]:
@@ -202,7 +215,8 @@ def render_frame(
     for j, (m, T_wo) in enumerate(world.targets):
         mask = _silhouette(world, j, rays_cam, K, T_world_cam)
         visib = res.geometry == j
-        n_all, n_vis = int(mask.sum()), int(visib.sum())
+        n_all, n_vis = max(int(mask.sum()), _silhouette_px_outside(world, j, K, width, height, T_world_cam)), \
+            int(visib.sum())
         infos.append(
             GtInfo(
                 bbox_obj=mask_bbox(mask),
