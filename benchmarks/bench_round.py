@@ -26,7 +26,9 @@ that capture (``selfpose synth --backgrounds``, config default ``configs/composi
 bootstrap trained on the simulation of the same (scaled) models; results go to
 ``results/round_composite.{json,md}``. ``$SELFPOSE_BENCH_SEED`` sets the config's top-level
 ``seed`` (results ``..._seed<N>``); ``$SELFPOSE_BENCH_TABLE1_ONLY=1`` leaves out the re-run and
-the killed-and-resumed round.
+the killed-and-resumed round; ``$SELFPOSE_BENCH_REUSE_BOOTSTRAP=1`` takes the champions of a
+bootstrap already finished in the same benchmark folder (same models, seed and training
+configuration) instead of training it again.
 
 ``$SELFPOSE_BENCH_CAMERA_POSES`` (device | slam) overrides the config's camera poses for the
 rounds' annotation; results then go to ``results/round_<camera poses>.{json,md}``.
@@ -186,6 +188,19 @@ def _rerun_and_resume(rounds, stages, times, t_boot, dataset: Path, wd: Path, cf
              "resumed_auc_after": resumed["auc_after"]}
 
 
+def reuse_bootstrap(summary_path: Path, env: dict[str, str]) -> str:
+    """Make the versions an earlier bootstrap in this benchmark's folder registered (its
+    ``summary.json``) the champions again (a round before may have promoted others); returns
+    what Table 1's ``bootstrap_s`` records instead of a time."""
+    from selfpose import registry
+
+    os.environ["MLFLOW_TRACKING_URI"] = env["MLFLOW_TRACKING_URI"]
+    summary = json.loads(summary_path.read_text())
+    for v in summary["versions"]:
+        registry.set_alias(v["name"], int(v["version"]))
+    return f"reused ({summary_path})"
+
+
 def seeded_config(cfg_path: Path, seed: int, work: Path) -> Path:
     """A copy of the YAML config at ``cfg_path`` with its top-level ``seed`` set, written to
     ``work/<name>_seed<seed>.yaml``; returns its path."""
@@ -207,8 +222,12 @@ def _run(cfg, cfg_path: Path, work: Path, env: dict[str, str], env_temporary_ser
         dataset = wd / "composite"
         _cli(["synth", "--config", str(cfg_path), "--backgrounds", str(backgrounds), "--out", str(dataset),
               "--no-train", "--no-progress"], env, work)
-        t_boot = _cli(["bootstrap", "--models", str(dataset / "models"), "--config", str(cfg_path),
-                       "--workdir", str(wd)], env, work)
+        boot = wd / "bootstrap" / "summary.json"
+        if os.environ.get("SELFPOSE_BENCH_REUSE_BOOTSTRAP") == "1" and boot.is_file():
+            t_boot = reuse_bootstrap(boot, env)
+        else:
+            t_boot = _cli(["bootstrap", "--models", str(dataset / "models"), "--config", str(cfg_path),
+                           "--workdir", str(wd)], env, work)
         stages = [s.name for s in cfg.sim.composite.stages][1:3]
     else:
         t_boot = _cli(["bootstrap", "--config", str(cfg_path), "--workdir", str(wd)], env, work)
