@@ -361,6 +361,11 @@ class AnnotateConfig(Strict):
     global_registration_cluster: float | None = Field(
         _robot_relative(0.03), gt=0, description="DBSCAN radius of the fallback, in object diameters")
     global_registration_cluster_m: float | None = Field(None, gt=0, description="global_registration_cluster in metres")
+    anchor_object_runs: bool = Field(
+        True, description="re-anchor the cameras of each run of views of the object (the object left the view and "
+        "came back) onto the best-seen run's object pose before the consensus (selfpose.annotate.object_runs)")
+    object_run_gap: int = Field(
+        15, ge=1, description="frames without a converged view of the object that end a run of views")
     min_instance_views: int = Field(
         3, ge=1, description="an object instance in fewer consensus views is a false detection, rejected")
     graph_min_fitness: float = Field(0.2, ge=0, le=1, description="instances below this skip the pose graph")
@@ -779,15 +784,19 @@ class RoundConfig(Strict):
     """A self-learning round (``selfpose round``): split, fine-tuning, promotion, tracking.
 
     Each captured scene's frames (all of them, labelled or not) are split into three
-    contiguous blocks (selfpose.split.split_blocks): train (fine-tuning, on the frames the
-    champion labelled), validation (the promotion decision) and test (scored once per
-    model, reported only)."""
+    contiguous blocks (selfpose.split): train (fine-tuning, on the frames the champion
+    labelled), validation (the promotion decision) and test (scored once per model, reported
+    only)."""
 
     split_fractions: tuple[float, float, float] = Field(
         (2 / 3, 1 / 6, 1 / 6), description="shares of each scene's frames in the (train, validation, test) "
         "blocks; each > 0, summing to 1 (default: the paper's 2/3 to fine-tune on, the other third halved)")
     split_seed: int = Field(0, description="picks the blocks' order along each sequence: selfpose.split."
                             "block_order, seed % 6 (0: train, validation, test)")
+    split_balance: Literal["labelled", "frames"] = Field(
+        "labelled", description="what split_fractions share out: the frames the champion labelled (each block "
+        "spans the frames nearest its labelled ones: selfpose.split.split_blocks_balanced; a capture that sees the "
+        "object part of the time still gives every block its share) or all frames (split_blocks)")
     finetune_epochs_predict: int = Field(48, ge=0, description="prediction-stage epochs when fine-tuning")
     finetune_epochs_refine: int = Field(20, ge=0, description="refinement-stage epochs when fine-tuning")
     finetune_lr: float = Field(5e-4, gt=0)

@@ -1,5 +1,7 @@
 """Stage 6b, point-cloud fusion and global ICP optimisation (Eq. 2).
 
+0. Where the object left the view and came back, each run of views has its cameras
+   re-anchored onto the best-seen run's object pose (:mod:`selfpose.annotate.object_runs`).
 1. Every converged local-ICP view of a tracked camera gives a world estimate
    ``T_world_obj = T_world_cam @ T_cam_obj``; estimates of one ``obj_id`` are grouped into
    physical instances by position (closer than half the object's diameter).
@@ -36,6 +38,7 @@ from selfpose.annotate.global_registration import (
 from selfpose.annotate.icp import multiscale_icp, point_to_plane_quality
 from selfpose.annotate.masks import decode_mask
 from selfpose.annotate.modelset import PreparedModel
+from selfpose.annotate.object_runs import anchor_corrections, apply_corrections, best_views
 from selfpose.annotate.objectgraph import refine_with_objects
 from selfpose.annotate.records import StageRecord
 from selfpose.annotate.registration import open3d_single_threaded, ordered_map
@@ -408,7 +411,10 @@ def with_global_fallback(state: FusionState, inp: FusionInputs, models: Mapping[
     """Global registration (:func:`register_from_scratch`, at the unrefined cameras
     ``inp.cams``) for each object whose per-view consensus is weak, or that is in ``force``:
     a new accepted instance replaces the object's accepted ones (rejected, with the reason).
-    ``cfgs``: each object's own lengths (default ``cfg`` for all)."""
+    For a weak consensus (not forced) the registration replaces it only when it fits the fused
+    points better (higher Eq. 2 fitness than every accepted instance of the object): a weak
+    consensus is still the better pose where the registration fits worse. ``cfgs``: each
+    object's own lengths (default ``cfg`` for all)."""
     rows, fused = state.copy_rows(), dict(state.fused)
     masks = inp.masks
     scene_cfg = cfg
@@ -421,6 +427,9 @@ def with_global_fallback(state: FusionState, inp: FusionInputs, models: Mapping[
         if got is None:
             continue
         T_first, T_final, fit, rmse, views_pts, pcd = got
+        kept = [g["fitness"] for g in rows if g["obj_id"] == oid and g["accepted"]]
+        if oid not in force and kept and fit <= max(kept):
+            continue
         why = "labels confirmed by too few views" if oid in force else "weak view consensus"
         for i, g in enumerate(rows):  # the per-view consensus gives way to the global registration
             if g["obj_id"] == oid and g["accepted"]:
@@ -579,6 +588,23 @@ class FusionResult:
     n_frames: int
 
 
+def anchored_to_object(inp: FusionInputs, models: Mapping[int, PreparedModel], cfgs: Mapping[int, AnnotateConfig],
+                       cfg: AnnotateConfig) -> FusionInputs:
+    """``inp`` with its tracked cameras re-anchored run by run onto the object with the most
+    converged local ICP views (:mod:`selfpose.annotate.object_runs`; that object's lengths
+    from ``cfgs``, default ``cfg``); unchanged when its runs agree or it has one run."""
+    n_views = Counter(int(r["obj_id"]) for r in inp.local_icp if int(r["obj_id"]) in models)
+    if not n_views:
+        return inp
+    oid = max(sorted(n_views), key=n_views.__getitem__)
+    ocfg, syms = cfgs.get(oid, cfg), models[oid].symmetries
+    corr = anchor_corrections(
+        best_views(inp.local_icp, oid), inp.cams, ocfg.object_run_gap, ocfg.min_instance_views,
+        ocfg.outlier_rotation_deg, ocfg.outlier_translation_m, syms,
+        consensus=lambda Ts: robust_pose(Ts, ocfg.outlier_rotation_deg, ocfg.outlier_translation_m, syms))
+    return replace(inp, cams=apply_corrections(inp.cams, corr)) if corr else inp
+
+
 def fuse_scene(inp: FusionInputs, models: Mapping[int, PreparedModel], cfg: AnnotateConfig) -> FusionResult:
     """Stage 6b over records: consensus instances, the global-registration fall-back for weak
     consensus, the joint refinement, the confirmed-view check (with its retry), the final
@@ -589,6 +615,8 @@ def fuse_scene(inp: FusionInputs, models: Mapping[int, PreparedModel], cfg: Anno
     if cfgs:  # the joint steps use the lengths of the object with most predictions
         n_pred = Counter(int(p["obj_id"]) for p in inp.predictions if int(p["obj_id"]) in cfgs)
         cfg = cfgs[max(sorted(n_pred), key=n_pred.__getitem__)]
+    if cfg.anchor_object_runs:
+        inp = anchored_to_object(inp, models, cfgs or {}, cfg)
     frames = FrameCache(inp.frames, cfg)
     state = consensus_instances(inp, models, frames, cfg, cfgs)
     if cfg.global_registration_fallback:
