@@ -5,6 +5,8 @@
   ``round.split_seed``, :func:`block_order`). Neighbouring frames of a walk are
   near-duplicates, so a frame-by-frame random split would leak the test frames into
   training (docs/architecture.md §7).
+- :func:`split_blocks_balanced`: the same, with the blocks sharing out the frames that count
+  (those the champion labelled) instead of all frames: the round's default.
 - :func:`split_train_test`: the former seeded random 2/3 : 1/3 split of (scene, frame)
   keys, kept for callers outside the round; the round does not use it.
 - :func:`hold_out_frames`: the validation hold-out inside training.
@@ -13,7 +15,7 @@
 from __future__ import annotations
 
 import itertools
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 
 import numpy as np
 
@@ -86,6 +88,45 @@ def split_blocks(
         out[b] = ids[start : start + size]
         start += size
     return {b: out[b] for b in BLOCKS}
+
+
+def split_blocks_balanced(
+    frame_ids: Sequence[int], counted: Collection[int], fractions: Sequence[float] = (2 / 3, 1 / 6, 1 / 6),
+    order: Sequence[str] = BLOCKS,
+) -> dict[str, list[int]]:
+    """Split the frames of one sequence into contiguous blocks that share out the ``counted``
+    frames (e.g. those the champion labelled) by ``fractions``, rather than all frames.
+
+    A capture that sees its object only part of the time would otherwise give a block few or
+    none of the frames that count. The ``counted`` frames (those of ``frame_ids``; others are
+    ignored), sorted, are cut into :func:`block_sizes` runs in ``order``; each frame that does
+    not count joins the block of the nearer counted frame (the earlier one on a tie), so the
+    blocks stay contiguous in the sorted frame ids and cover every frame once. With fewer
+    counted frames than blocks it is :func:`split_blocks`. Pure and deterministic. Raises
+    ValueError as :func:`split_blocks` does."""
+    check_fractions(fractions)
+    if sorted(order) != sorted(BLOCKS):
+        raise ValueError(f"order must be a permutation of {BLOCKS}, got {list(order)}")
+    ids = sorted({int(f) for f in frame_ids})
+    keep = sorted(set(ids) & {int(f) for f in counted})
+    if len(keep) < len(BLOCKS):
+        return split_blocks(ids, fractions, order)
+    share = dict(zip(BLOCKS, fractions, strict=True))
+    sizes = block_sizes(len(keep), [share[b] for b in order])
+    block_of: list[str] = [b for b, size in zip(order, sizes, strict=True) for _ in range(size)]
+    pos = np.searchsorted(keep, ids)  # index of the first counted frame at or after each frame
+    out: dict[str, list[int]] = {b: [] for b in BLOCKS}
+    for f, i in zip(ids, pos, strict=True):
+        if i < len(keep) and keep[i] == f:
+            k = i
+        elif i == 0:
+            k = 0
+        elif i == len(keep):
+            k = len(keep) - 1
+        else:
+            k = i - 1 if f - keep[i - 1] <= keep[i] - f else i
+        out[block_of[k]].append(f)
+    return out
 
 
 def split_train_test(

@@ -10,11 +10,20 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from selfpose import metrics
 from selfpose.config import RoundConfig
 from selfpose.errors import InputError
-from selfpose.split import BLOCK_ORDERS, BLOCKS, block_order, block_sizes, split_blocks
+from selfpose.split import (
+    BLOCK_ORDERS,
+    BLOCKS,
+    block_order,
+    block_sizes,
+    split_blocks,
+    split_blocks_balanced,
+)
 
 
 def _contiguous(block: list[int], ids: list[int]) -> bool:
@@ -93,16 +102,17 @@ def test_unlabelled_test_frame_is_scored_and_counts_as_a_miss(tmp_path: Path) ->
     from selfpose.selflearn.pseudo import AnnotatedScene, build_pseudo_dataset
 
     scene, models_dir, frames = _scene(tmp_path, 12)
-    missed = 11  # the champion labelled every frame but the last, which is in the test block
+    missed = 11  # the champion labelled every frame but the last, which joins the test block
     labels = _labels(tmp_path, scene, set(range(12)) - {missed})
     ds = build_pseudo_dataset([AnnotatedScene("scene", scene, labels)], models_dir, tmp_path / "round", seed=0)
-    assert (ds.n_train, ds.n_val, ds.n_test, ds.n_frames) == (8, 2, 2, 12)
+    # the blocks share out the 11 labelled frames (7, 2, 2); frame 11 joins its nearest, in test
+    assert (ds.n_train, ds.n_val, ds.n_test, ds.n_frames) == (7, 2, 3, 12)
     assert ds.test_labels == "ground_truth" and ds.n_test_unlabelled == 1 and ds.n_val_unlabelled == 0
     split = read_table(ds.split.path).to_pylist()
-    assert [r["split"] for r in split] == ["train"] * 8 + ["val"] * 2 + ["test"] * 2
+    assert [r["split"] for r in split] == ["train"] * 7 + ["val"] * 2 + ["test"] * 3
     assert [r["frame_id"] for r in split if not r["labelled"]] == [missed]
     test = list(read_bop_frames(ds.dataset_dir, ds.test_scenes))
-    assert [f.frame_id for f in test] == [10, 11]  # the unlabelled frame is a test frame, with its ground truth
+    assert [f.frame_id for f in test] == [9, 10, 11]  # the unlabelled frame is a test frame, with its ground truth
 
     # a model exact where it finds the object and finding nothing on the unlabelled frame
     def predict(rgb, depth, K, boxes=None, refine=True, masks=None):
@@ -114,11 +124,11 @@ def test_unlabelled_test_frame_is_scored_and_counts_as_a_miss(tmp_path: Path) ->
 
     est = SimpleNamespace(obj_ids=[frames[0].instances[0].obj_id], predict=predict)
     res = evaluate_pose(est, test, load_models(models_dir), use_gt_boxes=True)
-    assert [r["frame_id"] for r in res.records] == [10, 11]
-    assert res.records[1]["error_m"] == float("inf")
+    assert [r["frame_id"] for r in res.records] == [9, 10, 11]
+    assert res.records[2]["error_m"] == float("inf")
     s = res.summary()
-    assert s["missed"] == 1 and s["n"] == 2
-    assert s["auc"] == pytest.approx(metrics.vocap_auc([0.0, np.inf])) and s["auc"] < 51  # the miss counts
+    assert s["missed"] == 1 and s["n"] == 3
+    assert s["auc"] == pytest.approx(metrics.vocap_auc([0.0, 0.0, np.inf])) and s["auc"] < 67  # the miss counts
 
 
 def test_without_ground_truth_only_labelled_frames_are_scored(tmp_path: Path) -> None:
@@ -128,7 +138,7 @@ def test_without_ground_truth_only_labelled_frames_are_scored(tmp_path: Path) ->
     labels = _labels(tmp_path, scene, set(range(12)) - {11})
     (scene / "scene_gt.json").rename(scene / "gt_hidden.json")  # a user's scene: no ground truth
     ds = build_pseudo_dataset([AnnotatedScene("scene", scene, labels)], models_dir, tmp_path / "round", seed=0)
-    assert ds.test_labels == "pseudo" and (ds.n_train, ds.n_val, ds.n_test) == (8, 2, 1)
+    assert ds.test_labels == "pseudo" and (ds.n_train, ds.n_val, ds.n_test) == (7, 2, 2)
     assert ds.n_test_unlabelled == 0
 
     labels2 = tmp_path / "l2"
@@ -145,3 +155,37 @@ def test_scene_too_short_for_three_blocks(tmp_path: Path) -> None:
     labels = _labels(tmp_path, scene, {0, 1})
     with pytest.raises(InputError, match="at least 3"):
         build_pseudo_dataset([AnnotatedScene("scene", scene, labels)], models_dir, tmp_path / "round", seed=0)
+
+
+def test_balanced_blocks_share_out_the_counted_frames():
+
+    frames = list(range(100))
+    counted = set(range(70, 100))  # the object is seen only at the end
+    b = split_blocks_balanced(frames, counted)
+    assert [len(set(b[k]) & counted) for k in BLOCKS] == [20, 5, 5]
+    assert sorted(b["train"] + b["val"] + b["test"]) == frames
+    assert b["train"] == list(range(0, 90))  # the frames before the first counted one join it
+    assert b["val"] == list(range(90, 95)) and b["test"] == list(range(95, 100))
+    plain = split_blocks(frames)
+    assert len(set(plain["train"]) & counted) < 20  # all frames shared out: the train block sees little
+
+
+@given(st.sets(st.integers(0, 300), min_size=3, max_size=120), st.sets(st.integers(0, 300)),
+       st.sampled_from(BLOCK_ORDERS))
+def test_balanced_blocks_are_contiguous_and_cover_every_frame(frames, counted, order):
+
+    b = split_blocks_balanced(frames, counted, order=order)
+    ids = sorted(set(frames))
+    assert sorted(b["train"] + b["val"] + b["test"]) == ids
+    pos = {f: i for i, f in enumerate(ids)}
+    starts = []
+    for k in BLOCKS:
+        idx = [pos[f] for f in b[k]]
+        assert idx == list(range(idx[0], idx[0] + len(idx))) if idx else True
+        starts.append((idx[0] if idx else -1, k))
+    seen = [k for _, k in sorted(s for s in starts if s[0] >= 0)]
+    assert seen == [k for k in order if b[k]]
+    n = len(set(ids) & counted)
+    if n >= 3:
+        share = dict(zip(BLOCKS, (2 / 3, 1 / 6, 1 / 6), strict=True))
+        assert tuple(len(set(b[k]) & counted) for k in order) == block_sizes(n, [share[k] for k in order])

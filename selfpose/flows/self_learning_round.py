@@ -1,8 +1,9 @@
 """Prefect flow: one self-learning round (``selfpose round``), one flow run.
 
 annotate the new scenes with the champion models (stages 1-7) -> split every frame of
-each scene into contiguous train / validation / test blocks (``round.split_fractions``,
-block order from ``round.split_seed``; saved) -> score the champion on the validation and
+each scene into contiguous train / validation / test blocks (``round.split_fractions`` of the
+frames the champion labelled, ``round.split_balance``; block order from ``round.split_seed``; saved)
+-> score the champion on the validation and
 the test blocks -> fine-tune on the train block's pseudo-labels -> score again -> register
 the new versions -> move ``champion`` only if the **validation** AUC improved by more than
 ``round.min_gain``, recording the decision and why. The test block is scored once per
@@ -170,8 +171,9 @@ def self_learning_round(scenes: list[str], models_dir: str, alias: str = "champi
     run = start_run(exp, "split", parent)
     split, cached = call_cached(split_task, annotated=annotated, label_versions=versions,
                                 models_dir=str(p.models_dir), round_dir=str(round_dir), seed=rc.split_seed,
-                                fractions=tuple(rc.split_fractions))
+                                fractions=tuple(rc.split_fractions), balance=rc.split_balance)
     log_run(run, params={"split_fractions": list(rc.split_fractions), "split_seed": rc.split_seed,
+                         "split_balance": rc.split_balance,
                          "block_order": split["block_order"], "test_labels": split["test_labels"]},
             metrics={k: split[k] for k in ("n_frames", "n_train", "n_val", "n_test", "n_val_unlabelled",
                                            "n_test_unlabelled")},

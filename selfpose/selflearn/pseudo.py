@@ -33,7 +33,7 @@ import pyarrow as pa
 from selfpose.errors import InputError
 from selfpose.io.files import atomic_write_json, read_json
 from selfpose.io.store import TableRef, to_table, write_table
-from selfpose.split import BLOCKS, block_order, split_blocks
+from selfpose.split import BLOCKS, block_order, split_blocks, split_blocks_balanced
 
 # one row per frame of every scene: its block and whether the champion labelled it
 SPLIT = pa.schema([("scene_id", pa.string()), ("frame_id", pa.int64()), ("split", pa.string()),
@@ -120,10 +120,12 @@ def scene_frames(scene_dir: Path) -> list[int]:
 
 def build_pseudo_dataset(
     scenes: list[AnnotatedScene], models_dir: Path, round_dir: Path, seed: int,
-    fractions: tuple[float, float, float] = (2 / 3, 1 / 6, 1 / 6),
+    fractions: tuple[float, float, float] = (2 / 3, 1 / 6, 1 / 6), balance: str = "labelled",
 ) -> PseudoDataset:
     """Split every frame of each scene into contiguous train / validation / test blocks
-    (``fractions``; block order ``block_order(seed)``) and lay out the round's dataset under
+    (``fractions`` of the frames the champion labelled, ``balance="labelled"``:
+    :func:`~selfpose.split.split_blocks_balanced`, or of all frames, ``"frames"``; block order
+    ``block_order(seed)``) and lay out the round's dataset under
     ``round_dir/pseudo`` (module docstring). The split, one row per frame with its block and
     whether the champion labelled it, is stored as a Parquet table in
     ``round_dir/tables/split``. Raises InputError for a scene of fewer than 3 frames, or
@@ -140,12 +142,13 @@ def build_pseudo_dataset(
     rows = []
     for s in scenes:
         frames = scene_frames(s.scene_dir)
+        labelled = set(labelled_frames(s.labels_dir))
         try:
-            blocks = split_blocks(frames, fractions, order)
+            blocks = (split_blocks_balanced(frames, labelled, fractions, order) if balance == "labelled"
+                      else split_blocks(frames, fractions, order))
         except ValueError as err:
             raise InputError(s.scene_dir, f"cannot split the scene into train / validation / test blocks: {err}") \
                 from None
-        labelled = set(labelled_frames(s.labels_dir))
         for b in BLOCKS:
             rows += [{"scene_id": s.scene_id, "frame_id": f, "split": b, "labelled": f in labelled}
                      for f in blocks[b]]

@@ -123,21 +123,23 @@ def evaluate_task(pose_checkpoint: str, detector_checkpoint: str | None, dataset
 
 @task(name="split-pseudo-labels", cache_key_fn=content_cache_key(), **HEAVY)
 def split_task(annotated: list[dict], label_versions: list[str], models_dir: str, round_dir: str, seed: int,
-               fractions: tuple[float, float, float] = (2 / 3, 1 / 6, 1 / 6)) -> dict:
+               fractions: tuple[float, float, float] = (2 / 3, 1 / 6, 1 / 6), balance: str = "labelled") -> dict:
     """Split every frame of each annotated scene into contiguous train / validation / test
-    blocks (``fractions``, block order from ``seed``) and lay out the round's BOP dataset
+    blocks (``fractions`` of the labelled frames or of all, ``balance``: ``round.split_balance``;
+    block order from ``seed``) and lay out the round's BOP dataset
     (selflearn.pseudo.build_pseudo_dataset).
 
     ``label_versions`` (the labels tables' content hashes) key the cache."""
     from selfpose.split import block_order
 
     scenes = [AnnotatedScene(a["scene_id"], Path(a["scene_dir"]), Path(a["labels_dir"])) for a in annotated]
-    ds = build_pseudo_dataset(scenes, Path(models_dir), Path(round_dir), seed, tuple(fractions))
+    ds = build_pseudo_dataset(scenes, Path(models_dir), Path(round_dir), seed, tuple(fractions), balance)
     return {"dataset_dir": str(ds.dataset_dir), "train_scenes": ds.train_scenes, "val_scenes": ds.val_scenes,
             "test_scenes": ds.test_scenes, "split": ds.split.to_json(), "test_labels": ds.test_labels,
             "n_train": ds.n_train, "n_val": ds.n_val, "n_test": ds.n_test,
             "n_val_unlabelled": ds.n_val_unlabelled, "n_test_unlabelled": ds.n_test_unlabelled,
-            "n_frames": ds.n_frames, "fractions": list(fractions), "block_order": list(block_order(seed))}
+            "n_frames": ds.n_frames, "fractions": list(fractions), "balance": balance,
+            "block_order": list(block_order(seed))}
 
 
 @task(name="replay-scenes")
