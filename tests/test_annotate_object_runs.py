@@ -55,7 +55,7 @@ def test_a_run_seen_after_drift_is_put_back_onto_the_object():
     cams = {f: (D @ T if f >= 100 else T) for f, T in true.items()}  # the drift appeared in the gap
     seen = list(range(20)) + list(range(200, 220))
     views = [(f, invert_transform(true[f]) @ T_wo) for f in seen]
-    corr = anchor_corrections(views, cams, 15, 3, 10.0, 0.012, consensus=_consensus)
+    corr = anchor_corrections(views, cams, 15, 3, 10.0, 0.012, 0.3, consensus=_consensus)
     assert [(a, b) for a, b, _ in corr] == [(0, 19), (200, 219)]
     fixed = apply_corrections(cams, corr)
     for f in seen:
@@ -68,6 +68,25 @@ def test_runs_that_agree_are_left_alone():
     true = _walk(120)
     T_wo = np.eye(4)
     views = [(f, invert_transform(true[f]) @ T_wo) for f in list(range(10)) + list(range(100, 110))]
-    assert anchor_corrections(views, true, 15, 3, 10.0, 0.012, consensus=_consensus) == []
-    assert anchor_corrections(views[:10], true, 15, 3, 10.0, 0.012, consensus=_consensus) == []  # one run
+    assert anchor_corrections(views, true, 15, 3, 10.0, 0.012, 0.3, consensus=_consensus) == []
+    assert anchor_corrections(views[:10], true, 15, 3, 10.0, 0.012, 0.3, consensus=_consensus) == []  # one run
     assert apply_corrections(true, []) == true
+
+
+def test_a_run_of_a_false_detection_elsewhere_moves_nothing():
+    """A run that puts 'the object' a metre away (a false detection that stays put, seen in
+    more views than either of the object's runs) is neither corrected nor the anchor."""
+    true = _walk(320)
+    T_wo = np.eye(4)
+    T_false = make_transform(np.eye(3), [1.0, 0.5, 0.0])
+    D = make_transform(np.eye(3), [0.06, 0.0, 0.0])
+    cams = {f: (D @ T if f >= 150 else T) for f, T in true.items()}
+    views = [(f, invert_transform(true[f]) @ T_wo) for f in range(20)]
+    views += [(f, invert_transform(cams[f]) @ T_false) for f in range(100, 130)]  # stays put in the track
+    views += [(f, invert_transform(true[f]) @ T_wo) for f in range(290, 310)]
+    corr = anchor_corrections(views, cams, 15, 3, 10.0, 0.012, 0.3, consensus=_consensus)
+    fixed = apply_corrections(cams, corr)
+    for f in list(range(20)) + list(range(290, 310)):
+        np.testing.assert_allclose(fixed[f], true[f], atol=1e-9)
+    for f in range(100, 130):
+        np.testing.assert_allclose(fixed[f], cams[f], atol=1e-9)

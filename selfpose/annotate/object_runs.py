@@ -48,8 +48,8 @@ def view_runs(frame_ids: Sequence[int], max_gap: int) -> list[list[int]]:
 
 def anchor_corrections(
     views: Sequence[tuple[int, NDArray[np.float64]]], cams: Mapping[int, NDArray[np.float64]],
-    max_gap: int, min_views: int, rot_deg: float, trans_m: float, syms: Symmetries = NO_SYMMETRY,
-    consensus=None,
+    max_gap: int, min_views: int, rot_deg: float, trans_m: float, max_shift_m: float,
+    syms: Symmetries = NO_SYMMETRY, consensus=None,
 ) -> list[tuple[int, int, NDArray[np.float64]]]:
     """Rigid camera corrections that put each run of views of one object onto the best-seen run.
 
@@ -59,6 +59,9 @@ def anchor_corrections(
         max_gap: runs are cut where consecutive view frames are more than this apart.
         min_views: a run needs this many consensus views to be anchored (or to anchor).
         rot_deg, trans_m: runs whose consensus poses are this close already are left alone.
+        max_shift_m: runs whose consensus position is farther than this from the anchor's
+            are another thing (a false detection that stays put), not drift: left alone. The
+            anchor is the run whose runs within this distance hold the most consensus views.
         syms: the object's symmetries (a run's pose is taken as its equivalent nearest the
             anchor's).
         consensus: ``f(list of (4, 4) T_world_obj) -> (T (4, 4), inlier mask)``, the robust
@@ -80,12 +83,15 @@ def anchor_corrections(
             poses[i] = (T_run, int(np.sum(inl)))
     if len(poses) < 2:
         return []
-    anchor = max(sorted(poses), key=lambda i: poses[i][1])
+    def near(i: int, j: int) -> bool:
+        return bool(np.linalg.norm(poses[i][0][:3, 3] - poses[j][0][:3, 3]) <= max_shift_m)
+
+    anchor = max(sorted(poses), key=lambda i: (sum(poses[j][1] for j in poses if near(i, j)), poses[i][1]))
     T_anchor = poses[anchor][0]
     out, moved = [], False
     for i in sorted(poses):
         C = np.eye(4)
-        if i != anchor:
+        if i != anchor and near(i, anchor):
             T_run = canonical_representative(poses[i][0], T_anchor, syms)
             if (rotation_angle(T_run[:3, :3], T_anchor[:3, :3]) >= np.radians(rot_deg)
                     or np.linalg.norm(T_run[:3, 3] - T_anchor[:3, 3]) >= trans_m):
