@@ -12,7 +12,13 @@ from selfpose.annotate.object_runs import (
     blend_transforms,
     view_runs,
 )
-from selfpose.geometry import axis_angle_to_matrix, invert_transform, look_at, make_transform, rotation_angle
+from selfpose.geometry import (
+    axis_angle_to_matrix,
+    invert_transform,
+    look_at,
+    make_transform,
+    rotation_angle,
+)
 
 
 def _consensus(Ts):
