@@ -366,6 +366,9 @@ class AnnotateConfig(Strict):
         "came back) onto the best-seen run's object pose before the consensus (selfpose.annotate.object_runs)")
     object_run_gap: int = Field(
         15, ge=1, description="frames without a converged view of the object that end a run of views")
+    object_run_span: int | None = Field(
+        None, ge=1, description="a run of views is also cut after this many frames, so a track that drifts while "
+        "the object stays in view is re-anchored piece by piece (None: runs end at gaps only)")
     min_instance_views: int = Field(
         3, ge=1, description="an object instance in fewer consensus views is a false detection, rejected")
     graph_min_fitness: float = Field(0.2, ge=0, le=1, description="instances below this skip the pose graph")

@@ -37,8 +37,11 @@ def _walk(n: int) -> dict[int, np.ndarray]:
 
 def test_view_runs_cut_at_gaps():
     assert view_runs([5, 1, 2, 3, 30, 31, 50], 10) == [[1, 2, 3, 5], [30, 31], [50]]
+    assert view_runs(range(10), 3, max_span=4) == [[0, 1, 2, 3], [4, 5, 6, 7], [8, 9]]
     with pytest.raises(ValueError):
         view_runs([1], 0)
+    with pytest.raises(ValueError):
+        view_runs([1], 1, max_span=0)
 
 
 def test_blend_goes_from_a_to_b():
@@ -96,3 +99,18 @@ def test_a_run_of_a_false_detection_elsewhere_moves_nothing():
         np.testing.assert_allclose(fixed[f], true[f], atol=1e-9)
     for f in range(100, 130):
         np.testing.assert_allclose(fixed[f], cams[f], atol=1e-9)
+
+
+def test_a_track_drifting_while_the_object_stays_in_view_is_re_anchored_piece_by_piece():
+    """The object is in view in every frame while the track drifts 1 mm a frame: with runs cut
+    every 20 frames each piece comes back to within the drift of one piece; uncut, nothing moves."""
+    true = _walk(120)
+    T_wo = np.eye(4)
+    cams = {f: make_transform(np.eye(3), [0.001 * f, 0.0, 0.0]) @ T for f, T in true.items()}
+    views = [(f, invert_transform(true[f]) @ T_wo) for f in range(120)]
+    assert anchor_corrections(views, cams, 15, 3, 10.0, 0.012, 0.3, consensus=_consensus) == []
+    corr = anchor_corrections(views, cams, 15, 3, 10.0, 0.012, 0.3, consensus=_consensus, max_span=20)
+    fixed = apply_corrections(cams, corr)
+    before = max(np.linalg.norm(cams[f][:3, 3] - true[f][:3, 3]) for f in range(120))
+    after = max(np.linalg.norm(fixed[f][:3, 3] - true[f][:3, 3]) for f in range(120))
+    assert before > 0.1 and after < 0.025

@@ -601,7 +601,8 @@ def anchored_to_object(inp: FusionInputs, models: Mapping[int, PreparedModel], c
     corr = anchor_corrections(
         best_views(inp.local_icp, oid), inp.cams, ocfg.object_run_gap, ocfg.min_instance_views,
         ocfg.outlier_rotation_deg, ocfg.outlier_translation_m, 0.5 * models[oid].model.diameter_m, syms,
-        consensus=lambda Ts: robust_pose(Ts, ocfg.outlier_rotation_deg, ocfg.outlier_translation_m, syms))
+        consensus=lambda Ts: robust_pose(Ts, ocfg.outlier_rotation_deg, ocfg.outlier_translation_m, syms),
+        max_span=ocfg.object_run_span)
     return replace(inp, cams=apply_corrections(inp.cams, corr)) if corr else inp
 
 

@@ -32,14 +32,16 @@ from selfpose.geometry import (
 )
 
 
-def view_runs(frame_ids: Sequence[int], max_gap: int) -> list[list[int]]:
+def view_runs(frame_ids: Sequence[int], max_gap: int, max_span: int | None = None) -> list[list[int]]:
     """The sorted distinct ``frame_ids`` cut into runs wherever two consecutive ids are more
-    than ``max_gap`` apart (``max_gap`` >= 1; raises ValueError otherwise)."""
-    if max_gap < 1:
-        raise ValueError(f"max_gap must be >= 1, got {max_gap}")
+    than ``max_gap`` apart, and, with ``max_span``, wherever a run would span more than
+    ``max_span`` frame ids (a long run drifts inside itself too). Raises ValueError for
+    ``max_gap`` or ``max_span`` < 1."""
+    if max_gap < 1 or (max_span is not None and max_span < 1):
+        raise ValueError(f"max_gap and max_span must be >= 1, got {max_gap}, {max_span}")
     runs: list[list[int]] = []
     for f in sorted({int(f) for f in frame_ids}):
-        if runs and f - runs[-1][-1] <= max_gap:
+        if runs and f - runs[-1][-1] <= max_gap and (max_span is None or f - runs[-1][0] < max_span):
             runs[-1].append(f)
         else:
             runs.append([f])
@@ -49,7 +51,7 @@ def view_runs(frame_ids: Sequence[int], max_gap: int) -> list[list[int]]:
 def anchor_corrections(
     views: Sequence[tuple[int, NDArray[np.float64]]], cams: Mapping[int, NDArray[np.float64]],
     max_gap: int, min_views: int, rot_deg: float, trans_m: float, max_shift_m: float,
-    syms: Symmetries = NO_SYMMETRY, consensus=None,
+    syms: Symmetries = NO_SYMMETRY, consensus=None, max_span: int | None = None,
 ) -> list[tuple[int, int, NDArray[np.float64]]]:
     """Rigid camera corrections that put each run of views of one object onto the best-seen run.
 
@@ -57,6 +59,7 @@ def anchor_corrections(
         views: (frame_id, ``T_cam_obj`` (4, 4), metres) of one object, at most one per frame.
         cams: ``T_world_cam`` (4, 4), metres, by frame_id (the views' frames are in it).
         max_gap: runs are cut where consecutive view frames are more than this apart.
+        max_span: and where a run would span more frame ids than this (None: never).
         min_views: a run needs this many consensus views to be anchored (or to anchor).
         rot_deg, trans_m: runs whose consensus poses are this close already are left alone.
         max_shift_m: runs whose consensus position is farther than this from the anchor's
@@ -73,7 +76,7 @@ def anchor_corrections(
         for the anchor and for runs that agree with it). Empty when nothing is to correct.
     """
     by_frame = {int(f): np.asarray(T, dtype=np.float64) for f, T in views}
-    runs = view_runs(list(by_frame), max_gap)
+    runs = view_runs(list(by_frame), max_gap, max_span)
     if len(runs) < 2:
         return []
     poses: dict[int, tuple[NDArray[np.float64], int]] = {}
