@@ -49,7 +49,7 @@ from selfpose.geometry import (
 from selfpose.io import bop
 from selfpose.io.schemas import CAMERA_POSES, GLOBAL_POSE, LABELS, LOCAL_ICP
 from selfpose.io.store import read_table, to_table, write_table
-from selfpose.render import canvas_box, mask_bbox
+from selfpose.render import box_intrinsics, canvas_box, mask_bbox
 
 NAN = float("nan")
 
@@ -86,9 +86,7 @@ class BoxRenderer:
         """Pixels of the model's silhouette inside the pixel box ``(x0, y0, x1, y1)`` (end
         exclusive), which may reach outside the image: rays through those pixel centres."""
         x0, y0, x1, y1 = box
-        K_box = np.asarray(K, dtype=np.float64).copy()
-        K_box[:2, 2] -= (x0, y0)
-        d_cam = camera_rays(K_box, x1 - x0, y1 - y0).reshape(-1, 3)
+        d_cam = camera_rays(box_intrinsics(K, box), x1 - x0, y1 - y0).reshape(-1, 3)
         rays = np.empty((len(d_cam), 6), np.float32)
         rays[:, :3] = T_world_cam[:3, 3]
         rays[:, 3:] = d_cam @ T_world_cam[:3, :3].T

@@ -178,9 +178,7 @@ def render_layer(
     """Ray-cast, shade and add depth noise to the models of ``renderer`` inside ``box`` only
     (K shifted to the box: the same pixel centres as a full render)."""
     u0, v0, u1, v1 = box
-    Kc = np.asarray(K, dtype=np.float64).copy()
-    Kc[0, 2] -= u0
-    Kc[1, 2] -= v0
+    Kc = box_intrinsics(K, box)
     res = renderer.render(Kc, u1 - u0, v1 - v0, T_world_cam)
     rgb, lum, cos_view = shade(res, shading, Kc, T_world_cam, appearance, light_dir_world, rng)
     depth = apply_depth_noise(res.depth, cos_view, lum, noise, rng)
