@@ -271,7 +271,9 @@ class AnnotateConfig(Strict):
     odometry_max_width: int = Field(
         160, ge=32, description="odometry images are subsampled to at most this width (the object pose graph "
         "removes the drift that a coarser image leaves; a wider one costs time in proportion)")
-    odometry_iterations: tuple[int, ...] = Field((10, 6, 4), description="per pyramid level, coarse last")
+    odometry_iterations: tuple[int, ...] = Field(
+        (10, 6, 4), min_length=1, description="Gauss-Newton steps per pyramid level, coarsest first (each level halves "
+        "the resolution)")
     odometry_max_depth_m: float = Field(4.0, gt=0)
     odometry_max_motion_m: float = Field(0.3, gt=0, description="larger frame-to-frame motion: lost track")
     odometry_max_deviation_m: float = Field(

@@ -1,7 +1,9 @@
 """Stage 6a, camera poses: from the device (``scene_camera.json``) or from RGB-D SLAM.
 
-SLAM: Open3D tensor RGB-D odometry between consecutive frames (point-to-plane by default:
-it needs depth only, so it also works where RGB and depth are not registered), loop-closure
+SLAM: RGB-D odometry between consecutive frames (Open3D's tensor odometry steps over a
+repeatable pyramid, :mod:`selfpose.annotate.rgbd_odometry`; hybrid intensity and depth by
+default, point-to-plane needs depth only, so it also works where RGB and depth are not
+registered), loop-closure
 edges between keyframes that the odometry places close together, pose-graph optimisation
 (Open3D, Levenberg-Marquardt with edge pruning), then rounds of frame-to-map refinement:
 every frame is registered (point-to-plane ICP) to a voxelised map fused from all frames at
@@ -39,6 +41,7 @@ from selfpose.annotate.registration import (
     ordered_map,
     point_to_plane_icp,
 )
+from selfpose.annotate.rgbd_odometry import multi_scale_odometry, odometry_levels
 from selfpose.camera import backproject_depth
 from selfpose.config import AnnotateConfig
 from selfpose.geometry import invert_transform, rotation_angle, transform_to_list
@@ -47,9 +50,6 @@ from selfpose.io.store import to_table, write_table
 
 odo = o3d.t.pipelines.odometry
 reg = o3d.pipelines.registration
-
-METHODS = {"point_to_plane": odo.Method.PointToPlane, "hybrid": odo.Method.Hybrid, "intensity": odo.Method.Intensity}
-
 
 @dataclass
 class CameraTrack:
@@ -64,10 +64,13 @@ class CameraTrack:
 
 @dataclass
 class OdoFrame:
-    """A frame prepared for odometry: subsampled RGB-D as Open3D tensors and its K."""
+    """A frame prepared for odometry: subsampled ``depth_m`` (H, W) float32 metres (0
+    invalid), ``intensity`` (H, W) float32 in [0, 1] (grey from RGB, or the normalised depth
+    where the frame has no colour), ``depth`` the same depth as an Open3D image, ``K``."""
 
     frame_id: int
-    rgbd: o3d.t.geometry.RGBDImage
+    depth_m: NDArray[np.float32]
+    intensity: NDArray[np.float32]
     depth: o3d.t.geometry.Image
     K: o3d.core.Tensor
 
@@ -76,14 +79,14 @@ def prepare_odometry_frame(f: Frame, scale: int) -> OdoFrame:
     """Subsample by ``scale`` (pixel centres at integer coordinates: K scales by 1/scale)."""
     d = np.ascontiguousarray(f.depth[::scale, ::scale], dtype=np.float32)
     if f.rgb is not None:
-        c = np.ascontiguousarray(f.rgb[::scale, ::scale], dtype=np.float32) / 255.0
+        c = f.rgb[::scale, ::scale].astype(np.float32) / 255.0
+        grey = c @ np.array([0.299, 0.587, 0.114], dtype=np.float32)  # Open3D's RGBToGray weights
     else:
-        c = np.repeat(np.clip(d / max(float(d.max()), 1e-6), 0, 1)[..., None], 3, axis=2)
+        grey = np.clip(d / max(float(d.max()), 1e-6), 0, 1)
     K = f.K.copy()
     K[:2] /= scale
-    depth = o3d.t.geometry.Image(o3d.core.Tensor(d))
-    rgbd = o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(o3d.core.Tensor(np.ascontiguousarray(c))), depth)
-    return OdoFrame(f.frame_id, rgbd, depth, o3d.core.Tensor(K))
+    return OdoFrame(f.frame_id, d, np.ascontiguousarray(grey, dtype=np.float32),
+                    o3d.t.geometry.Image(o3d.core.Tensor(d)), o3d.core.Tensor(K))
 
 
 def odometry_scale(f: Frame, cfg: AnnotateConfig) -> int:
@@ -110,16 +113,17 @@ def odometry(
     (None when not ``with_information``: see :func:`odometry_information`), failure reason or "").
     ``predicted``: ``init`` is a constant-velocity prediction, and a result farther from it
     than ``cfg.odometry_max_deviation_m`` has failed."""
-    crit = [odo.OdometryConvergenceCriteria(n) for n in cfg.odometry_iterations]
+    n = len(cfg.odometry_iterations)
+    K = src.K.numpy()
     try:
-        res = odo.rgbd_odometry_multi_scale(
-            src.rgbd, dst.rgbd, src.K, o3d.core.Tensor(init), 1.0, cfg.odometry_max_depth_m, crit,
-            METHODS[cfg.odometry_method])
+        res = multi_scale_odometry(
+            odometry_levels(src.depth_m, src.intensity, K, n, cfg.odometry_method, "source", cfg.odometry_max_depth_m),
+            odometry_levels(dst.depth_m, dst.intensity, K, n, cfg.odometry_method, "target", cfg.odometry_max_depth_m),
+            init, cfg.odometry_iterations, cfg.odometry_method)
     except RuntimeError as err:
         text = re.sub(r"\x1b\[[0-9;]*m", "", str(err)).strip()  # Open3D colours its messages
         return None, 0.0, None, f"odometry failed: {(text.splitlines() or [''])[0][:80]}"
-    T = res.transformation.numpy().astype(np.float64)
-    fit = float(res.fitness)
+    T, fit = res.T, res.fitness
     if not np.all(np.isfinite(T)):
         return None, fit, None, "odometry diverged"
     if fit < cfg.odometry_min_fitness:
