@@ -11,7 +11,15 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from selfpose.annotate import boxes, collect, icp, initial_pose, labels, select, slam
-from selfpose.annotate.fusion import confirmed_view_share, group_instances, robust_pose
+from selfpose.annotate.fusion import (
+    FusedInstance,
+    FusionState,
+    confirmed_view_share,
+    final_pose_rows,
+    group_instances,
+    pose_row,
+    robust_pose,
+)
 from selfpose.annotate.modelset import prepare_models
 from selfpose.annotate.registration import IndexedTarget, point_to_plane_icp
 from selfpose.annotate.scale import resolve_lengths
@@ -197,6 +205,19 @@ def test_confirmed_view_share_counts_the_confident_views_whose_local_pose_agrees
     share, n = confirmed_view_share(g, loc, cams, model, RCFG)
     assert n == 10 and share == pytest.approx(0.6)
     assert confirmed_view_share(g, [], cams, model, RCFG)[1] == 0
+
+
+def test_a_global_pose_that_no_confident_view_confirms_is_rejected(models):
+    """Instance 0: 0 of 12 confident views confirm it (rejected); instance 1: 0 of 3 (too few
+    views to judge, kept); instance 2: 1 of 12 (kept)."""
+    model = next(iter(models.values()))
+    rows = [pose_row("s", i, model.model.obj_id, np.eye(4), np.eye(4), 20, 0, 0.5, 0.001, 1000) for i in range(3)]
+    fused = {i: FusedInstance(model, [], None) for i in range(3)}
+    state = FusionState(rows, fused, {}, shares={0: (0.0, 12), 1: (0.0, 3), 2: (1 / 12, 12)})
+    out = final_pose_rows(state, RCFG)
+    assert [g["accepted"] for g in out] == [False, True, True]
+    assert out[0]["reject_reason"] == "no confident view confirms the global pose (0 of 12)"
+    assert out[0]["n_confident_views"] == 12 and rows[0]["accepted"]  # the state's rows are left as they were
 
 
 def test_depth_check_rejects_a_label_that_disagrees_with_depth():

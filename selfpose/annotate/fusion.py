@@ -518,7 +518,10 @@ def retry_weakly_confirmed(state: FusionState, inp: FusionInputs, models: Mappin
 
 def final_pose_rows(state: FusionState, cfg: AnnotateConfig) -> list[dict]:
     """The global_pose rows: each checked instance's ``confirmed_view_share`` and
-    ``n_confident_views``; an accepted instance below ``cfg.global_min_fitness`` rejected.
+    ``n_confident_views``; an accepted instance below ``cfg.global_min_fitness`` rejected, and
+    one that at least ``cfg.view_check_min_views`` confident views check and none of them
+    confirms (its pose contradicts every view that sees it well: an instance of false
+    detections fitted to the clutter around them).
     A symmetric object's ``T_world_obj`` is the symmetric equivalent nearest its first
     estimate (the views' consensus), the one pose every view's label is expressed in."""
     rows = state.copy_rows()
@@ -535,6 +538,10 @@ def final_pose_rows(state: FusionState, cfg: AnnotateConfig) -> list[dict]:
         if g["accepted"] and g["fitness"] < cfg.global_min_fitness:
             g["accepted"] = False
             g["reject_reason"] = f"global ICP failed: fitness {g['fitness']:.2f} < {cfg.global_min_fitness}"
+        share, n_conf = state.shares.get(g["instance"], (float("nan"), 0))
+        if g["accepted"] and n_conf >= cfg.view_check_min_views and share == 0.0:
+            g["accepted"] = False
+            g["reject_reason"] = f"no confident view confirms the global pose (0 of {n_conf})"
     return rows
 
 
