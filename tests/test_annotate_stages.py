@@ -208,14 +208,15 @@ def test_confirmed_view_share_counts_the_confident_views_whose_local_pose_agrees
 
 
 def test_a_global_pose_that_no_confident_view_confirms_is_rejected(models):
-    """Instance 0: 0 of 12 confident views confirm it (rejected); instance 1: 0 of 3 (too few
-    views to judge, kept); instance 2: 1 of 12 (kept)."""
+    """Instance 0: 0 of 12 confident views confirm it (rejected); instance 1: 0 of 2 (fewer than
+    min_instance_views to judge, kept); instance 2: 1 of 12 (kept); instance 3: 0 of 3 (rejected)."""
     model = next(iter(models.values()))
-    rows = [pose_row("s", i, model.model.obj_id, np.eye(4), np.eye(4), 20, 0, 0.5, 0.001, 1000) for i in range(3)]
-    fused = {i: FusedInstance(model, [], None) for i in range(3)}
-    state = FusionState(rows, fused, {}, shares={0: (0.0, 12), 1: (0.0, 3), 2: (1 / 12, 12)})
+    rows = [pose_row("s", i, model.model.obj_id, np.eye(4), np.eye(4), 20, 0, 0.5, 0.001, 1000) for i in range(4)]
+    fused = {i: FusedInstance(model, [], None) for i in range(4)}
+    state = FusionState(rows, fused, {}, shares={0: (0.0, 12), 1: (0.0, 2), 2: (1 / 12, 12), 3: (0.0, 3)})
     out = final_pose_rows(state, RCFG)
-    assert [g["accepted"] for g in out] == [False, True, True]
+    assert RCFG.min_instance_views == 3
+    assert [g["accepted"] for g in out] == [False, True, True, False]
     assert out[0]["reject_reason"] == "no confident view confirms the global pose (0 of 12)"
     assert out[0]["n_confident_views"] == 12 and rows[0]["accepted"]  # the state's rows are left as they were
 
@@ -293,3 +294,48 @@ def test_device_track_without_poses_is_recorded(scene):
     tr = slam.device_track([f])
     assert tr.lost == {0: "no device camera pose in scene_camera.json"}
     assert invert_transform(np.eye(4)).shape == (4, 4)
+
+
+class _Frames:
+    """Stands in for fusion's FrameCache: small flat frames by id."""
+
+    def peek(self, fid, with_rgb=True):
+        return collect.Frame(fid, None, np.full((8, 8), 1.0, np.float32), np.array([[8.0, 0, 4], [0, 8.0, 4], [0, 0, 1]]),
+                             None)
+
+
+def test_a_joint_refinement_that_fits_worse_is_retried_with_the_most_seen_instance_then_dropped(models, monkeypatch):
+    """Instance 0 (60 views) and a false instance 1 (10 views): the graph with both fits worse,
+    so it is tried with instance 0 alone, kept when that fits better; when both tries fit
+    worse the tracked cameras and the rows stay."""
+    from dataclasses import replace
+
+    from selfpose.annotate import fusion
+
+    model = next(iter(models.values()))
+    oid = model.model.obj_id
+    rows = [pose_row("s", 0, oid, np.eye(4), np.eye(4), 60, 140, 0.43, 0.001, 5000),
+            pose_row("s", 1, oid, np.eye(4), make_transform(np.eye(3), [0.5, 0, 0]), 10, 90, 0.50, 0.001, 900)]
+    state = FusionState(rows, {i: FusedInstance(model, [], None) for i in range(2)}, {})
+    cams = {0: np.eye(4), 1: make_transform(np.eye(3), [0.05, 0, 0])}
+    inp = fusion.FusionInputs("s", {0: {}, 1: {}}, [], cams, [], [], False)
+    moved = {f: make_transform(np.eye(3), [0.9, 0, 0]) @ T for f, T in cams.items()}
+    calls = []
+
+    def graph(fits):
+        def refined(state, inp, landmarks, loaded, od, infos, cfg):
+            ids = tuple(sorted(i for i, _, _ in landmarks))
+            calls.append(ids)
+            new = [dict(g, fitness=fits[ids]) if g["instance"] in ids else dict(g) for g in state.rows]
+            return replace(state, rows=new, cams=moved, n_obs=7)
+        return refined
+
+    assert RCFG.graph_min_fitness <= 0.43
+    monkeypatch.setattr(fusion, "refined_with_landmarks", graph({(0, 1): 0.0, (0,): 0.58}))
+    out = fusion.refine_jointly(state, inp, models, _Frames(), RCFG)
+    assert calls == [(0, 1), (0,)] and out.n_obs == 7 and out.rows[0]["fitness"] == 0.58
+    calls.clear()
+    monkeypatch.setattr(fusion, "refined_with_landmarks", graph({(0, 1): 0.0, (0,): 0.2}))
+    out = fusion.refine_jointly(state, inp, models, _Frames(), RCFG)
+    assert calls == [(0, 1), (0,)] and out.n_obs == 0
+    assert all(np.array_equal(out.cams[f], cams[f]) for f in cams) and out.rows == state.rows

@@ -444,20 +444,50 @@ def refine_jointly(state: FusionState, inp: FusionInputs, models: Mapping[int, P
                    frames: FrameCache, cfg: AnnotateConfig) -> FusionState:
     """Joint refinement of cameras and objects (the objects as landmarks,
     :func:`selfpose.annotate.objectgraph.refine_with_objects`) from the tracked cameras
-    ``inp.cams``, then each refined instance fused again at the refined cameras with its
-    fitness (and with ``cfg.graph_reregister`` Eq. 2) there. Without the graph (disabled, no
-    instance fit for it, one camera) the cameras are ``inp.cams`` and ``n_obs`` 0."""
-    cams_refined: dict[int, NDArray] = dict(inp.cams)
+    ``inp.cams``, then each instance fused again at the refined cameras with its fitness (and
+    with ``cfg.graph_reregister`` Eq. 2, always for an instance outside the graph) there.
+
+    The landmarks are the accepted instances at least ``cfg.graph_min_fitness`` fit. A
+    refinement that fits them worse (:func:`fits_worse`) is dropped: one false instance fitted
+    to the clutter pulls every camera away. It is then tried once more with only each
+    object's instance seen in most views. Without the graph (disabled, no instance fit for
+    it, one camera, or both tries fit worse) the cameras are ``inp.cams`` and ``n_obs`` 0."""
     graph_in = [(g["instance"], models[g["obj_id"]], transform_from_list(g["T_world_obj"]))
                 for g in state.rows if g["accepted"] and g["fitness"] >= cfg.graph_min_fitness]
+    unrefined = replace(state, cams=dict(inp.cams), n_obs=0)
     if not (cfg.object_pose_graph and graph_in and len(inp.cams) > 1):
-        return replace(state, cams=cams_refined, n_obs=0)
+        return unrefined
     loaded = ordered_map(lambda fid: frames.peek(fid, with_rgb=False), sorted(inp.cams), cfg.workers)
     od, infos = prepare_odometry_frames(loaded, cfg), {}
-    priors: dict[tuple[int, int], list] = {}  # the converged local ICP poses: rescue starts independent of the track
+    most_seen = {}
+    for i, m, T in graph_in:
+        oid = m.model.obj_id
+        if oid not in most_seen or state.rows[i]["n_views"] > state.rows[most_seen[oid][0]]["n_views"]:
+            most_seen[oid] = (i, m, T)
+    tries = [graph_in] + ([list(most_seen.values())] if len(most_seen) < len(graph_in) else [])
+    for landmarks in tries:
+        refined = refined_with_landmarks(state, inp, landmarks, loaded, od, infos, cfg)
+        if not fits_worse(refined.rows, state.rows, {i for i, _, _ in landmarks}):
+            return refined
+    return unrefined
+
+
+def refined_with_landmarks(state: FusionState, inp: FusionInputs,
+                           landmarks: list[tuple[int, PreparedModel, NDArray]], loaded: Sequence[Frame],
+                           od: Mapping[int, object], infos: dict, cfg: AnnotateConfig) -> FusionState:
+    """:func:`refine_jointly`'s graph with ``landmarks`` (instance, model, T_world_obj) over the
+    ``loaded`` frames (``od`` prepared for odometry, ``infos`` the motion edges' cache), and
+    every instance fused again at the refined cameras."""
+    # rescue starts independent of the track: the converged local ICP poses of the views that
+    # agreed with a landmark (its consensus inliers; the others may have fitted the clutter)
+    inliers = {(fid, m.model.obj_id) for i, m, _ in landmarks for fid, _, _ in state.fused[i].views_pts}
+    priors: dict[tuple[int, int], list] = {}
     for r in inp.local_icp:
-        priors.setdefault((int(r["frame_id"]), int(r["obj_id"])), []).append(transform_from_list(r["T_cam_obj"]))
+        if (int(r["frame_id"]), int(r["obj_id"])) in inliers:
+            priors.setdefault((int(r["frame_id"]), int(r["obj_id"])), []).append(transform_from_list(r["T_cam_obj"]))
     motion_weight = cfg.graph_motion_weight_device if inp.device else cfg.graph_motion_weight_slam
+    cams_refined: dict[int, NDArray] = dict(inp.cams)
+    graph_in = list(landmarks)
     for k in range(cfg.graph_rounds):
         cams_refined, objs, obs = refine_with_objects(loaded, cams_refined, graph_in, cfg, wide=k == 0,
                                                       odometry_frames=od, motion_weight=motion_weight,
@@ -465,19 +495,31 @@ def refine_jointly(state: FusionState, inp: FusionInputs, models: Mapping[int, P
         graph_in = [(i, m, objs[i]) for i, m, _ in graph_in]
     rows, fused = state.copy_rows(), dict(state.fused)
     for g in rows:
-        if g["instance"] in objs:
-            inst = fused[g["instance"]]
-            model = inst.model
-            pcd = fuse_views(inst.views_pts, cams_refined, cfg)
-            if cfg.graph_reregister:
-                T, fit, rmse = register_model(pcd, model, objs[g["instance"]], cfg)
-            else:  # the graph's object node is consistent with the refined cameras: keep it
-                T = objs[g["instance"]]
-                fit, rmse = point_to_plane_quality(np.asarray(pcd.points), model.o3d_cloud, invert_transform(T),
-                                                   cfg.global_icp_thresholds_m[-1], model.kdtree)
-            fused[g["instance"]] = FusedInstance(model, inst.views_pts, pcd)
-            g.update(T_world_obj=transform_to_list(T), fitness=fit, inlier_rmse=rmse, n_fused_points=len(pcd.points))
+        inst = fused.get(g["instance"])
+        if inst is None or not (g["instance"] in objs or g["accepted"]):
+            continue
+        model = inst.model
+        pcd = fuse_views(inst.views_pts, cams_refined, cfg)
+        T = objs.get(g["instance"], transform_from_list(g["T_world_obj"]))
+        if cfg.graph_reregister or g["instance"] not in objs:
+            T, fit, rmse = register_model(pcd, model, T, cfg)
+        else:  # the graph's object node is consistent with the refined cameras: keep it
+            fit, rmse = point_to_plane_quality(np.asarray(pcd.points), model.o3d_cloud, invert_transform(T),
+                                               cfg.global_icp_thresholds_m[-1], model.kdtree)
+        fused[g["instance"]] = FusedInstance(model, inst.views_pts, pcd)
+        g.update(T_world_obj=transform_to_list(T), fitness=fit, inlier_rmse=rmse, n_fused_points=len(pcd.points))
     return replace(state, rows=rows, fused=fused, cams=cams_refined, n_obs=len(obs))
+
+
+def fits_worse(after: Sequence[dict], before: Sequence[dict], instances: set[int]) -> bool:
+    """Whether the global_pose rows ``after`` a step fit their fused points worse than
+    ``before`` it over ``instances``: a lower mean Eq. 2 fitness, each instance weighted by
+    its number of views."""
+    def mean_fit(rows: Sequence[dict]) -> float:
+        w = [(g["n_views"], g["fitness"]) for g in rows if g["instance"] in instances]
+        n = sum(v for v, _ in w)
+        return sum(v * f for v, f in w) / n if n else 0.0
+    return mean_fit(after) < mean_fit(before)
 
 
 def view_shares(state: FusionState, inp: FusionInputs, models: Mapping[int, PreparedModel], cfg: AnnotateConfig,
@@ -519,7 +561,7 @@ def retry_weakly_confirmed(state: FusionState, inp: FusionInputs, models: Mappin
 def final_pose_rows(state: FusionState, cfg: AnnotateConfig) -> list[dict]:
     """The global_pose rows: each checked instance's ``confirmed_view_share`` and
     ``n_confident_views``; an accepted instance below ``cfg.global_min_fitness`` rejected, and
-    one that at least ``cfg.view_check_min_views`` confident views check and none of them
+    one that at least ``cfg.min_instance_views`` confident views check and none of them
     confirms (its pose contradicts every view that sees it well: an instance of false
     detections fitted to the clutter around them).
     A symmetric object's ``T_world_obj`` is the symmetric equivalent nearest its first
@@ -539,7 +581,7 @@ def final_pose_rows(state: FusionState, cfg: AnnotateConfig) -> list[dict]:
             g["accepted"] = False
             g["reject_reason"] = f"global ICP failed: fitness {g['fitness']:.2f} < {cfg.global_min_fitness}"
         share, n_conf = state.shares.get(g["instance"], (float("nan"), 0))
-        if g["accepted"] and n_conf >= cfg.view_check_min_views and share == 0.0:
+        if g["accepted"] and n_conf >= cfg.min_instance_views and share == 0.0:
             g["accepted"] = False
             g["reject_reason"] = f"no confident view confirms the global pose (0 of {n_conf})"
     return rows
