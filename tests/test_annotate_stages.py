@@ -304,10 +304,11 @@ class _Frames:
                              None)
 
 
-def test_a_joint_refinement_that_fits_worse_is_retried_with_the_most_seen_instance_then_dropped(models, monkeypatch):
-    """Instance 0 (60 views) and a false instance 1 (10 views): the graph with both fits worse,
-    so it is tried with instance 0 alone, kept when that fits better; when both tries fit
-    worse the tracked cameras and the rows stay."""
+def test_a_joint_refinement_that_breaks_a_landmark_is_retried_with_the_most_seen_instance_then_dropped(models, monkeypatch):
+    """Instance 0 (60 views) and a false instance 1 (10 views): the graph with both breaks them
+    (fitness below global_min_fitness), so it is tried with instance 0 alone, kept when that
+    holds (even a little less fit than before); when both tries break it the tracked cameras
+    and the rows stay."""
     from dataclasses import replace
 
     from selfpose.annotate import fusion
@@ -330,10 +331,10 @@ def test_a_joint_refinement_that_fits_worse_is_retried_with_the_most_seen_instan
             return replace(state, rows=new, cams=moved, n_obs=7)
         return refined
 
-    assert RCFG.graph_min_fitness <= 0.43
-    monkeypatch.setattr(fusion, "refined_with_landmarks", graph({(0, 1): 0.0, (0,): 0.58}))
+    assert RCFG.graph_min_fitness <= 0.43 and 0.2 < RCFG.global_min_fitness <= 0.40
+    monkeypatch.setattr(fusion, "refined_with_landmarks", graph({(0, 1): 0.0, (0,): 0.40}))
     out = fusion.refine_jointly(state, inp, models, _Frames(), RCFG)
-    assert calls == [(0, 1), (0,)] and out.n_obs == 7 and out.rows[0]["fitness"] == 0.58
+    assert calls == [(0, 1), (0,)] and out.n_obs == 7 and out.rows[0]["fitness"] == 0.40
     calls.clear()
     monkeypatch.setattr(fusion, "refined_with_landmarks", graph({(0, 1): 0.0, (0,): 0.2}))
     out = fusion.refine_jointly(state, inp, models, _Frames(), RCFG)

@@ -448,10 +448,11 @@ def refine_jointly(state: FusionState, inp: FusionInputs, models: Mapping[int, P
     with ``cfg.graph_reregister`` Eq. 2, always for an instance outside the graph) there.
 
     The landmarks are the accepted instances at least ``cfg.graph_min_fitness`` fit. A
-    refinement that fits them worse (:func:`fits_worse`) is dropped: one false instance fitted
-    to the clutter pulls every camera away. It is then tried once more with only each
-    object's instance seen in most views. Without the graph (disabled, no instance fit for
-    it, one camera, or both tries fit worse) the cameras are ``inp.cams`` and ``n_obs`` 0."""
+    refinement that breaks one of them (:func:`breaks_landmarks`: its fitness falls below
+    ``cfg.global_min_fitness``) is dropped: one false instance fitted to the clutter can pull
+    every camera away. It is then tried once more with only each object's instance seen in
+    most views. Without the graph (disabled, no instance fit for it, one camera, or both
+    tries break a landmark) the cameras are ``inp.cams`` and ``n_obs`` 0."""
     graph_in = [(g["instance"], models[g["obj_id"]], transform_from_list(g["T_world_obj"]))
                 for g in state.rows if g["accepted"] and g["fitness"] >= cfg.graph_min_fitness]
     unrefined = replace(state, cams=dict(inp.cams), n_obs=0)
@@ -467,7 +468,7 @@ def refine_jointly(state: FusionState, inp: FusionInputs, models: Mapping[int, P
     tries = [graph_in] + ([list(most_seen.values())] if len(most_seen) < len(graph_in) else [])
     for landmarks in tries:
         refined = refined_with_landmarks(state, inp, landmarks, loaded, od, infos, cfg)
-        if not fits_worse(refined.rows, state.rows, {i for i, _, _ in landmarks}):
+        if not breaks_landmarks(refined.rows, state.rows, {i for i, _, _ in landmarks}, cfg.global_min_fitness):
             return refined
     return unrefined
 
@@ -511,15 +512,13 @@ def refined_with_landmarks(state: FusionState, inp: FusionInputs,
     return replace(state, rows=rows, fused=fused, cams=cams_refined, n_obs=len(obs))
 
 
-def fits_worse(after: Sequence[dict], before: Sequence[dict], instances: set[int]) -> bool:
-    """Whether the global_pose rows ``after`` a step fit their fused points worse than
-    ``before`` it over ``instances``: a lower mean Eq. 2 fitness, each instance weighted by
-    its number of views."""
-    def mean_fit(rows: Sequence[dict]) -> float:
-        w = [(g["n_views"], g["fitness"]) for g in rows if g["instance"] in instances]
-        n = sum(v for v, _ in w)
-        return sum(v * f for v, f in w) / n if n else 0.0
-    return mean_fit(after) < mean_fit(before)
+def breaks_landmarks(after: Sequence[dict], before: Sequence[dict], instances: set[int], min_fitness: float) -> bool:
+    """Whether a step broke one of ``instances``: its global_pose row fitted its fused points at
+    least ``min_fitness`` (Eq. 2 fitness, the acceptance gate) ``before`` the step and less
+    ``after`` it."""
+    fit_before = {g["instance"]: g["fitness"] for g in before if g["instance"] in instances}
+    return any(g["fitness"] < min_fitness <= fit_before.get(g["instance"], -1.0)
+               for g in after if g["instance"] in instances)
 
 
 def view_shares(state: FusionState, inp: FusionInputs, models: Mapping[int, PreparedModel], cfg: AnnotateConfig,
