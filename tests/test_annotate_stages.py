@@ -324,9 +324,10 @@ def test_a_joint_refinement_that_breaks_a_landmark_is_retried_with_the_most_seen
     calls = []
 
     def graph(fits):
-        def refined(state, inp, landmarks, loaded, od, infos, cfg):
+        def refined(state, inp, landmarks, loaded, od, infos, cfg, consensus_priors=False):
             ids = tuple(sorted(i for i, _, _ in landmarks))
             calls.append(ids)
+            assert consensus_priors == (len(calls) == 2)  # the retry's rescue starts: the consensus views
             new = [dict(g, fitness=fits[ids]) if g["instance"] in ids else dict(g) for g in state.rows]
             return replace(state, rows=new, cams=moved, n_obs=7)
         return refined

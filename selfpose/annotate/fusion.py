@@ -451,7 +451,7 @@ def refine_jointly(state: FusionState, inp: FusionInputs, models: Mapping[int, P
     refinement that breaks one of them (:func:`breaks_landmarks`: its fitness falls below
     ``cfg.global_min_fitness``) is dropped: one false instance fitted to the clutter can pull
     every camera away. It is then tried once more with only each object's instance seen in
-    most views. Without the graph (disabled, no instance fit for it, one camera, or both
+    most views, its rescue starts only from the views of its consensus. Without the graph (disabled, no instance fit for it, one camera, or both
     tries break a landmark) the cameras are ``inp.cams`` and ``n_obs`` 0."""
     graph_in = [(g["instance"], models[g["obj_id"]], transform_from_list(g["T_world_obj"]))
                 for g in state.rows if g["accepted"] and g["fitness"] >= cfg.graph_min_fitness]
@@ -465,9 +465,8 @@ def refine_jointly(state: FusionState, inp: FusionInputs, models: Mapping[int, P
         oid = m.model.obj_id
         if oid not in most_seen or state.rows[i]["n_views"] > state.rows[most_seen[oid][0]]["n_views"]:
             most_seen[oid] = (i, m, T)
-    tries = [graph_in] + ([list(most_seen.values())] if len(most_seen) < len(graph_in) else [])
-    for landmarks in tries:
-        refined = refined_with_landmarks(state, inp, landmarks, loaded, od, infos, cfg)
+    for landmarks, consensus_priors in ((graph_in, False), (list(most_seen.values()), True)):
+        refined = refined_with_landmarks(state, inp, landmarks, loaded, od, infos, cfg, consensus_priors)
         if not breaks_landmarks(refined.rows, state.rows, {i for i, _, _ in landmarks}, cfg.global_min_fitness):
             return refined
     return unrefined
@@ -475,16 +474,18 @@ def refine_jointly(state: FusionState, inp: FusionInputs, models: Mapping[int, P
 
 def refined_with_landmarks(state: FusionState, inp: FusionInputs,
                            landmarks: list[tuple[int, PreparedModel, NDArray]], loaded: Sequence[Frame],
-                           od: Mapping[int, object], infos: dict, cfg: AnnotateConfig) -> FusionState:
+                           od: Mapping[int, object], infos: dict, cfg: AnnotateConfig,
+                           consensus_priors: bool = False) -> FusionState:
     """:func:`refine_jointly`'s graph with ``landmarks`` (instance, model, T_world_obj) over the
     ``loaded`` frames (``od`` prepared for odometry, ``infos`` the motion edges' cache), and
-    every instance fused again at the refined cameras."""
-    # rescue starts independent of the track: the converged local ICP poses of the views that
-    # agreed with a landmark (its consensus inliers; the others may have fitted the clutter)
+    every instance fused again at the refined cameras. The graph's rescue starts, independent
+    of the track, are the converged local ICP poses; with ``consensus_priors`` only those of
+    the views that agreed with a landmark (its consensus inliers: the others may have fitted
+    the clutter)."""
     inliers = {(fid, m.model.obj_id) for i, m, _ in landmarks for fid, _, _ in state.fused[i].views_pts}
     priors: dict[tuple[int, int], list] = {}
     for r in inp.local_icp:
-        if (int(r["frame_id"]), int(r["obj_id"])) in inliers:
+        if not consensus_priors or (int(r["frame_id"]), int(r["obj_id"])) in inliers:
             priors.setdefault((int(r["frame_id"]), int(r["obj_id"])), []).append(transform_from_list(r["T_cam_obj"]))
     motion_weight = cfg.graph_motion_weight_device if inp.device else cfg.graph_motion_weight_slam
     cams_refined: dict[int, NDArray] = dict(inp.cams)
