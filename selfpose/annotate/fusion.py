@@ -43,7 +43,7 @@ from selfpose.annotate.objectgraph import refine_with_objects
 from selfpose.annotate.records import StageRecord
 from selfpose.annotate.registration import open3d_single_threaded, ordered_map
 from selfpose.annotate.scale import resolve_for_rows
-from selfpose.annotate.slam import prepare_odometry_frames
+from selfpose.annotate.slam import OdoFrame, prepare_odometry_frames
 from selfpose.annotate.symmetry import (
     NO_SYMMETRY,
     Symmetries,
@@ -451,8 +451,9 @@ def refine_jointly(state: FusionState, inp: FusionInputs, models: Mapping[int, P
     refinement that breaks one of them (:func:`breaks_landmarks`: its fitness falls below
     ``cfg.global_min_fitness``) is dropped: one false instance fitted to the clutter can pull
     every camera away. It is then tried once more with only each object's instance seen in
-    most views, its rescue starts only from the views of its consensus. Without the graph (disabled, no instance fit for it, one camera, or both
-    tries break a landmark) the cameras are ``inp.cams`` and ``n_obs`` 0."""
+    most views, its rescue starts only from the views of its consensus. Without the graph
+    (disabled, no instance fit for it, one camera, or both tries break a landmark) the
+    cameras are ``inp.cams`` and ``n_obs`` 0."""
     graph_in = [(g["instance"], models[g["obj_id"]], transform_from_list(g["T_world_obj"]))
                 for g in state.rows if g["accepted"] and g["fitness"] >= cfg.graph_min_fitness]
     unrefined = replace(state, cams=dict(inp.cams), n_obs=0)
@@ -474,7 +475,7 @@ def refine_jointly(state: FusionState, inp: FusionInputs, models: Mapping[int, P
 
 def refined_with_landmarks(state: FusionState, inp: FusionInputs,
                            landmarks: list[tuple[int, PreparedModel, NDArray]], loaded: Sequence[Frame],
-                           od: Mapping[int, object], infos: dict, cfg: AnnotateConfig,
+                           od: Mapping[int, OdoFrame], infos: dict, cfg: AnnotateConfig,
                            consensus_priors: bool = False) -> FusionState:
     """:func:`refine_jointly`'s graph with ``landmarks`` (instance, model, T_world_obj) over the
     ``loaded`` frames (``od`` prepared for odometry, ``infos`` the motion edges' cache), and
