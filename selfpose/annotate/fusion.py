@@ -483,11 +483,13 @@ def refined_with_landmarks(state: FusionState, inp: FusionInputs,
     of the track, are the converged local ICP poses; with ``consensus_priors`` only those of
     the views that agreed with a landmark (its consensus inliers: the others may have fitted
     the clutter)."""
-    inliers = {(fid, m.model.obj_id) for i, m, _ in landmarks for fid, _, _ in state.fused[i].views_pts}
+    inliers = ({(fid, m.model.obj_id) for i, m, _ in landmarks for fid, _, _ in state.fused[i].views_pts}
+               if consensus_priors else None)
     priors: dict[tuple[int, int], list] = {}
     for r in inp.local_icp:
-        if not consensus_priors or (int(r["frame_id"]), int(r["obj_id"])) in inliers:
-            priors.setdefault((int(r["frame_id"]), int(r["obj_id"])), []).append(transform_from_list(r["T_cam_obj"]))
+        key = (int(r["frame_id"]), int(r["obj_id"]))
+        if inliers is None or key in inliers:
+            priors.setdefault(key, []).append(transform_from_list(r["T_cam_obj"]))
     motion_weight = cfg.graph_motion_weight_device if inp.device else cfg.graph_motion_weight_slam
     cams_refined: dict[int, NDArray] = dict(inp.cams)
     graph_in = list(landmarks)

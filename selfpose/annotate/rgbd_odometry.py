@@ -137,7 +137,7 @@ def odometry_levels(depth: NDArray[np.float32], intensity: NDArray[np.float32] |
         raise ValueError(f"n_levels must be >= 1, got {n_levels}")
     with np.errstate(invalid="ignore"):
         d = np.where(np.isfinite(depth) & (depth > 0) & (depth < depth_max), depth, np.nan).astype(np.float32)
-    g = None if intensity is None else intensity.astype(np.float32)
+    g = None if intensity is None or method == "point_to_plane" else intensity.astype(np.float32)
     Kl = np.asarray(K, dtype=np.float64).copy()
     levels: list[OdometryLevel] = []
     for i in range(n_levels):
@@ -146,7 +146,7 @@ def odometry_levels(depth: NDArray[np.float32], intensity: NDArray[np.float32] |
         needs_vertex = role == "source" or method == "point_to_plane"
         vertex = dimg.create_vertex_map(Kt, float("nan")).as_tensor() if needs_vertex else None
         normal = depth_dx = depth_dy = int_dx = int_dy = None
-        gi = None if g is None or method == "point_to_plane" else _image(g)
+        gi = None if g is None else _image(g)
         if role == "target":
             if method == "point_to_plane":
                 smooth = dimg.filter_bilateral(5, 5, 10)

@@ -3,11 +3,10 @@
 SLAM: RGB-D odometry between consecutive frames (Open3D's tensor odometry steps over a
 repeatable pyramid, :mod:`selfpose.annotate.rgbd_odometry`; hybrid intensity and depth by
 default, point-to-plane needs depth only, so it also works where RGB and depth are not
-registered), loop-closure
-edges between keyframes that the odometry places close together, pose-graph optimisation
-(Open3D, Levenberg-Marquardt with edge pruning), then rounds of frame-to-map refinement:
-every frame is registered (point-to-plane ICP) to a voxelised map fused from all frames at
-their current poses. Device poses get the same refinement (it removes their drift).
+registered), loop-closure edges between keyframes that the odometry places close together,
+pose-graph optimisation (Open3D, Levenberg-Marquardt with edge pruning), then rounds of
+frame-to-map refinement: every frame is registered (point-to-plane ICP) to a voxelised map
+fused from all frames at their current poses. Device poses get the same refinement (it removes their drift).
 
 A frame whose odometry fails (too little overlap, implausible motion, an exception) is tried
 against the frame before; if that fails too it is "lost" and recorded with the reason, and
