@@ -280,6 +280,17 @@ class AnnotateConfig(Strict):
         0.08, gt=0, description="a step farther than this from the constant-velocity prediction has failed "
         "(retried against the frame before, then lost track)")
     odometry_min_fitness: float = Field(0.3, ge=0, le=1, description="lower overlap: lost track")
+    odometry_features: int = Field(
+        1000, ge=0, description="ORB keypoints per frame (selfpose/annotate/features.py): their matches give the "
+        "motion that odometry restarts from when its constant-velocity result disagrees with them, and place a lost "
+        "frame against keyframes (0: off; frames without colour have none)")
+    odometry_feature_tolerance_m: float = Field(
+        0.03, gt=0, description="matched keypoints this close after a motion agree with it (RANSAC and the check)")
+    odometry_feature_min_inliers: int = Field(
+        15, ge=3, description="a feature motion explaining fewer matches is not used")
+    odometry_feature_min_agreement: float = Field(
+        0.5, ge=0, le=1, description="an odometry result that keeps a smaller share of the feature motion's matches "
+        "disagrees with it")
     loop_closure_stride: int = Field(10, ge=1, description="keyframe spacing for loop-closure candidates")
     loop_closure_min_gap: int = Field(30, ge=2, description="frames apart for a loop-closure edge")
     loop_closure_max_distance_m: float = Field(0.5, gt=0)
@@ -305,7 +316,9 @@ class AnnotateConfig(Strict):
     model_velocity_damping: float = Field(
         0.5, ge=0, le=1, description="the motion prior is this share of the last step (1: constant velocity; less "
         "keeps a weakly constrained direction from running away)")
-    relocalise: bool = Field(True, description="a failed step is relocalised against keyframes")
+    relocalise: bool = Field(
+        True, description="a failed step is relocalised against keyframes (frame-to-model tracking: checked against "
+        "the model; the odometry chain: odometry started from matched keypoints)")
     keyframe_stride: int = Field(10, ge=1, description="every this many tracked frames a keyframe is kept")
     relocalise_keyframes: int = Field(8, ge=1, description="keyframes tried per relocalisation")
     relocalise_accept_fitness: float = Field(

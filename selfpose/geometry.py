@@ -36,6 +36,39 @@ def transform_points(T: ArrayLike, points: ArrayLike) -> F64:
     return p @ T[:3, :3].T + T[:3, 3]
 
 
+def fit_rigid_transforms(P: ArrayLike, Q: ArrayLike) -> F64:
+    """Batched least-squares rigid fit (Kabsch): the ``T`` with ``Q ~ R P + t`` for each batch.
+
+    Args:
+        P: (B, k, 3) points, k >= 3, in frame b.
+        Q: (B, k, 3) corresponding points in frame a.
+
+    Returns:
+        (B, 4, 4) float64 ``T_a_b``, proper rotations (det +1).
+
+    Raises:
+        ValueError: when the shapes differ or are not (B, k, 3).
+    """
+    P = np.asarray(P, dtype=np.float64)
+    Q = np.asarray(Q, dtype=np.float64)
+    if P.shape != Q.shape or P.ndim != 3 or P.shape[2] != 3:
+        raise ValueError(f"P and Q must both be (B, k, 3), got {P.shape} and {Q.shape}")
+    mp, mq = P.mean(1, keepdims=True), Q.mean(1, keepdims=True)
+    H = np.einsum("bki,bkj->bij", P - mp, Q - mq)
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(np.einsum("bji,bkj->bik", Vt, U)))
+    D = np.zeros_like(H)
+    D[:, 0, 0] = 1
+    D[:, 1, 1] = 1
+    D[:, 2, 2] = d
+    R = np.einsum("bji,bjk,blk->bil", Vt, D, U)
+    T = np.zeros((len(P), 4, 4))
+    T[:, :3, :3] = R
+    T[:, :3, 3] = mq[:, 0] - np.einsum("bij,bj->bi", R, mp[:, 0])
+    T[:, 3, 3] = 1
+    return T
+
+
 def axis_angle_to_matrix(axis_angle: ArrayLike) -> F64:
     """Rodrigues: a (3,) rotation vector (radians) to a (3, 3) rotation matrix."""
     r = np.asarray(axis_angle, dtype=np.float64).reshape(3)

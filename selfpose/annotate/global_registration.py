@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from selfpose.camera import backproject_depth
-from selfpose.geometry import invert_transform, transform_points
+from selfpose.geometry import fit_rigid_transforms, invert_transform, transform_points
 
 _REG = o3d.pipelines.registration
 
@@ -83,24 +83,6 @@ def _fpfh(points: NDArray[np.float64], voxel_m: float) -> tuple[o3d.geometry.Poi
     return pcd, np.asarray(feat.data).T
 
 
-def _kabsch(P: NDArray[np.float64], Q: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Batched rigid fit: P, Q (B, k, 3) -> T (B, 4, 4) with Q ~ R P + t."""
-    mp, mq = P.mean(1, keepdims=True), Q.mean(1, keepdims=True)
-    H = np.einsum("bki,bkj->bij", P - mp, Q - mq)
-    U, _, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(np.einsum("bji,bkj->bik", Vt, U)))
-    D = np.zeros_like(H)
-    D[:, 0, 0] = 1
-    D[:, 1, 1] = 1
-    D[:, 2, 2] = d
-    R = np.einsum("bji,bjk,blk->bil", Vt, D, U)
-    T = np.zeros((len(P), 4, 4))
-    T[:, :3, :3] = R
-    T[:, :3, 3] = mq[:, 0] - np.einsum("bij,bj->bi", R, mp[:, 0])
-    T[:, 3, 3] = 1
-    return T
-
-
 def ransac_hypotheses(
     model_points: NDArray[np.float64], scene_points: NDArray[np.float64], voxel_m: float,
     iterations: int = 20000, n_best: int = 8, seed: int = 0,
@@ -135,7 +117,7 @@ def ransac_hypotheses(
         ok = np.all(np.minimum(la, lb) > 0.9 * np.maximum(la, lb), axis=1) & np.all(la > 2 * voxel_m, axis=1)
         if not ok.any():
             continue
-        T = _kabsch(Pa[ok], Pb[ok])
+        T = fit_rigid_transforms(Pa[ok], Pb[ok])
         moved = np.einsum("bij,nj->bni", T[:, :3, :3], A) + T[:, None, :3, 3]
         score = (np.linalg.norm(moved - B[None], axis=2) < 1.5 * voxel_m).sum(1)
         for k in np.argsort(-score)[:n_best]:

@@ -8,10 +8,16 @@ pose-graph optimisation (Open3D, Levenberg-Marquardt with edge pruning), then ro
 frame-to-map refinement: every frame is registered (point-to-plane ICP) to a voxelised map
 fused from all frames at their current poses. Device poses get the same refinement (it removes their drift).
 
-A frame whose odometry fails (too little overlap, implausible motion, an exception) is tried
-against the frame before; if that fails too it is "lost" and recorded with the reason, and
-tracking resumes from the last tracked frame. A frame that disagrees with the map after
-refinement is rejected too. With one frame the camera is the world frame.
+Each odometry step starts from a constant-velocity prediction and is checked against the
+two frames' matched ORB keypoints (:mod:`selfpose.annotate.features`): a result that the
+keypoints' motion does not agree with is redone from that motion, which reaches the head
+turns, jerks and dropped frames that put the prediction out of odometry's reach. A frame
+whose step fails (too little overlap, implausible motion, disagreement with the keypoints,
+an exception) is tried against the frame before, then relocalised against keyframes from
+the keypoints' motion; if that fails too it is "lost" and recorded with the reason, and the
+next frame tries again. A frame that disagrees with the map after refinement is rejected
+too. Frames without colour have no keypoints and are tracked by odometry alone. With one
+frame the camera is the world frame.
 
 Open3D runs single-threaded during tracking (deterministic results). With two or more
 ``cfg.workers`` the two halves of the sequence are tracked by two odometry chains at once
@@ -33,6 +39,13 @@ import open3d as o3d
 from numpy.typing import NDArray
 
 from selfpose.annotate.collect import Frame, frame_rows, load_frame
+from selfpose.annotate.features import (
+    FeatureMotion,
+    Keypoints3D,
+    feature_agreement,
+    feature_motion,
+    frame_keypoints,
+)
 from selfpose.annotate.records import StageRecord
 from selfpose.annotate.registration import (
     IndexedTarget,
@@ -72,10 +85,13 @@ class OdoFrame:
     intensity: NDArray[np.float32]
     depth: o3d.t.geometry.Image
     K: o3d.core.Tensor
+    keypoints: Keypoints3D | None = None
 
 
-def prepare_odometry_frame(f: Frame, scale: int) -> OdoFrame:
-    """Subsample by ``scale`` (pixel centres at integer coordinates: K scales by 1/scale)."""
+def prepare_odometry_frame(f: Frame, scale: int, n_keypoints: int = 0, max_depth_m: float = np.inf) -> OdoFrame:
+    """Subsample by ``scale`` (pixel centres at integer coordinates: K scales by 1/scale).
+    ``n_keypoints`` > 0 and a colour image: also its ORB keypoints, from the full-resolution
+    frame, with depth up to ``max_depth_m``."""
     d = np.ascontiguousarray(f.depth[::scale, ::scale], dtype=np.float32)
     if f.rgb is not None:
         c = f.rgb[::scale, ::scale].astype(np.float32) / 255.0
@@ -84,8 +100,10 @@ def prepare_odometry_frame(f: Frame, scale: int) -> OdoFrame:
         grey = np.clip(d / max(float(d.max()), 1e-6), 0, 1)
     K = f.K.copy()
     K[:2] /= scale
+    keypoints = (frame_keypoints(f.rgb, f.depth, f.K, n_keypoints, max_depth_m)
+                 if n_keypoints > 0 and f.rgb is not None else None)
     return OdoFrame(f.frame_id, d, np.ascontiguousarray(grey, dtype=np.float32),
-                    o3d.t.geometry.Image(o3d.core.Tensor(d)), o3d.core.Tensor(K))
+                    o3d.t.geometry.Image(o3d.core.Tensor(d)), o3d.core.Tensor(K), keypoints)
 
 
 def odometry_scale(f: Frame, cfg: AnnotateConfig) -> int:
@@ -93,14 +111,18 @@ def odometry_scale(f: Frame, cfg: AnnotateConfig) -> int:
     return max(1, int(np.ceil(f.depth.shape[1] / cfg.odometry_max_width)))
 
 
-def prepare_odometry_frames(frames: Sequence[Frame], cfg: AnnotateConfig) -> dict[int, OdoFrame]:
+def prepare_odometry_frames(frames: Sequence[Frame], cfg: AnnotateConfig,
+                            keypoints: bool = False) -> dict[int, OdoFrame]:
     """{frame_id: frame prepared for odometry} at the first frame's :func:`odometry_scale`,
-    prepared on ``cfg.workers`` threads."""
+    prepared on ``cfg.workers`` threads; ``keypoints``: with ``cfg.odometry_features`` ORB
+    keypoints each."""
     if not frames:
         return {}
     scale = odometry_scale(frames[0], cfg)
+    n_keypoints = cfg.odometry_features if keypoints else 0
     with open3d_single_threaded():
-        prepared = ordered_map(lambda f: prepare_odometry_frame(f, scale), frames, cfg.workers)
+        prepared = ordered_map(
+            lambda f: prepare_odometry_frame(f, scale, n_keypoints, cfg.odometry_max_depth_m), frames, cfg.workers)
     return {f.frame_id: p for f, p in zip(frames, prepared, strict=True)}
 
 
@@ -179,11 +201,73 @@ class Chain:
     moving: bool = False  # the velocity was measured (not the identity of a chain's start)
 
 
+KEYPOINTS_PER_INLIER = 4  # frames with this many keypoints per required inlier are textured enough to match
+
+
+def keypoint_motion(src: OdoFrame, dst: OdoFrame, cfg: AnnotateConfig) -> FeatureMotion | None:
+    """The motion of ``src`` into ``dst`` from their matched keypoints, or None (no
+    keypoints, or too few matches agree)."""
+    if src.keypoints is None or dst.keypoints is None:
+        return None
+    return feature_motion(src.keypoints, dst.keypoints, cfg.odometry_feature_tolerance_m,
+                          cfg.odometry_feature_min_inliers)
+
+
+def checked_odometry(src: OdoFrame, dst: OdoFrame, init: NDArray[np.float64], cfg: AnnotateConfig,
+                     predicted: bool = False) -> tuple[NDArray[np.float64] | None, float, str]:
+    """:func:`odometry` from ``init`` (``predicted``: a motion prior), checked against the
+    frames' matched keypoints: a result that fails or keeps less than
+    ``cfg.odometry_feature_min_agreement`` of their motion's matches is redone from that
+    motion, and kept if it agrees. Two frames rich in keypoints whose matches agree on no
+    motion do not overlap: the step fails. Returns (T_dst_src or None, fitness, failure reason)."""
+    T, fit, _, reason = odometry(src, dst, init, cfg, with_information=False, predicted=predicted)
+    motion = keypoint_motion(src, dst, cfg)
+    if motion is None:
+        rich = [len(f.keypoints.points) for f in (src, dst) if f.keypoints is not None
+                and len(f.keypoints.points) >= KEYPOINTS_PER_INLIER * cfg.odometry_feature_min_inliers]
+        if T is not None and len(rich) == 2:  # both textured, yet no motion explains their matches: no overlap
+            return None, fit, f"no motion agrees with the matched keypoints ({rich[0]} and {rich[1]} keypoints)"
+        return T, fit, reason
+    if T is not None and feature_agreement(motion, T) >= cfg.odometry_feature_min_agreement:
+        return T, fit, ""
+    T2, fit2, _, reason2 = odometry(src, dst, motion.T_b_a, cfg, with_information=False)
+    if T2 is not None:
+        agreement = feature_agreement(motion, T2)
+        if agreement >= cfg.odometry_feature_min_agreement:
+            return T2, fit2, ""
+        reason2 = f"odometry keeps {agreement:.2f} of the matched keypoints (< {cfg.odometry_feature_min_agreement})"
+    return None, fit, reason or reason2
+
+
+def relocalise_in_chain(fid: int, c: Chain, odf: dict, cfg: AnnotateConfig
+                        ) -> tuple[int, NDArray[np.float64], float] | None:
+    """Place frame ``fid`` against the chain's keyframes (every ``cfg.keyframe_stride``-th
+    tracked frame but the last two, which were tried; at most ``cfg.relocalise_keyframes``
+    of them, spread evenly from the most recent to the first): odometry from their matched
+    keypoints' motion, kept when it agrees with it. Returns (keyframe id, T_key_cam,
+    fitness) or None."""
+    if odf[fid].keypoints is None:
+        return None
+    keys = c.tracked[:-2][::-cfg.keyframe_stride]
+    if len(keys) > cfg.relocalise_keyframes:
+        keys = [keys[i] for i in np.unique(np.linspace(0, len(keys) - 1, cfg.relocalise_keyframes).round().astype(int))]
+    for key in keys:
+        motion = keypoint_motion(odf[fid], odf[key], cfg)
+        if motion is None:
+            continue
+        T, fit, _, _ = odometry(odf[fid], odf[key], motion.T_b_a, cfg, with_information=False)
+        if T is not None and feature_agreement(motion, T) >= cfg.odometry_feature_min_agreement:
+            return key, T, fit
+    return None
+
+
 def odometry_chain(ids: Sequence[int], odf: dict, cfg: AnnotateConfig, pool: ThreadPoolExecutor,
                    tick: Callable[[], None] | None = None, velocity: NDArray[np.float64] | None = None) -> Chain:
     """Track ``ids`` in order from the first one (identity), constant-velocity starts (from
-    ``velocity``, T_prev_cam of one step, at first); a failed step is retried against the
-    tracked frame before, then the frame is lost."""
+    ``velocity``, T_prev_cam of one step, at first), each step checked against matched
+    keypoints (:func:`checked_odometry`); a failed step is retried against the tracked
+    frame before, then relocalised against keyframes (``cfg.relocalise``), then the frame
+    is lost (the next frame tries again)."""
     c = Chain({ids[0]: np.eye(4)}, {ids[0]: 1.0}, {}, [], [ids[0]], np.eye(4) if velocity is None else velocity,
               velocity is not None)
     index = {fid: k for k, fid in enumerate(ids)}
@@ -192,8 +276,7 @@ def odometry_chain(ids: Sequence[int], odf: dict, cfg: AnnotateConfig, pool: Thr
         for prev in c.tracked[-1:-3:-1]:  # the last tracked frame, then the one before
             steps = k - index[prev]  # constant velocity over the frames between
             init = np.linalg.matrix_power(invert_transform(c.velocity), steps)
-            T, fit, _, reason = odometry(odf[fid], odf[prev], init, cfg, with_information=False,
-                                         predicted=c.moving)
+            T, fit, reason = checked_odometry(odf[fid], odf[prev], init, cfg, predicted=c.moving)
             if T is not None:
                 c.poses[fid] = c.poses[prev] @ T
                 c.fitness[fid] = fit
@@ -203,19 +286,28 @@ def odometry_chain(ids: Sequence[int], odf: dict, cfg: AnnotateConfig, pool: Thr
                 c.tracked.append(fid)
                 break
         else:
-            c.lost[fid] = f"lost track: {reason}"
+            placed = relocalise_in_chain(fid, c, odf, cfg) if cfg.relocalise else None
+            if placed is None:
+                c.lost[fid] = f"lost track: {reason}"
+            else:
+                key, T, fit = placed
+                c.poses[fid] = c.poses[key] @ T
+                c.fitness[fid] = fit
+                c.edges.append((fid, key, T, pool.submit(odometry_information, odf[fid], odf[key], T, cfg), False))
+                c.velocity, c.moving = np.eye(4), False  # no motion prior across the gap
+                c.tracked.append(fid)
         if tick is not None:
             tick()
     return c
 
 
 def join_chains(a: Chain, b: Chain, odf: dict, cfg: AnnotateConfig, pool: ThreadPoolExecutor) -> Chain | None:
-    """``b`` appended to ``a`` by one odometry step from a's last tracked frame (constant
-    velocity) or the one before; None when neither step works."""
+    """``b`` appended to ``a`` by one checked odometry step from a's last tracked frame
+    (constant velocity) or the one before; None when neither step works."""
     first = b.tracked[0]
     for back, prev in enumerate(a.tracked[-1:-3:-1]):
         init = np.linalg.matrix_power(invert_transform(a.velocity), back + 1)
-        T, fit, _, _ = odometry(odf[first], odf[prev], init, cfg, with_information=False, predicted=a.moving)
+        T, fit, _ = checked_odometry(odf[first], odf[prev], init, cfg, predicted=a.moving)
         if T is not None:
             T_w_b = a.poses[prev] @ T
             edge = (first, prev, T, pool.submit(odometry_information, odf[first], odf[prev], T, cfg), False)
@@ -231,7 +323,7 @@ def _slam_track(frames: Sequence[Frame], cfg: AnnotateConfig, pool: ThreadPoolEx
     With ``cfg.workers`` >= 2 the two halves of the sequence are tracked concurrently, then
     joined by one odometry step; sequentially from the first half's end if that fails or if
     the second half lost most of its frames (its first frame was bad)."""
-    odf = prepare_odometry_frames(frames, cfg)
+    odf = prepare_odometry_frames(frames, cfg, keypoints=cfg.odometry_features > 0)
     ids = [f.frame_id for f in frames]
     done = [0]
 
@@ -263,7 +355,9 @@ def _slam_track(frames: Sequence[Frame], cfg: AnnotateConfig, pool: ThreadPoolEx
             if np.linalg.norm(T_ab[:3, 3]) > cfg.loop_closure_max_distance_m or ang > cfg.loop_closure_max_angle_deg:
                 continue
             T, fit, info, _ = odometry(odf[b], odf[a], T_ab, cfg)
-            if T is not None:
+            motion = keypoint_motion(odf[b], odf[a], cfg) if T is not None else None
+            if T is not None and (motion is None
+                                  or feature_agreement(motion, T) >= cfg.odometry_feature_min_agreement):
                 edges.append((b, a, T, info, True))
     edges = [(a, b, T, info.result() if isinstance(info, Future) else info, unc) for a, b, T, info, unc in edges]
     if any(e[4] for e in edges):
