@@ -283,7 +283,7 @@ class AnnotateConfig(Strict):
     odometry_features: int = Field(
         1000, ge=0, description="ORB keypoints per frame (selfpose/annotate/features.py): their matches give the "
         "motion that odometry restarts from when its constant-velocity result disagrees with them, and place a lost "
-        "frame against keyframes (0: off; frames without colour have none)")
+        "frame against keyframes (0: off; unused by point_to_plane odometry and on frames without colour)")
     odometry_feature_tolerance_m: float = Field(
         0.03, gt=0, description="matched keypoints this close after a motion agree with it (RANSAC and the check)")
     odometry_feature_min_inliers: int = Field(

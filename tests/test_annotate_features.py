@@ -172,3 +172,12 @@ def test_a_frame_that_returns_to_an_early_view_is_placed_against_a_keyframe():
     assert np.linalg.norm(chain.poses[13][:3, 3] - truth[:3, 3]) < 0.02
     assert chain.edges[-1][1] in (1, 4, 7, 10)  # its edge is to a keyframe, not to the last two frames
     assert 13 in off.lost  # against the last two frames alone it fails
+
+
+def test_keypoints_are_used_only_where_odometry_reads_colour():
+    assert slam.uses_keypoints(CFG)
+    assert not slam.uses_keypoints(CFG.model_copy(update={"odometry_method": "point_to_plane"}))
+    assert not slam.uses_keypoints(CFG.model_copy(update={"odometry_features": 0}))
+    f = render_floor(camera(0.0), 0)
+    grey = slam.prepare_odometry_frames([Frame(0, None, f.depth, K.copy(), None)], CFG, keypoints=True)
+    assert grey[0].keypoints is None  # no colour: no keypoints

@@ -16,7 +16,7 @@ whose step fails (too little overlap, implausible motion, disagreement with the 
 an exception) is tried against the frame before, then relocalised against keyframes from
 the keypoints' motion; if that fails too it is "lost" and recorded with the reason, and the
 next frame tries again. A frame that disagrees with the map after refinement is rejected
-too. Frames without colour have no keypoints and are tracked by odometry alone. With one
+too. Frames without colour, and point-to-plane odometry, use no keypoints. With one
 frame the camera is the world frame.
 
 Open3D runs single-threaded during tracking (deterministic results). With two or more
@@ -201,6 +201,13 @@ class Chain:
     moving: bool = False  # the velocity was measured (not the identity of a chain's start)
 
 
+def uses_keypoints(cfg: AnnotateConfig) -> bool:
+    """The chain matches keypoints: ``cfg.odometry_features`` > 0 and an odometry method
+    that reads colour (point-to-plane is the choice where colour and depth are not
+    registered, and keypoints lifted with such depth would be misplaced)."""
+    return cfg.odometry_features > 0 and cfg.odometry_method != "point_to_plane"
+
+
 KEYPOINTS_PER_INLIER = 4  # frames with this many keypoints per required inlier are textured enough to match
 
 
@@ -323,7 +330,7 @@ def _slam_track(frames: Sequence[Frame], cfg: AnnotateConfig, pool: ThreadPoolEx
     With ``cfg.workers`` >= 2 the two halves of the sequence are tracked concurrently, then
     joined by one odometry step; sequentially from the first half's end if that fails or if
     the second half lost most of its frames (its first frame was bad)."""
-    odf = prepare_odometry_frames(frames, cfg, keypoints=cfg.odometry_features > 0)
+    odf = prepare_odometry_frames(frames, cfg, keypoints=uses_keypoints(cfg))
     ids = [f.frame_id for f in frames]
     done = [0]
 
