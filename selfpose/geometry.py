@@ -54,17 +54,14 @@ def fit_rigid_transforms(P: ArrayLike, Q: ArrayLike) -> F64:
     if P.shape != Q.shape or P.ndim != 3 or P.shape[2] != 3:
         raise ValueError(f"P and Q must both be (B, k, 3), got {P.shape} and {Q.shape}")
     mp, mq = P.mean(1, keepdims=True), Q.mean(1, keepdims=True)
-    H = np.einsum("bki,bkj->bij", P - mp, Q - mq)
+    H = np.swapaxes(P - mp, 1, 2) @ (Q - mq)
     U, _, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(np.einsum("bji,bkj->bik", Vt, U)))
-    D = np.zeros_like(H)
-    D[:, 0, 0] = 1
-    D[:, 1, 1] = 1
-    D[:, 2, 2] = d
-    R = np.einsum("bji,bjk,blk->bil", Vt, D, U)
+    V = np.swapaxes(Vt, 1, 2)
+    V[:, :, 2] *= np.sign(np.linalg.det(V @ np.swapaxes(U, 1, 2)))[:, None]  # a proper rotation
+    R = V @ np.swapaxes(U, 1, 2)
     T = np.zeros((len(P), 4, 4))
     T[:, :3, :3] = R
-    T[:, :3, 3] = mq[:, 0] - np.einsum("bij,bj->bi", R, mp[:, 0])
+    T[:, :3, 3] = mq[:, 0] - (R @ mp[:, 0, :, None])[:, :, 0]
     T[:, 3, 3] = 1
     return T
 

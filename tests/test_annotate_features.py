@@ -19,7 +19,13 @@ from selfpose.annotate.features import (
 )
 from selfpose.annotate.registration import open3d_single_threaded
 from selfpose.config import AnnotateConfig
-from selfpose.geometry import axis_angle_to_matrix, invert_transform, look_at, make_transform, rotation_angle
+from selfpose.geometry import (
+    axis_angle_to_matrix,
+    invert_transform,
+    look_at,
+    make_transform,
+    rotation_angle,
+)
 
 CFG = AnnotateConfig()
 W, H, F = 320, 240, 260.0

@@ -92,3 +92,21 @@ def test_bad_arguments_are_value_errors(pair):
     lv = odometry_levels(src.depth_m, src.intensity, K, 3, "hybrid", "source", 4.0)
     with pytest.raises(ValueError, match="agree"):
         multi_scale_odometry(lv, lv, np.eye(4), (10, 6), "hybrid")
+
+
+def test_a_frame_keeps_its_pyramid_and_odometry_over_it_is_unchanged(pair):
+    from selfpose.annotate.rgbd_odometry import image_pyramid, pyramid_levels
+
+    src, dst, _ = pair
+    first = src.pyramid(3, 4.0, True)
+    assert src.pyramid(3, 4.0, True) is first  # built once
+    assert src.pyramid(3, 4.0, False)[0][1] is None  # point-to-plane: no intensity pyramid
+    direct = image_pyramid(src.depth_m, src.intensity, 3, 4.0)
+    assert all(np.array_equal(a, b, equal_nan=True) for (a, _), (b, _) in zip(first, direct, strict=True))
+    K = src.K.numpy()
+    with open3d_single_threaded():
+        cached = multi_scale_odometry(pyramid_levels(first, K, "hybrid", "source"),
+                                      pyramid_levels(dst.pyramid(3, 4.0, True), K, "hybrid", "target"),
+                                      np.eye(4), CFG.odometry_iterations, "hybrid")
+        plain = _solve(src, dst, "hybrid")
+    assert np.array_equal(cached.T, plain.T)

@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 from selfpose.geometry import (
     average_rotations,
     axis_angle_to_matrix,
+    fit_rigid_transforms,
     invert_transform,
     look_at,
     make_transform,
@@ -157,3 +158,24 @@ def test_perturb_pose_has_exact_magnitudes(seed: int, rot_deg: float, trans_m: f
     P = perturb_pose(T, np.random.default_rng(seed + 1), rot_deg, trans_m)
     assert np.rad2deg(rotation_angle(T[:3, :3], P[:3, :3])) == pytest.approx(rot_deg, abs=1e-5)
     assert np.linalg.norm(P[:3, 3] - T[:3, 3]) == pytest.approx(trans_m, abs=1e-9)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 10_000))
+def test_fit_rigid_transforms_recovers_each_batch_and_stays_proper(seed):
+    rng = np.random.default_rng(seed)
+    R = np.stack([axis_angle_to_matrix(rng.normal(size=3)) for _ in range(5)])
+    t = rng.normal(size=(5, 3))
+    P = rng.normal(size=(5, 6, 3))
+    Q = P @ np.swapaxes(R, 1, 2) + t[:, None]
+    T = fit_rigid_transforms(P, Q)
+    assert np.allclose(T[:, :3, :3], R, atol=1e-8) and np.allclose(T[:, :3, 3], t, atol=1e-8)
+    mirrored = P * np.array([1.0, 1.0, -1.0])  # the best fit would be a reflection: a rotation is returned
+    assert np.allclose(np.linalg.det(fit_rigid_transforms(P, mirrored)[:, :3, :3]), 1.0)
+
+
+def test_fit_rigid_transforms_rejects_mismatched_shapes():
+    with pytest.raises(ValueError, match="B, k, 3"):
+        fit_rigid_transforms(np.zeros((2, 4, 3)), np.zeros((2, 5, 3)))
+    with pytest.raises(ValueError, match="B, k, 3"):
+        fit_rigid_transforms(np.zeros((4, 3)), np.zeros((4, 3)))

@@ -102,8 +102,8 @@ def feature_motion(a: Keypoints3D, b: Keypoints3D, tolerance_m: float, min_inlie
         return None
     idx = np.random.default_rng(seed).integers(0, len(P), size=(hypotheses, 3))
     T = fit_rigid_transforms(P[idx], Q[idx])
-    moved = np.einsum("bij,nj->bni", T[:, :3, :3], P) + T[:, None, :3, 3]
-    inlier = np.linalg.norm(moved - Q[None], axis=2) < tolerance_m
+    moved = P @ np.swapaxes(T[:, :3, :3], 1, 2) + T[:, None, :3, 3]  # (hypotheses, M, 3)
+    inlier = np.einsum("bmi,bmi->bm", moved - Q, moved - Q) < tolerance_m**2
     keep = inlier[int(np.argmax(inlier.sum(1)))]
     for _ in range(2):  # refit on the inliers, then take the inliers of the refit
         if keep.sum() < 3:

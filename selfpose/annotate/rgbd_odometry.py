@@ -110,37 +110,69 @@ def _image(a: NDArray[np.float32]) -> o3d.t.geometry.Image:
     return o3d.t.geometry.Image(o3d.core.Tensor(np.ascontiguousarray(a, dtype=np.float32)))
 
 
-def odometry_levels(depth: NDArray[np.float32], intensity: NDArray[np.float32] | None, K: NDArray[np.float64],
-                    n_levels: int, method: str, role: str, depth_max: float,
-                    depth_outlier_trunc: float = 0.07) -> list[OdometryLevel]:
-    """The image pyramid of one frame, coarsest level first (Open3D's order of criteria).
+def image_pyramid(depth: NDArray[np.float32], intensity: NDArray[np.float32] | None, n_levels: int,
+                  depth_max: float, depth_outlier_trunc: float = 0.07
+                  ) -> list[tuple[NDArray[np.float32], NDArray[np.float32] | None]]:
+    """The depth and intensity pyramid of one frame, finest level first.
 
     Args:
-        depth: (H, W) float32 metres; 0, non-finite or >= ``depth_max`` is invalid.
-        intensity: (H, W) float32 in [0, 1], needed by "hybrid" and "intensity".
-        K: (3, 3) pixels of ``depth``.
-        n_levels: pyramid levels (each halves the resolution, K halves with it).
-        method: one of :data:`METHODS`.
-        role: "source" or "target" (the target side carries normals or gradients).
+        depth: (H, W) float32 metres; 0, non-finite or >= ``depth_max`` is invalid (NaN in
+            the pyramid).
+        intensity: (H, W) float32 in [0, 1], or None.
+        n_levels: levels, each half the size of the one before (:func:`pyr_down_depth`,
+            :func:`pyr_down_intensity`).
         depth_max: metres.
         depth_outlier_trunc: metres; the depth pyramid averages within twice this.
     Returns:
-        ``n_levels`` :class:`OdometryLevel`, coarsest first.
+        ``n_levels`` (depth, intensity or None) pairs, finest first.
+    """
+    if n_levels < 1:
+        raise ValueError(f"n_levels must be >= 1, got {n_levels}")
+    with np.errstate(invalid="ignore"):
+        d = np.where(np.isfinite(depth) & (depth > 0) & (depth < depth_max), depth, np.nan).astype(np.float32)
+    g = None if intensity is None else intensity.astype(np.float32)
+    out = [(d, g)]
+    for _ in range(n_levels - 1):
+        d = pyr_down_depth(d, 2 * depth_outlier_trunc)
+        g = None if g is None else pyr_down_intensity(g)
+        out.append((d, g))
+    return out
+
+
+def odometry_levels(depth: NDArray[np.float32], intensity: NDArray[np.float32] | None, K: NDArray[np.float64],
+                    n_levels: int, method: str, role: str, depth_max: float,
+                    depth_outlier_trunc: float = 0.07) -> list[OdometryLevel]:
+    """The image pyramid of one frame, coarsest level first (Open3D's order of criteria):
+    :func:`image_pyramid`, then :func:`pyramid_levels`. Arguments as theirs."""
+    if method != "point_to_plane" and intensity is None:
+        raise ValueError(f"odometry method {method!r} needs an intensity image")
+    g = None if method == "point_to_plane" else intensity
+    return pyramid_levels(image_pyramid(depth, g, n_levels, depth_max, depth_outlier_trunc), K, method, role)
+
+
+def pyramid_levels(pyramid: Sequence[tuple[NDArray[np.float32], NDArray[np.float32] | None]],
+                   K: NDArray[np.float64], method: str, role: str) -> list[OdometryLevel]:
+    """Open3D's per-level images of one frame from its :func:`image_pyramid`, coarsest first.
+
+    Args:
+        pyramid: (depth, intensity) per level, finest first, as :func:`image_pyramid`.
+        K: (3, 3) pixels of the finest level.
+        method: one of :data:`METHODS` ("hybrid" and "intensity" need the intensity).
+        role: "source" or "target" (the target side carries normals or gradients).
+    Returns:
+        One :class:`OdometryLevel` per pyramid level, coarsest first.
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if role not in ("source", "target"):
         raise ValueError(f"role must be 'source' or 'target', got {role!r}")
-    if method != "point_to_plane" and intensity is None:
+    if method != "point_to_plane" and pyramid[0][1] is None:
         raise ValueError(f"odometry method {method!r} needs an intensity image")
-    if n_levels < 1:
-        raise ValueError(f"n_levels must be >= 1, got {n_levels}")
-    with np.errstate(invalid="ignore"):
-        d = np.where(np.isfinite(depth) & (depth > 0) & (depth < depth_max), depth, np.nan).astype(np.float32)
-    g = None if intensity is None or method == "point_to_plane" else intensity.astype(np.float32)
     Kl = np.asarray(K, dtype=np.float64).copy()
     levels: list[OdometryLevel] = []
-    for i in range(n_levels):
+    for d, g in pyramid:
+        if method == "point_to_plane":
+            g = None
         dimg = _image(d)
         Kt = o3d.core.Tensor(Kl)
         needs_vertex = role == "source" or method == "point_to_plane"
@@ -157,11 +189,7 @@ def odometry_levels(depth: NDArray[np.float32], intensity: NDArray[np.float32] |
                     depth_dx, depth_dy = (t.as_tensor() for t in dimg.filter_sobel())
         levels.append(OdometryLevel(dimg.as_tensor(), None if gi is None else gi.as_tensor(), vertex, normal,
                                     depth_dx, depth_dy, int_dx, int_dy, Kt))
-        if i != n_levels - 1:
-            d = pyr_down_depth(d, 2 * depth_outlier_trunc)
-            if g is not None:
-                g = pyr_down_intensity(g)
-            Kl[:2] /= 2
+        Kl[:2] /= 2
     return levels[::-1]
 
 

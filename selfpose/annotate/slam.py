@@ -31,7 +31,7 @@ import re
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -53,7 +53,7 @@ from selfpose.annotate.registration import (
     ordered_map,
     point_to_plane_icp,
 )
-from selfpose.annotate.rgbd_odometry import multi_scale_odometry, odometry_levels
+from selfpose.annotate.rgbd_odometry import image_pyramid, multi_scale_odometry, pyramid_levels
 from selfpose.camera import backproject_depth
 from selfpose.config import AnnotateConfig
 from selfpose.geometry import invert_transform, rotation_angle, transform_to_list
@@ -86,6 +86,17 @@ class OdoFrame:
     depth: o3d.t.geometry.Image
     K: o3d.core.Tensor
     keypoints: Keypoints3D | None = None
+    _pyramids: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def pyramid(self, n_levels: int, depth_max: float, with_intensity: bool) -> list:
+        """The frame's :func:`~selfpose.annotate.rgbd_odometry.image_pyramid` (finest first),
+        built once per setting: a frame is the source of one step and the target of the
+        next, and retries and loop closures use it again."""
+        key = (n_levels, depth_max, with_intensity)
+        if key not in self._pyramids:
+            self._pyramids[key] = image_pyramid(self.depth_m, self.intensity if with_intensity else None, n_levels,
+                                                depth_max)
+        return self._pyramids[key]
 
 
 def prepare_odometry_frame(f: Frame, scale: int, n_keypoints: int = 0, max_depth_m: float = np.inf) -> OdoFrame:
@@ -136,11 +147,13 @@ def odometry(
     than ``cfg.odometry_max_deviation_m`` has failed."""
     n = len(cfg.odometry_iterations)
     K = src.K.numpy()
+    method = cfg.odometry_method
+    colour = method != "point_to_plane"
     try:
         res = multi_scale_odometry(
-            odometry_levels(src.depth_m, src.intensity, K, n, cfg.odometry_method, "source", cfg.odometry_max_depth_m),
-            odometry_levels(dst.depth_m, dst.intensity, K, n, cfg.odometry_method, "target", cfg.odometry_max_depth_m),
-            init, cfg.odometry_iterations, cfg.odometry_method)
+            pyramid_levels(src.pyramid(n, cfg.odometry_max_depth_m, colour), K, method, "source"),
+            pyramid_levels(dst.pyramid(n, cfg.odometry_max_depth_m, colour), K, method, "target"),
+            init, cfg.odometry_iterations, method)
     except RuntimeError as err:
         text = re.sub(r"\x1b\[[0-9;]*m", "", str(err)).strip()  # Open3D colours its messages
         return None, 0.0, None, f"odometry failed: {(text.splitlines() or [''])[0][:80]}"
