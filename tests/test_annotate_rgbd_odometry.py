@@ -110,3 +110,31 @@ def test_a_frame_keeps_its_pyramid_and_odometry_over_it_is_unchanged(pair):
                                       np.eye(4), CFG.odometry_iterations, "hybrid")
         plain = _solve(src, dst, "hybrid")
     assert np.array_equal(cached.T, plain.T)
+
+
+def test_block_average_depth_averages_each_block_without_mixing_across_an_edge():
+    from selfpose.annotate.rgbd_odometry import block_average_depth
+
+    d = np.full((4, 6), 2.0, dtype=np.float32)
+    d[0, 0] = 1.0  # one near pixel in the first block: fewer than half count, the block is invalid
+    d[2:, 2:4] = np.array([[1.0, 1.02], [1.01, 1.03]], dtype=np.float32)  # a near block: its mean
+    d[2:, 4] = 0.0  # half of the last block invalid: the other half counts
+    out = block_average_depth(d, 2, 0.07)
+    assert out.shape == (2, 3)
+    assert out[0, 0] == 0.0  # the nearest surface, 1.0 m, has 1 of 4 pixels
+    assert np.isclose(out[1, 1], 1.015) and np.isclose(out[0, 1], 2.0) and np.isclose(out[1, 2], 2.0)
+    assert np.array_equal(block_average_depth(np.zeros((4, 4), np.float32), 2, 0.07), np.zeros((2, 2)))
+    assert np.array_equal(block_average_depth(d, 1, 0.07), d)
+    with pytest.raises(ValueError, match="scale"):
+        block_average_depth(d, 0, 0.07)
+
+
+def test_block_intrinsics_project_a_point_to_its_block():
+    from selfpose.annotate.rgbd_odometry import block_intrinsics
+
+    K = np.array([[500.0, 0, 319.5], [0, 510.0, 239.5], [0, 0, 1]])
+    X = np.array([0.3, -0.2, 1.7])
+    for s in (2, 3, 4):
+        u = K @ X / X[2]
+        v = block_intrinsics(K, s) @ X / X[2]
+        assert np.allclose(v[:2], (u[:2] - (s - 1) / 2) / s)  # pixel centres of the blocks

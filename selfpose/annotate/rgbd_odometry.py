@@ -74,6 +74,55 @@ def _pyr_down(img: NDArray[np.float32], diff_threshold: float | None) -> NDArray
         return np.where(weight > 0, total / np.maximum(weight, 1e-12), np.nan).astype(np.float32)
 
 
+def block_average_depth(depth: NDArray[np.float32], scale: int, diff_threshold: float) -> NDArray[np.float32]:
+    """Depth reduced by an integer ``scale``: each ``scale`` x ``scale`` block becomes the
+    mean of its valid depths within ``diff_threshold`` behind its nearest one (no mixing
+    across a depth edge), 0 where fewer than half of the block's pixels count. Averaging, not
+    striding, keeps a fine sensor's noise and quantisation from passing to odometry whole.
+
+    Args:
+        depth: (H, W) float32 metres, 0 (or non-finite) invalid.
+        scale: >= 1.
+        diff_threshold: metres.
+    Returns:
+        (H // scale, W // scale) float32 metres, 0 invalid. Pixel centres: output (i, j) is
+        the centre of its block, so K scales as :func:`block_intrinsics`.
+    """
+    if depth.ndim != 2 or scale < 1:
+        raise ValueError(f"depth must be (H, W) and scale >= 1, got {depth.shape} and {scale}")
+    h, w = depth.shape[0] // scale, depth.shape[1] // scale
+    blocks = np.asarray(depth[: h * scale, : w * scale], dtype=np.float32).reshape(h, scale, w, scale)
+    blocks = blocks.transpose(0, 2, 1, 3).reshape(h, w, scale * scale)
+    with np.errstate(invalid="ignore"):
+        v = np.where(np.isfinite(blocks) & (blocks > 0), blocks, np.inf)
+        near = v.min(axis=2)  # the block's nearest surface
+        use = np.isfinite(v) & (v - near[..., None] < diff_threshold)
+        n = use.sum(axis=2)
+        mean = np.where(use, v, 0.0).sum(axis=2) / np.maximum(n, 1)
+    return np.where(2 * n >= scale * scale, mean, 0.0).astype(np.float32)
+
+
+def block_average(img: NDArray[np.float32], scale: int) -> NDArray[np.float32]:
+    """(H // scale, W // scale) float32 mean of each ``scale`` x ``scale`` block of ``img``
+    (H, W)."""
+    if img.ndim != 2 or scale < 1:
+        raise ValueError(f"image must be (H, W) and scale >= 1, got {img.shape} and {scale}")
+    h, w = img.shape[0] // scale, img.shape[1] // scale
+    return np.asarray(img[: h * scale, : w * scale], dtype=np.float32).reshape(h, scale, w, scale).mean(
+        axis=(1, 3)).astype(np.float32)
+
+
+def block_intrinsics(K: NDArray[np.float64], scale: int) -> NDArray[np.float64]:
+    """(3, 3) intrinsics of an image reduced by :func:`block_average` from one with ``K``:
+    focal lengths / scale, principal point (c - (scale - 1) / 2) / scale."""
+    Ks = np.asarray(K, dtype=np.float64).copy()
+    Ks[0, 0] /= scale
+    Ks[1, 1] /= scale
+    Ks[0, 2] = (Ks[0, 2] - (scale - 1) / 2) / scale
+    Ks[1, 2] = (Ks[1, 2] - (scale - 1) / 2) / scale
+    return Ks
+
+
 def pyr_down_depth(depth: NDArray[np.float32], diff_threshold: float) -> NDArray[np.float32]:
     """Half-resolution depth: a 5x5 Gaussian average around every second pixel over the
     valid neighbours within ``diff_threshold`` metres of it (NaN where that pixel is

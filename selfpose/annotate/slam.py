@@ -53,7 +53,14 @@ from selfpose.annotate.registration import (
     ordered_map,
     point_to_plane_icp,
 )
-from selfpose.annotate.rgbd_odometry import image_pyramid, multi_scale_odometry, pyramid_levels
+from selfpose.annotate.rgbd_odometry import (
+    block_average,
+    block_average_depth,
+    block_intrinsics,
+    image_pyramid,
+    multi_scale_odometry,
+    pyramid_levels,
+)
 from selfpose.camera import backproject_depth
 from selfpose.config import AnnotateConfig
 from selfpose.geometry import invert_transform, rotation_angle, transform_to_list
@@ -62,6 +69,8 @@ from selfpose.io.store import to_table, write_table
 
 odo = o3d.t.pipelines.odometry
 reg = o3d.pipelines.registration
+GREY_WEIGHTS = np.array([0.299, 0.587, 0.114], dtype=np.float32)  # Open3D's RGBToGray weights
+ODOMETRY_BLOCK_DEPTH_M = 0.07  # odometry's depth outlier distance: a block averages within it
 
 @dataclass
 class CameraTrack:
@@ -100,17 +109,17 @@ class OdoFrame:
 
 
 def prepare_odometry_frame(f: Frame, scale: int, n_keypoints: int = 0, max_depth_m: float = np.inf) -> OdoFrame:
-    """Subsample by ``scale`` (pixel centres at integer coordinates: K scales by 1/scale).
-    ``n_keypoints`` > 0 and a colour image: also its ORB keypoints, from the full-resolution
-    frame, with depth up to ``max_depth_m``."""
-    d = np.ascontiguousarray(f.depth[::scale, ::scale], dtype=np.float32)
+    """Reduce by ``scale``, averaging blocks (:func:`~selfpose.annotate.rgbd_odometry.block_average_depth`
+    within ``ODOMETRY_BLOCK_DEPTH_M``, the grey image by its block mean; K by
+    :func:`~selfpose.annotate.rgbd_odometry.block_intrinsics`). ``n_keypoints`` > 0 and a
+    colour image: also its ORB keypoints, from the full-resolution frame, with depth up to
+    ``max_depth_m``."""
+    d = block_average_depth(f.depth, scale, ODOMETRY_BLOCK_DEPTH_M)
     if f.rgb is not None:
-        c = f.rgb[::scale, ::scale].astype(np.float32) / 255.0
-        grey = c @ np.array([0.299, 0.587, 0.114], dtype=np.float32)  # Open3D's RGBToGray weights
+        grey = block_average(f.rgb.astype(np.float32) @ GREY_WEIGHTS / 255.0, scale)
     else:
         grey = np.clip(d / max(float(d.max()), 1e-6), 0, 1)
-    K = f.K.copy()
-    K[:2] /= scale
+    K = block_intrinsics(f.K, scale)
     keypoints = (frame_keypoints(f.rgb, f.depth, f.K, n_keypoints, max_depth_m)
                  if n_keypoints > 0 and f.rgb is not None else None)
     return OdoFrame(f.frame_id, d, np.ascontiguousarray(grey, dtype=np.float32),
