@@ -277,8 +277,8 @@ class AnnotateConfig(Strict):
     odometry_max_depth_m: float = Field(4.0, gt=0)
     odometry_max_motion_m: float = Field(0.3, gt=0, description="larger frame-to-frame motion: lost track")
     odometry_max_deviation_m: float = Field(
-        0.08, gt=0, description="a step farther than this from the constant-velocity prediction has failed "
-        "(retried against the frame before, then lost track)")
+        0.08, gt=0, description="a step farther than this from its prediction (constant velocity, or the matched "
+        "keypoints' motion) has failed (retried against the frame before, then lost track)")
     odometry_min_fitness: float = Field(0.3, ge=0, le=1, description="lower overlap: lost track")
     odometry_features: int = Field(
         1000, ge=0, description="ORB keypoints per frame (selfpose/annotate/features.py): their matches give the "

@@ -152,8 +152,8 @@ def odometry(
 ) -> tuple[NDArray[np.float64] | None, float, NDArray[np.float64] | None, str]:
     """RGB-D odometry of ``src`` into ``dst``: (T_dst_src or None, fitness, (6, 6) information
     (None when not ``with_information``: see :func:`odometry_information`), failure reason or "").
-    ``predicted``: ``init`` is a constant-velocity prediction, and a result farther from it
-    than ``cfg.odometry_max_deviation_m`` has failed."""
+    ``predicted``: ``init`` is a prediction (constant velocity, or the matched keypoints'
+    motion), and a result farther from it than ``cfg.odometry_max_deviation_m`` has failed."""
     n = len(cfg.odometry_iterations)
     K = src.K.numpy()
     method = cfg.odometry_method
@@ -175,7 +175,7 @@ def odometry(
     if deviation > cfg.odometry_max_motion_m:
         return None, fit, None, f"implausible motion {np.linalg.norm(T[:3, 3]):.2f} m"
     if predicted and deviation > cfg.odometry_max_deviation_m:
-        return None, fit, None, f"{deviation:.2f} m from the constant-velocity prediction"
+        return None, fit, None, f"{deviation:.2f} m from its prediction"
     return T, fit, odometry_information(src, dst, T, cfg) if with_information else None, ""
 
 
@@ -259,7 +259,7 @@ def checked_odometry(src: OdoFrame, dst: OdoFrame, init: NDArray[np.float64], cf
         return T, fit, reason
     if T is not None and feature_agreement(motion, T) >= cfg.odometry_feature_min_agreement:
         return T, fit, ""
-    T2, fit2, _, reason2 = odometry(src, dst, motion.T_b_a, cfg, with_information=False)
+    T2, fit2, _, reason2 = odometry(src, dst, motion.T_b_a, cfg, with_information=False, predicted=True)
     if T2 is not None:
         agreement = feature_agreement(motion, T2)
         if agreement >= cfg.odometry_feature_min_agreement:
@@ -284,7 +284,7 @@ def relocalise_in_chain(fid: int, c: Chain, odf: dict, cfg: AnnotateConfig
         motion = keypoint_motion(odf[fid], odf[key], cfg)
         if motion is None:
             continue
-        T, fit, _, _ = odometry(odf[fid], odf[key], motion.T_b_a, cfg, with_information=False)
+        T, fit, _, _ = odometry(odf[fid], odf[key], motion.T_b_a, cfg, with_information=False, predicted=True)
         if T is not None and feature_agreement(motion, T) >= cfg.odometry_feature_min_agreement:
             return key, T, fit
     return None
