@@ -207,6 +207,27 @@ def test_confirmed_view_share_counts_the_confident_views_whose_local_pose_agrees
     assert confirmed_view_share(g, [], cams, model, RCFG)[1] == 0
 
 
+def test_a_better_confirmed_consensus_is_not_replaced_by_a_better_fitting_registration(models):
+    """Ten confident views agree with the consensus pose; a registration 4 cm and 20 deg off
+    (a model fitting part of the cloud) is confirmed by none: the consensus is kept."""
+    from selfpose.annotate.fusion import FusionInputs, better_confirmed
+
+    model = next(iter(models.values()))
+    T_wo = make_transform(axis_angle_to_matrix([0.2, -0.1, 0.3]), [0.1, 0.0, 1.2])
+    cams = {fid: make_transform(axis_angle_to_matrix([0.0, 0.05 * fid, 0.0]), [0.02 * fid, 0.0, 0.0])
+            for fid in range(10)}
+    loc = [{"frame_id": fid, "obj_id": model.model.obj_id, "fitness": 0.95,
+            "T_cam_obj": transform_to_list(invert_transform(T_wc) @ T_wo)} for fid, T_wc in cams.items()]
+    inp = FusionInputs("s", {}, [], cams, loc, [], False)
+    consensus = pose_row("s", 0, model.model.obj_id, T_wo, T_wo, 10, 0, 0.29, 0.001, 1000)
+    wrong = T_wo @ make_transform(axis_angle_to_matrix([np.deg2rad(20), 0, 0]), [0.04, 0, 0])
+    registration = pose_row("s", 1, model.model.obj_id, wrong, wrong, 10, 0, 0.35, 0.001, 1000)
+    assert better_confirmed([consensus], registration, inp, model, RCFG)
+    assert not better_confirmed([registration], consensus, inp, model, RCFG)
+    unseen = FusionInputs("s", {}, [], cams, [], [], False)  # no confident views: the fitness decides
+    assert not better_confirmed([consensus], registration, unseen, model, RCFG)
+
+
 def test_a_global_pose_that_no_confident_view_confirms_is_rejected(models):
     """Instance 0: 0 of 12 confident views confirm it (rejected); instance 1: 0 of 2 (fewer than
     min_instance_views to judge, kept); instance 2: 1 of 12 (kept); instance 3: 0 of 3 (rejected)."""

@@ -405,6 +405,18 @@ def consensus_is_strong(rows: Sequence[dict], obj_id: int, n_views: int, cfg: An
                and g["n_views"] >= cfg.global_fallback_view_share * n_views for g in rows)
 
 
+def better_confirmed(kept: Sequence[dict], new: Mapping, inp: FusionInputs, model: PreparedModel,
+                     cfg: AnnotateConfig) -> bool:
+    """Whether one of the ``kept`` instance rows is confirmed by a larger share of its
+    confident views (:func:`confirmed_view_share` at ``inp.cams``) than the ``new`` row; an
+    instance without confident views counts as confirmed by none."""
+    def share(g: Mapping) -> float:
+        s, _ = confirmed_view_share(g, inp.local_icp, inp.cams, model, cfg)
+        return 0.0 if np.isnan(s) else s
+
+    return max(share(g) for g in kept) > share(new)
+
+
 def with_global_fallback(state: FusionState, inp: FusionInputs, models: Mapping[int, PreparedModel],
                          frames: FrameCache, cfg: AnnotateConfig, force: frozenset[int] = frozenset(),
                          cfgs: Mapping[int, AnnotateConfig] | None = None) -> FusionState:
@@ -412,9 +424,11 @@ def with_global_fallback(state: FusionState, inp: FusionInputs, models: Mapping[
     ``inp.cams``) for each object whose per-view consensus is weak, or that is in ``force``:
     a new accepted instance replaces the object's accepted ones (rejected, with the reason).
     For a weak consensus (not forced) the registration replaces it only when it fits the fused
-    points better (higher Eq. 2 fitness than every accepted instance of the object): a weak
-    consensus is still the better pose where the registration fits worse. ``cfgs``: each
-    object's own lengths (default ``cfg`` for all)."""
+    points better (higher Eq. 2 fitness than every accepted instance of the object) and is not
+    worse confirmed by the confident views (:func:`better_confirmed`): a weak consensus is
+    still the better pose where the registration fits worse, or where a model that fits part
+    of the cloud in a wrong pose scores the higher fitness. ``cfgs``: each object's own
+    lengths (default ``cfg`` for all)."""
     rows, fused = state.copy_rows(), dict(state.fused)
     masks = inp.masks
     scene_cfg = cfg
@@ -427,15 +441,17 @@ def with_global_fallback(state: FusionState, inp: FusionInputs, models: Mapping[
         if got is None:
             continue
         T_first, T_final, fit, rmse, views_pts, pcd = got
-        kept = [g["fitness"] for g in rows if g["obj_id"] == oid and g["accepted"]]
-        if oid not in force and kept and fit <= max(kept):
+        new = pose_row(inp.scene_id, len(rows), oid, T_first, T_final, len(views_pts), len(mine) - len(views_pts),
+                       fit, rmse, len(pcd.points))
+        kept = [g for g in rows if g["obj_id"] == oid and g["accepted"]]
+        if oid not in force and kept and (fit <= max(g["fitness"] for g in kept)
+                                          or better_confirmed(kept, new, inp, models[oid], cfg)):
             continue
         why = "labels confirmed by too few views" if oid in force else "weak view consensus"
         for i, g in enumerate(rows):  # the per-view consensus gives way to the global registration
             if g["obj_id"] == oid and g["accepted"]:
                 rows[i] = {**g, "accepted": False, "reject_reason": f"replaced by global registration ({why})"}
-        rows.append(pose_row(inp.scene_id, len(rows), oid, T_first, T_final, len(views_pts),
-                             len(mine) - len(views_pts), fit, rmse, len(pcd.points)))
+        rows.append(new)
         fused[len(rows) - 1] = FusedInstance(models[oid], views_pts, pcd)
     return replace(state, rows=rows, fused=fused)
 
