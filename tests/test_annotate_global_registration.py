@@ -66,3 +66,23 @@ def test_floor_is_removed_but_not_the_objects_faces(scene) -> None:
     assert model_fit(pm.points, cleaned, T_gt, 0.01) > 0.9
     only_object = clean_object_cloud(fuse_segmented_views(views, 0.006), pm.model.diameter_m, 0.01, 0.03)
     assert len(only_object) > 0.95 * len(fuse_segmented_views(views, 0.006))
+
+
+def test_cluster_labels_on_a_dense_cloud_match_dbscan_on_every_point():
+    """Two 10 cm squares 5 cm apart, sampled every 2 mm, and a stray point: two clusters and
+    noise, as DBSCAN on all the points gives them."""
+    import open3d as o3d
+
+    from selfpose.annotate.global_registration import cluster_labels
+
+    g = np.arange(0, 0.1, 0.002)
+    sq = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
+    a = np.c_[sq, np.zeros(len(sq))]
+    b = a + [0.15, 0, 0]
+    pts = np.concatenate([a, b, [[0.5, 0.5, 0.5]]])
+    labels = cluster_labels(pts, 0.015, 10)
+    full = np.asarray(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).cluster_dbscan(0.015, 10))
+    assert labels[-1] == -1 and full[-1] == -1
+    assert len(set(labels[: len(a)])) == 1 and len(set(labels[len(a):-1])) == 1
+    assert labels[0] != labels[len(a)] and labels[0] >= 0 and labels[len(a)] >= 0
+    assert len(cluster_labels(np.zeros((0, 3)), 0.015, 10)) == 0

@@ -50,11 +50,32 @@ def fuse_segmented_views(
     return np.asarray(pcd.voxel_down_sample(voxel_m).points)
 
 
+CLUSTER_VOXELS_PER_EPS = 3  # the cloud is clustered at this many voxels per DBSCAN radius
+
+
+def cluster_labels(points: NDArray[np.float64], eps_m: float, min_points: int) -> NDArray[np.int64]:
+    """DBSCAN (Open3D) cluster labels of (N, 3) points, metres, -1 for noise: computed on the
+    cloud voxelised at ``eps_m / CLUSTER_VOXELS_PER_EPS``, each point taking its nearest voxel
+    centre's label (``min_points`` counts voxel centres). The clusters of a fused cloud much
+    denser than ``eps_m`` at a fraction of DBSCAN's cost on every point; a cloud no denser
+    than that voxel is clustered as it is."""
+    if len(points) == 0:
+        return np.zeros(0, dtype=np.int64)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    coarse = pcd.voxel_down_sample(eps_m / CLUSTER_VOXELS_PER_EPS)
+    if len(coarse.points) >= 0.8 * len(points):
+        return np.asarray(pcd.cluster_dbscan(eps_m, min_points), dtype=np.int64)
+    labels = np.asarray(coarse.cluster_dbscan(eps_m, min_points), dtype=np.int64)
+    _, nearest = cKDTree(np.asarray(coarse.points)).query(points, k=1)
+    return labels[nearest]
+
+
 def clean_object_cloud(points: NDArray[np.float64], diameter_m: float, plane_distance_m: float,
                        cluster_eps_m: float, min_points: int = 10) -> NDArray[np.float64]:
     """Drop the dominant plane when it is wider than the object (a floor or table that the
-    segmentation let in, not a face of the object), then keep the Euclidean clusters (DBSCAN)
-    near the largest one: the object, without stray segments. Deterministic (seeded)."""
+    segmentation let in, not a face of the object), then keep the Euclidean clusters
+    (:func:`cluster_labels`) near the largest one: the object, without stray segments.
+    Deterministic (seeded)."""
     if len(points) < min_points:
         return points
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
@@ -66,7 +87,7 @@ def clean_object_cloud(points: NDArray[np.float64], diameter_m: float, plane_dis
     if len(pcd.points) < min_points:
         return np.asarray(pcd.points)
     pts = np.asarray(pcd.points)
-    labels = np.asarray(pcd.cluster_dbscan(cluster_eps_m, min_points))
+    labels = cluster_labels(pts, cluster_eps_m, min_points)
     if (labels >= 0).sum() == 0:
         return pts
     biggest = np.bincount(labels[labels >= 0]).argmax()
