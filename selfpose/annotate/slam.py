@@ -85,9 +85,11 @@ class CameraTrack:
 
 @dataclass
 class OdoFrame:
-    """A frame prepared for odometry: subsampled ``depth_m`` (H, W) float32 metres (0
+    """A frame prepared for odometry: block-reduced ``depth_m`` (H, W) float32 metres (0
     invalid), ``intensity`` (H, W) float32 in [0, 1] (grey from RGB, or the normalised depth
-    where the frame has no colour), ``depth`` the same depth as an Open3D image, ``K``."""
+    where the frame has no colour), ``depth`` the same depth as an Open3D image, ``K`` of
+    the reduced image, ``keypoints`` (from the full-resolution frame) or None; its image
+    pyramids are kept once built (:meth:`pyramid`)."""
 
     frame_id: int
     depth_m: NDArray[np.float32]
