@@ -261,13 +261,24 @@ def checked_odometry(src: OdoFrame, dst: OdoFrame, init: NDArray[np.float64], cf
         return T, fit, reason
     if T is not None and feature_agreement(motion, T) >= cfg.odometry_feature_min_agreement:
         return T, fit, ""
-    T2, fit2, _, reason2 = odometry(src, dst, motion.T_b_a, cfg, with_information=False, predicted=True)
+    T2, fit2, reason2 = odometry_from_keypoints(src, dst, motion, cfg)
     if T2 is not None:
-        agreement = feature_agreement(motion, T2)
-        if agreement >= cfg.odometry_feature_min_agreement:
-            return T2, fit2, ""
-        reason2 = f"odometry keeps {agreement:.2f} of the matched keypoints (< {cfg.odometry_feature_min_agreement})"
+        return T2, fit2, ""
     return None, fit, reason or reason2
+
+
+def odometry_from_keypoints(src: OdoFrame, dst: OdoFrame, motion: FeatureMotion, cfg: AnnotateConfig
+                            ) -> tuple[NDArray[np.float64] | None, float, str]:
+    """:func:`odometry` started from the keypoints' ``motion`` (a prediction it must stay
+    near), kept when it keeps at least ``cfg.odometry_feature_min_agreement`` of the
+    motion's matches. Returns (T_dst_src or None, fitness, failure reason)."""
+    T, fit, _, reason = odometry(src, dst, motion.T_b_a, cfg, with_information=False, predicted=True)
+    if T is None:
+        return None, fit, reason
+    agreement = feature_agreement(motion, T)
+    if agreement < cfg.odometry_feature_min_agreement:
+        return None, fit, f"odometry keeps {agreement:.2f} of the matched keypoints (< {cfg.odometry_feature_min_agreement})"
+    return T, fit, ""
 
 
 def relocalise_in_chain(fid: int, c: Chain, odf: dict, cfg: AnnotateConfig
@@ -286,8 +297,8 @@ def relocalise_in_chain(fid: int, c: Chain, odf: dict, cfg: AnnotateConfig
         motion = keypoint_motion(odf[fid], odf[key], cfg)
         if motion is None:
             continue
-        T, fit, _, _ = odometry(odf[fid], odf[key], motion.T_b_a, cfg, with_information=False, predicted=True)
-        if T is not None and feature_agreement(motion, T) >= cfg.odometry_feature_min_agreement:
+        T, fit, _ = odometry_from_keypoints(odf[fid], odf[key], motion, cfg)
+        if T is not None:
             return key, T, fit
     return None
 
