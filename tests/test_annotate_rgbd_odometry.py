@@ -116,13 +116,19 @@ def test_block_average_depth_averages_each_block_without_mixing_across_an_edge()
     from selfpose.annotate.rgbd_odometry import block_average_depth
 
     d = np.full((4, 6), 2.0, dtype=np.float32)
-    d[0, 0] = 1.0  # one near pixel in the first block: fewer than half count, the block is invalid
+    d[0, 0] = 1.0  # one near pixel in the first block: the other three's surface is kept
     d[2:, 2:4] = np.array([[1.0, 1.02], [1.01, 1.03]], dtype=np.float32)  # a near block: its mean
     d[2:, 4] = 0.0  # half of the last block invalid: the other half counts
+    d[0, 4:] = 0.0  # three of a block's four pixels invalid: the one left is the block (a quarter counts)
+    d[1, 4] = 0.0
     out = block_average_depth(d, 2, 0.07)
     assert out.shape == (2, 3)
-    assert out[0, 0] == 0.0  # the nearest surface, 1.0 m, has 1 of 4 pixels
+    assert np.isclose(out[0, 0], 2.0)  # not mixed with the 1.0 m pixel
     assert np.isclose(out[1, 1], 1.015) and np.isclose(out[0, 1], 2.0) and np.isclose(out[1, 2], 2.0)
+    assert np.isclose(out[0, 2], 2.0)
+    sparse = np.zeros((4, 4), np.float32)
+    sparse[0, 0] = 1.0  # one of sixteen pixels: under a quarter, the block is invalid
+    assert block_average_depth(sparse, 4, 0.07)[0, 0] == 0.0
     assert np.array_equal(block_average_depth(np.zeros((4, 4), np.float32), 2, 0.07), np.zeros((2, 2)))
     assert np.array_equal(block_average_depth(d, 1, 0.07), d)
     with pytest.raises(ValueError, match="scale"):

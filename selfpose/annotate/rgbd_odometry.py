@@ -76,8 +76,8 @@ def _pyr_down(img: NDArray[np.float32], diff_threshold: float | None) -> NDArray
 
 def block_average_depth(depth: NDArray[np.float32], scale: int, diff_threshold: float) -> NDArray[np.float32]:
     """Depth reduced by an integer ``scale``: each ``scale`` x ``scale`` block becomes the
-    mean of its valid depths within ``diff_threshold`` behind its nearest one (no mixing
-    across a depth edge), 0 where fewer than half of the block's pixels count. Averaging, not
+    mean of its valid depths within ``diff_threshold`` of their (lower) median (no mixing
+    across a depth edge), 0 where fewer than a quarter of the block's pixels count. Averaging, not
     striding, keeps a fine sensor's noise and quantisation from passing to odometry whole.
 
     Args:
@@ -94,12 +94,13 @@ def block_average_depth(depth: NDArray[np.float32], scale: int, diff_threshold: 
     blocks = np.asarray(depth[: h * scale, : w * scale], dtype=np.float32).reshape(h, scale, w, scale)
     blocks = blocks.transpose(0, 2, 1, 3).reshape(h, w, scale * scale)
     with np.errstate(invalid="ignore"):
-        v = np.where(np.isfinite(blocks) & (blocks > 0), blocks, np.inf)
-        near = v.min(axis=2)  # the block's nearest surface
-        use = np.isfinite(v) & (v - near[..., None] < diff_threshold)
+        v = np.sort(np.where(np.isfinite(blocks) & (blocks > 0), blocks, np.inf), axis=2)  # invalid last
+        n_valid = np.isfinite(v).sum(axis=2)
+        median = np.take_along_axis(v, np.maximum(n_valid - 1, 0)[..., None] // 2, axis=2)  # the lower median
+        use = np.isfinite(v) & (np.abs(v - median) < diff_threshold)
         n = use.sum(axis=2)
         mean = np.where(use, v, 0.0).sum(axis=2) / np.maximum(n, 1)
-    return np.where(2 * n >= scale * scale, mean, 0.0).astype(np.float32)
+    return np.where(4 * n >= scale * scale, mean, 0.0).astype(np.float32)
 
 
 def block_average(img: NDArray[np.float32], scale: int) -> NDArray[np.float32]:
