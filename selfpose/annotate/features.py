@@ -109,7 +109,7 @@ def feature_motion(a: Keypoints3D, b: Keypoints3D, tolerance_m: float, min_inlie
         if keep.sum() < 3:
             return None
         T_b_a = fit_rigid_transforms(P[keep][None], Q[keep][None])[0]
-        keep = np.linalg.norm(P @ T_b_a[:3, :3].T + T_b_a[:3, 3] - Q, axis=1) < tolerance_m
+        keep = explained(P, Q, T_b_a, tolerance_m)
     if keep.sum() < min_inliers:
         return None
     return FeatureMotion(T_b_a, P[keep], Q[keep], tolerance_m)
@@ -119,5 +119,11 @@ def feature_agreement(motion: FeatureMotion, T_b_a: NDArray[np.float64]) -> floa
     """Share of ``motion``'s inlier matches that the (4, 4) motion ``T_b_a`` also brings
     within the motion's tolerance: 1 for the motion itself, near 0 for a motion that
     misses the matched structure."""
-    moved = motion.inliers_a @ T_b_a[:3, :3].T + T_b_a[:3, 3]
-    return float(np.mean(np.linalg.norm(moved - motion.inliers_b, axis=1) < motion.tolerance_m))
+    return float(np.mean(explained(motion.inliers_a, motion.inliers_b, T_b_a, motion.tolerance_m)))
+
+
+def explained(P: NDArray[np.float64], Q: NDArray[np.float64], T_b_a: NDArray[np.float64],
+              tolerance_m: float) -> NDArray[np.bool_]:
+    """(M,) bool: the matches (P (M, 3) in frame a, Q (M, 3) in frame b) that the (4, 4)
+    motion ``T_b_a`` brings within ``tolerance_m`` metres of each other."""
+    return np.linalg.norm(P @ T_b_a[:3, :3].T + T_b_a[:3, 3] - Q, axis=1) < tolerance_m

@@ -194,9 +194,7 @@ def odometry_levels(depth: NDArray[np.float32], intensity: NDArray[np.float32] |
                     depth_outlier_trunc: float = 0.07) -> list[OdometryLevel]:
     """The image pyramid of one frame, coarsest level first (Open3D's order of criteria):
     :func:`image_pyramid`, then :func:`pyramid_levels`. Arguments as theirs."""
-    if method != "point_to_plane" and intensity is None:
-        raise ValueError(f"odometry method {method!r} needs an intensity image")
-    g = None if method == "point_to_plane" else intensity
+    g = None if method == "point_to_plane" else intensity  # pyramid_levels checks that it is there
     return pyramid_levels(image_pyramid(depth, g, n_levels, depth_max, depth_outlier_trunc), K, method, role)
 
 
