@@ -6,8 +6,9 @@ RGB-D odometry, and Open3D's frame-to-model SLAM (``t.pipelines.slam.Model`` as 
 recovery), at the same image size and voxel.
 
 Variants of the sequence: the normal cadence; every 4th frame with 10 % of those dropped at
-random (seed 0), about 7 deg per step; 50 frames covered in the middle (725-774: depth
-zeroed, colour black). Each (variant, method) is tracked once over all 500 frames and
+random (seed 0), about 7 deg per step; 50 frames covered (depth zeroed, colour black),
+``covered50_early`` at 600-649 (in the part choices are made on) and ``covered50`` at
+725-774 (the camera comes back 13 cm and 26 deg from where it was covered). Each (variant, method) is tracked once over all 500 frames and
 scored (ATE after rigid alignment, RPE between consecutive tracked frames) on all of them,
 on 500-749 (where the parameters and the default method were chosen) and on 750-999
 (reported, nothing chosen there). Frames tracked count against the frames of the variant
@@ -40,7 +41,7 @@ from selfpose.config import AnnotateConfig, load_config
 REPO = Path(__file__).resolve().parents[1]
 RAW = REPO.parent / "shared" / "data" / "7scenes_kitchen_raw_500_999"
 CHOOSE, REPORT = (500, 749), (750, 999)
-COVER = (725, 775)
+COVERS = {"covered50_early": (600, 650), "covered50": (725, 775)}  # frames [lo, hi) without depth
 
 
 def load_kitchen(cfg: AnnotateConfig) -> tuple[list[Frame], dict[int, np.ndarray]]:
@@ -63,9 +64,10 @@ def variant(frames: list[Frame], name: str) -> list[Frame]:
     if name == "stride4_drop10":
         rng = np.random.default_rng(0)
         return [f for f in frames[::4] if rng.random() >= 0.1]
-    if name == "covered50":
+    if name in COVERS:
+        lo, hi = COVERS[name]
         return [Frame(f.frame_id, np.zeros_like(f.rgb), np.zeros_like(f.depth), f.K, None)
-                if COVER[0] <= f.frame_id < COVER[1] else f for f in frames]
+                if lo <= f.frame_id < hi else f for f in frames]
     raise ValueError(name)
 
 
@@ -116,11 +118,11 @@ def methods(cfg: AnnotateConfig) -> dict[str, Callable[[list[Frame]], CameraTrac
     }
 
 
-def score(track: CameraTrack, fr: list[Frame], ref: dict, lo: int, hi: int, covered: bool) -> dict:
-    """Tracked / placeable frames and accuracy over frame ids [lo, hi]; ``covered``: the
-    frames in COVER have no depth."""
+def score(track: CameraTrack, fr: list[Frame], ref: dict, lo: int, hi: int, cover: tuple[int, int] | None) -> dict:
+    """Tracked / placeable frames and accuracy over frame ids [lo, hi]; ``cover``: the frames
+    in [cover[0], cover[1]) have no depth."""
     ids = [f.frame_id for f in fr if lo <= f.frame_id <= hi]
-    placeable = [i for i in ids if not (covered and COVER[0] <= i < COVER[1])]
+    placeable = [i for i in ids if not (cover and cover[0] <= i < cover[1])]
     poses = {i: T for i, T in track.T_world_cam.items() if lo <= i <= hi}
     wrong = sorted(set(poses) - set(placeable))
     a = track_accuracy(poses, ref)
@@ -138,7 +140,7 @@ def main() -> None:
     frames, ref = load_kitchen(cfg)
     only = [m for m in os.environ.get("SELFPOSE_BENCH_TRACKING_METHODS", "").split(",") if m]
     records = []
-    for vname in ("normal", "stride4_drop10", "covered50"):
+    for vname in ("normal", "stride4_drop10", "covered50_early", "covered50"):
         fr = variant(frames, vname)
         for mname, fn in methods(cfg).items():
             if only and mname not in only:
@@ -149,7 +151,7 @@ def main() -> None:
             reasons = Counter(r.split(" (")[0].split(":")[0] for r in track.lost.values())
             for seg, (lo, hi) in (("500-999", (500, 999)), ("500-749 (chosen on)", CHOOSE),
                                   ("750-999 (reported)", REPORT)):
-                rec = {"variant": vname, "method": mname, "segment": seg, **score(track, fr, ref, lo, hi, vname == "covered50"),
+                rec = {"variant": vname, "method": mname, "segment": seg, **score(track, fr, ref, lo, hi, COVERS.get(vname)),
                        "ms_per_frame": round(ms, 1), "lost_reasons": dict(reasons) if seg == "500-999" else {}}
                 print(rec, flush=True)
                 records.append(rec)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 from pathlib import Path
-from typing import Any, ClassVar, Literal, Self
+from typing import Annotated, Any, ClassVar, Literal, Self
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -333,6 +333,11 @@ class AnnotateConfig(Strict):
         5, ge=1, description="global registration (FPFH + RANSAC) on every this-many-th failed frame in a row")
     relocalise_global_voxel_m: float = Field(0.05, gt=0, description="global registration voxel")
     relocalise_global_iterations: int = Field(100000, ge=100, description="global registration RANSAC hypotheses")
+    relocalise_search_deg: tuple[Annotated[float, Field(ge=0)], Annotated[float, Field(ge=0)]] = Field(
+        (40.0, 20.0), description="relocalisation by depth alone (selfpose/annotate/view_search.py): registration "
+        "started from the last pose turned by every yaw and pitch within these half-ranges, degrees ((0, 0): off); on "
+        "every relocalise_global_every-th failed frame in a row")
+    relocalise_search_step_deg: float = Field(10.0, gt=0, description="grid step of that rotation search, degrees")
     refine_camera_poses: int = Field(0, ge=0, description="rounds of frame-to-map ICP after the pose graph")
     map_voxel_m: float = Field(0.01, gt=0, description="voxel of the scene map used to refine camera poses")
     map_pixel_stride: int = Field(3, ge=1, description="depth pixels sampled per frame for the map")

@@ -36,6 +36,7 @@ from selfpose.annotate.slam import (
     odometry_scale,
     prepare_odometry_frame,
 )
+from selfpose.annotate.view_search import rotation_starts
 from selfpose.config import AnnotateConfig
 from selfpose.geometry import (
     axis_angle_to_matrix,
@@ -100,13 +101,15 @@ class SceneModel:
         self._raycast_at: NDArray[np.float64] | None = None
 
     def set_frame(self, f: Frame) -> None:
-        """Make ``f`` (depth (H, W) float32 metres, optional rgb) the input frame."""
+        """Make ``f`` (depth (H, W) float32 metres, optional rgb: black without) the input frame."""
         d = np.ascontiguousarray(f.depth[:: self.scale, :: self.scale], dtype=np.float32)
         self.depth = d
         self.input.set_data_from_image("depth", o3d.t.geometry.Image(o3d.core.Tensor(d)))
         if f.rgb is not None:
             c = np.ascontiguousarray(f.rgb[:: self.scale, :: self.scale], dtype=np.float32) / 255.0
-            self.input.set_data_from_image("color", o3d.t.geometry.Image(o3d.core.Tensor(c)))
+        else:  # integration needs a colour image; tracking reads depth only
+            c = np.zeros((*d.shape, 3), dtype=np.float32)
+        self.input.set_data_from_image("color", o3d.t.geometry.Image(o3d.core.Tensor(c)))
 
     def _raycast(self, T: NDArray[np.float64]) -> None:
         if self._raycast_at is not None and np.array_equal(self._raycast_at, T):
@@ -212,8 +215,10 @@ def relocalise(f: Frame, cur: OdoFrame, model: SceneModel, keys: Sequence[Keyfra
                cfg: AnnotateConfig, with_global: bool) -> Step:
     """Place the current frame (already the model's input): the last pose, then RGB-D
     odometry against keyframes (:func:`keyframe_order`; started from the last pose's offset
-    and from the keyframe itself), then (``with_global``) global registration of the frame
-    to the model's surface (:func:`global_candidate`). Every candidate must pass
+    and from the keyframe itself), then (``with_global``) the last pose turned by every
+    rotation of :func:`~selfpose.annotate.view_search.rotation_starts`
+    (``cfg.relocalise_search_deg``), then global registration of the frame to the model's
+    surface (:func:`global_candidate`). Every candidate must pass
     :meth:`SceneModel.verified`; the first that reaches ``cfg.relocalise_accept_fitness``
     ends the search, else the best verified one wins."""
     best = model.verified(T_last, "from the last pose")
@@ -232,6 +237,14 @@ def relocalise(f: Frame, cur: OdoFrame, model: SceneModel, keys: Sequence[Keyfra
         if best.fitness >= cfg.relocalise_accept_fitness:
             return best
     if with_global and best.T_world_cam is None:
+        for R in rotation_starts(cfg.relocalise_search_deg, cfg.relocalise_search_step_deg):
+            step = model.verified(T_last @ R, "turned start")
+            if step.T_world_cam is not None and step.fitness > best.fitness:
+                best = step
+            if best.fitness >= cfg.relocalise_accept_fitness:
+                return best
+        if best.T_world_cam is not None:
+            return best
         cand = global_candidate(f, model, cfg)
         if cand is not None:
             step = model.verified(cand, "global registration")

@@ -61,6 +61,7 @@ from selfpose.annotate.rgbd_odometry import (
     multi_scale_odometry,
     pyramid_levels,
 )
+from selfpose.annotate.view_search import depth_agreement, rotation_starts
 from selfpose.camera import backproject_depth
 from selfpose.config import AnnotateConfig
 from selfpose.geometry import invert_transform, rotation_angle, transform_to_list
@@ -303,22 +304,73 @@ def relocalise_in_chain(fid: int, c: Chain, odf: dict, cfg: AnnotateConfig
     return None
 
 
+def relocalise_by_rotation(fid: int, c: Chain, odf: dict, cfg: AnnotateConfig
+                           ) -> tuple[int, NDArray[np.float64], float] | None:
+    """Place frame ``fid`` by depth alone: odometry into the last tracked frame, then into
+    the chain's keyframes (as in :func:`relocalise_in_chain`), each started from the last
+    tracked pose and from it turned by every rotation of
+    :func:`~selfpose.annotate.view_search.rotation_starts` (``cfg.relocalise_search_deg``,
+    ``cfg.relocalise_search_step_deg``). A result counts when the frame's depth agrees with
+    the target's (:func:`~selfpose.annotate.view_search.depth_agreement` within
+    ``cfg.relocalise_depth_tolerance_m``) for at least ``cfg.relocalise_min_agreement`` of the
+    pixels that land on it; the best one of the first target that has one is returned as
+    (target id, T_target_cam, agreement), else None. A frame with less than
+    ``cfg.min_valid_depth_fraction`` valid depth is not tried."""
+    src = odf[fid]
+    if float((src.depth_m > 0).mean()) < cfg.min_valid_depth_fraction:
+        return None
+    starts = [np.eye(4), *rotation_starts(cfg.relocalise_search_deg, cfg.relocalise_search_step_deg)]
+    if len(starts) == 1:
+        return None
+    last = c.tracked[-1]
+    keys = c.tracked[:-1][::-cfg.keyframe_stride]
+    if len(keys) > cfg.relocalise_keyframes:
+        keys = [keys[i] for i in np.unique(np.linspace(0, len(keys) - 1, cfg.relocalise_keyframes).round().astype(int))]
+    K_src = src.K.numpy()
+    for key in [last, *keys]:
+        dst = odf[key]
+        T_key_last = invert_transform(c.poses[key]) @ c.poses[last]
+        best: tuple[NDArray[np.float64], float] | None = None
+        for R in starts:
+            T, _, _, _ = odometry(src, dst, T_key_last @ R, cfg, with_information=False)
+            if T is None:
+                continue
+            _, agree = depth_agreement(src.depth_m, K_src, dst.depth_m, dst.K.numpy(), T,
+                                       cfg.relocalise_depth_tolerance_m)
+            if agree >= cfg.relocalise_min_agreement and (best is None or agree > best[1]):
+                best = (T, agree)
+        if best is not None:
+            return key, best[0], best[1]
+    return None
+
+
 def odometry_chain(ids: Sequence[int], odf: dict, cfg: AnnotateConfig, pool: ThreadPoolExecutor,
                    tick: Callable[[], None] | None = None, velocity: NDArray[np.float64] | None = None) -> Chain:
     """Track ``ids`` in order from the first one (identity), constant-velocity starts (from
     ``velocity``, T_prev_cam of one step, at first), each step checked against matched
-    keypoints (:func:`checked_odometry`); a failed step is retried against the tracked
-    frame before, then relocalised against keyframes (``cfg.relocalise``), then the frame
+    keypoints (:func:`checked_odometry`; a frame without keypoints whose step spans lost
+    frames must agree with the target's depth, as in :func:`relocalise_by_rotation`); a
+    failed step is retried against the tracked
+    frame before, then relocalised against keyframes (``cfg.relocalise``: from matched
+    keypoints; a frame without keypoints, on every ``cfg.relocalise_global_every``-th failed
+    frame with depth in a row, the first included, by depth alone:
+    :func:`relocalise_by_rotation`), then the frame
     is lost (the next frame tries again)."""
     c = Chain({ids[0]: np.eye(4)}, {ids[0]: 1.0}, {}, [], [ids[0]], np.eye(4) if velocity is None else velocity,
               velocity is not None)
     index = {fid: k for k, fid in enumerate(ids)}
+    failed = 0
     for k, fid in enumerate(ids[1:], start=1):
         reason = ""
         for prev in c.tracked[-1:-3:-1]:  # the last tracked frame, then the one before
             steps = k - index[prev]  # constant velocity over the frames between
             init = np.linalg.matrix_power(invert_transform(c.velocity), steps)
             T, fit, reason = checked_odometry(odf[fid], odf[prev], init, cfg, predicted=c.moving)
+            if T is not None and steps > 1 and odf[fid].keypoints is None:  # across lost frames, unchecked so far
+                _, agree = depth_agreement(odf[fid].depth_m, odf[fid].K.numpy(), odf[prev].depth_m,
+                                           odf[prev].K.numpy(), T, cfg.relocalise_depth_tolerance_m)
+                if agree < cfg.relocalise_min_agreement:
+                    T, reason = None, f"disagrees with the depth of frame {prev} ({agree:.2f} agrees)"
             if T is not None:
                 c.poses[fid] = c.poses[prev] @ T
                 c.fitness[fid] = fit
@@ -326,9 +378,14 @@ def odometry_chain(ids: Sequence[int], odf: dict, cfg: AnnotateConfig, pool: Thr
                 if steps == 1:
                     c.velocity, c.moving = invert_transform(T), True
                 c.tracked.append(fid)
+                failed = 0
                 break
         else:
             placed = relocalise_in_chain(fid, c, odf, cfg) if cfg.relocalise else None
+            failed += float((odf[fid].depth_m > 0).mean()) >= cfg.min_valid_depth_fraction  # in a row, with depth
+            if (placed is None and cfg.relocalise and odf[fid].keypoints is None and failed
+                    and (failed - 1) % cfg.relocalise_global_every == 0):
+                placed = relocalise_by_rotation(fid, c, odf, cfg)
             if placed is None:
                 c.lost[fid] = f"lost track: {reason}"
             else:
@@ -338,6 +395,7 @@ def odometry_chain(ids: Sequence[int], odf: dict, cfg: AnnotateConfig, pool: Thr
                 c.edges.append((fid, key, T, pool.submit(odometry_information, odf[fid], odf[key], T, cfg), False))
                 c.velocity, c.moving = np.eye(4), False  # no motion prior across the gap
                 c.tracked.append(fid)
+                failed = 0
         if tick is not None:
             tick()
     return c
