@@ -352,9 +352,8 @@ def odometry_chain(ids: Sequence[int], odf: dict, cfg: AnnotateConfig, pool: Thr
     frames must agree with the target's depth, as in :func:`relocalise_by_rotation`); a
     failed step is retried against the tracked
     frame before, then relocalised against keyframes (``cfg.relocalise``: from matched
-    keypoints; a frame without keypoints, on every ``cfg.relocalise_global_every``-th failed
-    frame with depth in a row, the first included, by depth alone:
-    :func:`relocalise_by_rotation`), then the frame
+    keypoints, then, on every ``cfg.relocalise_global_every``-th failed frame with depth in
+    a row, the first included, by depth alone: :func:`relocalise_by_rotation`), then the frame
     is lost (the next frame tries again)."""
     c = Chain({ids[0]: np.eye(4)}, {ids[0]: 1.0}, {}, [], [ids[0]], np.eye(4) if velocity is None else velocity,
               velocity is not None)
@@ -383,8 +382,7 @@ def odometry_chain(ids: Sequence[int], odf: dict, cfg: AnnotateConfig, pool: Thr
         else:
             placed = relocalise_in_chain(fid, c, odf, cfg) if cfg.relocalise else None
             failed += float((odf[fid].depth_m > 0).mean()) >= cfg.min_valid_depth_fraction  # in a row, with depth
-            if (placed is None and cfg.relocalise and odf[fid].keypoints is None and failed
-                    and (failed - 1) % cfg.relocalise_global_every == 0):
+            if placed is None and cfg.relocalise and failed and (failed - 1) % cfg.relocalise_global_every == 0:
                 placed = relocalise_by_rotation(fid, c, odf, cfg)
             if placed is None:
                 c.lost[fid] = f"lost track: {reason}"
