@@ -187,3 +187,21 @@ def test_keypoints_are_used_only_where_odometry_reads_colour():
     f = render_floor(camera(0.0), 0)
     grey = slam.prepare_odometry_frames([Frame(0, None, f.depth, K.copy(), None)], CFG, keypoints=True)
     assert grey[0].keypoints is None  # no colour: no keypoints
+
+
+def test_relocalisation_by_depth_alone_is_vetoed_by_keypoints_that_match_no_motion():
+    T0, T1 = camera(0.0), camera(10.0)
+    f0, f1 = render_floor(T0, 0), render_floor(T1, 1)
+    other = Frame(1, _texture(seed=7)[:H, :W], f1.depth, K.copy(), None)  # the same floor, painted otherwise
+    chain = slam.Chain({0: np.eye(4)}, {0: 1.0}, {}, [], [0], np.eye(4))
+    odf = slam.prepare_odometry_frames([f0, other], CFG, keypoints=True)
+    assert slam.keypoint_rich(odf[0], CFG) and slam.keypoint_rich(odf[1], CFG)
+    with open3d_single_threaded():
+        assert slam.relocalise_by_rotation(1, chain, odf, CFG) is None  # rich in keypoints, none agree
+        odf[1].keypoints = None  # by depth alone a floor lets the frame slide: it is placed
+        assert slam.relocalise_by_rotation(1, chain, odf, CFG) is not None
+        same = slam.prepare_odometry_frames([f0, f1], CFG, keypoints=True)
+        placed = slam.relocalise_by_rotation(1, chain, same, CFG)  # keypoints that agree let it through
+    assert placed is not None
+    truth = invert_transform(T0) @ T1
+    assert np.rad2deg(rotation_angle(placed[1][:3, :3], truth[:3, :3])) < 1.0

@@ -245,6 +245,23 @@ def keypoint_motion(src: OdoFrame, dst: OdoFrame, cfg: AnnotateConfig) -> Featur
                           cfg.odometry_feature_min_inliers)
 
 
+def keypoint_rich(f: OdoFrame, cfg: AnnotateConfig) -> bool:
+    """Frame ``f`` has enough keypoints (``KEYPOINTS_PER_INLIER`` per required inlier) that two
+    such frames that overlap match."""
+    return f.keypoints is not None and len(f.keypoints.points) >= KEYPOINTS_PER_INLIER * cfg.odometry_feature_min_inliers
+
+
+def keypoints_allow(motion: FeatureMotion | None, src: OdoFrame, dst: OdoFrame, T_dst_src: NDArray[np.float64],
+                    cfg: AnnotateConfig) -> bool:
+    """The frames' matched keypoints do not contradict ``T_dst_src``: their motion
+    (:func:`keypoint_motion` of ``src`` into ``dst``) keeps at least
+    ``cfg.odometry_feature_min_agreement`` of its matches under it, or they have no motion
+    and are not both keypoint-rich (:func:`keypoint_rich`: then they do not overlap)."""
+    if motion is None:
+        return not (keypoint_rich(src, cfg) and keypoint_rich(dst, cfg))
+    return feature_agreement(motion, T_dst_src) >= cfg.odometry_feature_min_agreement
+
+
 def checked_odometry(src: OdoFrame, dst: OdoFrame, init: NDArray[np.float64], cfg: AnnotateConfig,
                      predicted: bool = False) -> tuple[NDArray[np.float64] | None, float, str]:
     """:func:`odometry` from ``init`` (``predicted``: a motion prior), checked against the
@@ -255,10 +272,9 @@ def checked_odometry(src: OdoFrame, dst: OdoFrame, init: NDArray[np.float64], cf
     T, fit, _, reason = odometry(src, dst, init, cfg, with_information=False, predicted=predicted)
     motion = keypoint_motion(src, dst, cfg)
     if motion is None:
-        rich = [len(f.keypoints.points) for f in (src, dst) if f.keypoints is not None
-                and len(f.keypoints.points) >= KEYPOINTS_PER_INLIER * cfg.odometry_feature_min_inliers]
-        if T is not None and len(rich) == 2:  # both textured, yet no motion explains their matches: no overlap
-            return None, fit, f"no motion agrees with the matched keypoints ({rich[0]} and {rich[1]} keypoints)"
+        if T is not None and keypoint_rich(src, cfg) and keypoint_rich(dst, cfg):  # no motion explains the matches
+            return None, fit, (f"no motion agrees with the matched keypoints ({len(src.keypoints.points)} and "
+                               f"{len(dst.keypoints.points)} keypoints)")
         return T, fit, reason
     if T is not None and feature_agreement(motion, T) >= cfg.odometry_feature_min_agreement:
         return T, fit, ""
@@ -313,7 +329,9 @@ def relocalise_by_rotation(fid: int, c: Chain, odf: dict, cfg: AnnotateConfig
     ``cfg.relocalise_search_step_deg``). A result counts when the frame's depth agrees with
     the target's (:func:`~selfpose.annotate.view_search.depth_agreement` within
     ``cfg.relocalise_depth_tolerance_m``) for at least ``cfg.relocalise_min_agreement`` of the
-    pixels that land on it; the best one of the first target that has one is returned as
+    pixels that land on it and the frames' keypoints do not contradict it
+    (:func:`keypoints_allow`: depth alone cannot tell a slide along a floor); the best one of
+    the first target that has one is returned as
     (target id, T_target_cam, agreement), else None. A frame with less than
     ``cfg.min_valid_depth_fraction`` valid depth is not tried."""
     src = odf[fid]
@@ -331,13 +349,15 @@ def relocalise_by_rotation(fid: int, c: Chain, odf: dict, cfg: AnnotateConfig
         dst = odf[key]
         T_key_last = invert_transform(c.poses[key]) @ c.poses[last]
         best: tuple[NDArray[np.float64], float] | None = None
+        motion = keypoint_motion(src, dst, cfg)
         for R in starts:
             T, _, _, _ = odometry(src, dst, T_key_last @ R, cfg, with_information=False)
             if T is None:
                 continue
             _, agree = depth_agreement(src.depth_m, K_src, dst.depth_m, dst.K.numpy(), T,
                                        cfg.relocalise_depth_tolerance_m)
-            if agree >= cfg.relocalise_min_agreement and (best is None or agree > best[1]):
+            if (agree >= cfg.relocalise_min_agreement and (best is None or agree > best[1])
+                    and keypoints_allow(motion, src, dst, T, cfg)):
                 best = (T, agree)
         if best is not None:
             return key, best[0], best[1]
