@@ -4,7 +4,8 @@ objects from 5 cm to 1 m, slow walks to fast head turns with dropped frames, two
 Each cell is one captured stage (object x motion x sensor x seed) simulated into
 ``$SELFPOSE_BENCH_DIR`` (default ``outputs/bench_generalize``) and annotated through the
 real pipeline (:func:`selfpose.annotate.pipeline.run_annotation`, the shipped
-``AnnotateConfig``, its camera poses: SLAM), initial poses = ground truth perturbed by
+``AnnotateConfig`` told the sensor's depth noise as a user states it, ``annotate.depth_noise``,
+its camera poses: SLAM), initial poses = ground truth perturbed by
 exactly 15 deg / 2 cm (``bench_annotate._init_poses``). Objects: the shipped robot
 (0.80 m), a 5 cm block, a symmetric can (continuous symmetry in models_info.json, scored
 with the ADD to the ground truth's symmetric equivalent nearest the label, never below
@@ -48,7 +49,7 @@ from selfpose.io.models import MM_PER_M, ObjectModel, load_models
 from selfpose.io.schemas import LABELS
 from selfpose.io.store import read_table
 from selfpose.sim.objects import OBJECTS, bracket_mesh, write_models_folder
-from selfpose.sim.sensors import with_sensor
+from selfpose.sim.sensors import sensor, with_sensor
 
 REPO = Path(__file__).resolve().parent.parent
 N_FRAMES = 100
@@ -199,7 +200,8 @@ def run_cell(cell: Cell, work: Path, base: SelfposeConfig, camera_poses: str | N
     init = _init_poses(sd, work / "init" / f"{cell.name}.json", 100 + cell.seed)
     out = work / "runs" / (cell.name if camera_poses is None else f"{cell.name}-{camera_poses}")
     t0 = time.perf_counter()
-    s = run_annotation(AnnotateInputs(sd, models_dir, out, init_poses=init, camera_poses=camera_poses), base.annotate)
+    annotate = base.annotate.model_copy(update={"depth_noise": sensor(cell.sensor)[1]})  # as a user states their sensor's
+    s = run_annotation(AnnotateInputs(sd, models_dir, out, init_poses=init, camera_poses=camera_poses), annotate)
     ann_s = time.perf_counter() - t0
     labels = read_table(Path(s["tables"]["labels"]["path"]), LABELS).to_pylist()
     rec = {"cell": cell.name, "split": cell.split, "object": cell.obj, "motion": cell.motion, "sensor": cell.sensor,
