@@ -68,7 +68,7 @@ CELLS: list[tuple[str, str, str, int]] = [
     ("bracket", "walk", "helmet", 1), ("bracket", "fast", "kinect", 3),
     ("robot", "fast", "kinect", 2), ("small", "fast", "helmet", 2),
     ("can", "walk", "kinect", 2), ("bracket", "walk", "kinect", 2),
-    ("small", "walk", "helmet", 2), ("cart", "walk", "kinect", 2),
+    ("small", "walk", "helmet", 2), ("cart", "walk", "kinect", 2), ("cart", "fast", "helmet", 4),
 ]
 
 
