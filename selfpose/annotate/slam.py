@@ -369,12 +369,12 @@ def odometry_chain(ids: Sequence[int], odf: dict, cfg: AnnotateConfig, pool: Thr
     """Track ``ids`` in order from the first one (identity), constant-velocity starts (from
     ``velocity``, T_prev_cam of one step, at first), each step checked against matched
     keypoints (:func:`checked_odometry`; a frame without keypoints whose step spans lost
-    frames must agree with the target's depth, as in :func:`relocalise_by_rotation`); a
-    failed step is retried against the tracked
-    frame before, then relocalised against keyframes (``cfg.relocalise``: from matched
-    keypoints, then, on every ``cfg.relocalise_global_every``-th failed frame with depth in
-    a row, the first included, by depth alone: :func:`relocalise_by_rotation`), then the frame
-    is lost (the next frame tries again)."""
+    frames must agree with the target's depth, as in :func:`relocalise_by_rotation`). A
+    failed step is retried against the tracked frame before, then relocalised against
+    keyframes (``cfg.relocalise``): from matched keypoints (:func:`relocalise_in_chain`),
+    then by depth alone (:func:`relocalise_by_rotation`) on the first failed frame with
+    depth in a row and every ``cfg.relocalise_global_every``-th after it; then the frame is
+    lost (the next frame tries again)."""
     c = Chain({ids[0]: np.eye(4)}, {ids[0]: 1.0}, {}, [], [ids[0]], np.eye(4) if velocity is None else velocity,
               velocity is not None)
     index = {fid: k for k, fid in enumerate(ids)}

@@ -15,6 +15,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from selfpose.camera import backproject_depth, project_points
 from selfpose.geometry import axis_angle_to_matrix, make_transform
 
 
@@ -65,21 +66,17 @@ def depth_agreement(depth_src: NDArray[np.float32], K_src: NDArray[np.float64], 
         (coverage, agreement): the share of valid source pixels that land on valid target
         depth, and the share of those within ``tolerance_m``; (0, 0) when none land.
     """
-    v, u = np.nonzero(depth_src > 0)
-    if len(u) == 0:
+    pts, _ = backproject_depth(depth_src, K_src)
+    if len(pts) == 0:
         return 0.0, 0.0
-    z = depth_src[v, u].astype(np.float64)
-    pts = np.stack([(u - K_src[0, 2]) * z / K_src[0, 0], (v - K_src[1, 2]) * z / K_src[1, 1], z], axis=1)
     p = pts @ T_dst_src[:3, :3].T + T_dst_src[:3, 3]
-    front = p[:, 2] > 1e-3
-    p = p[front]
-    uu = np.round(p[:, 0] / p[:, 2] * K_dst[0, 0] + K_dst[0, 2]).astype(np.int64)
-    vv = np.round(p[:, 1] / p[:, 2] * K_dst[1, 1] + K_dst[1, 2]).astype(np.int64)
+    p = p[p[:, 2] > 1e-3]  # in front of the target camera
+    uv = np.round(project_points(p, K_dst)).astype(np.int64)
     h, w = depth_dst.shape
-    inside = (uu >= 0) & (uu < w) & (vv >= 0) & (vv < h)
-    d = depth_dst[vv[inside], uu[inside]]
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    d = depth_dst[uv[inside, 1], uv[inside, 0]]
     have = d > 0
     if not have.any():
         return 0.0, 0.0
     close = np.abs(d[have] - p[inside, 2][have]) < tolerance_m
-    return float(have.sum() / len(u)), float(close.mean())
+    return float(have.sum() / len(pts)), float(close.mean())
