@@ -298,19 +298,25 @@ def odometry_from_keypoints(src: OdoFrame, dst: OdoFrame, motion: FeatureMotion,
     return T, fit, ""
 
 
+def chain_keyframes(tracked: Sequence[int], cfg: AnnotateConfig) -> list[int]:
+    """Keyframes to relocalise against: every ``cfg.keyframe_stride``-th of the ``tracked``
+    frame ids counted back from the last, at most ``cfg.relocalise_keyframes`` of them,
+    spread evenly from the most recent to the first."""
+    keys = list(tracked[::-cfg.keyframe_stride])
+    if len(keys) > cfg.relocalise_keyframes:
+        keys = [keys[i] for i in np.unique(np.linspace(0, len(keys) - 1, cfg.relocalise_keyframes).round().astype(int))]
+    return keys
+
+
 def relocalise_in_chain(fid: int, c: Chain, odf: dict, cfg: AnnotateConfig
                         ) -> tuple[int, NDArray[np.float64], float] | None:
-    """Place frame ``fid`` against the chain's keyframes (every ``cfg.keyframe_stride``-th
-    tracked frame but the last two, which were tried; at most ``cfg.relocalise_keyframes``
-    of them, spread evenly from the most recent to the first): odometry from their matched
+    """Place frame ``fid`` against the chain's keyframes (:func:`chain_keyframes` of the
+    tracked frames but the last two, which were tried): odometry from their matched
     keypoints' motion, kept when it agrees with it. Returns (keyframe id, T_key_cam,
     fitness) or None."""
     if odf[fid].keypoints is None:
         return None
-    keys = c.tracked[:-2][::-cfg.keyframe_stride]
-    if len(keys) > cfg.relocalise_keyframes:
-        keys = [keys[i] for i in np.unique(np.linspace(0, len(keys) - 1, cfg.relocalise_keyframes).round().astype(int))]
-    for key in keys:
+    for key in chain_keyframes(c.tracked[:-2], cfg):
         motion = keypoint_motion(odf[fid], odf[key], cfg)
         if motion is None:
             continue
@@ -323,7 +329,7 @@ def relocalise_in_chain(fid: int, c: Chain, odf: dict, cfg: AnnotateConfig
 def relocalise_by_rotation(fid: int, c: Chain, odf: dict, cfg: AnnotateConfig
                            ) -> tuple[int, NDArray[np.float64], float] | None:
     """Place frame ``fid`` by depth alone: odometry into the last tracked frame, then into
-    the chain's keyframes (as in :func:`relocalise_in_chain`), each started from the last
+    the chain's keyframes (:func:`chain_keyframes` of the others), each started from the last
     tracked pose and from it turned by every rotation of
     :func:`~selfpose.annotate.view_search.rotation_starts` (``cfg.relocalise_search_deg``,
     ``cfg.relocalise_search_step_deg``). A result counts when the frame's depth agrees with
@@ -341,11 +347,8 @@ def relocalise_by_rotation(fid: int, c: Chain, odf: dict, cfg: AnnotateConfig
     if len(starts) == 1:
         return None
     last = c.tracked[-1]
-    keys = c.tracked[:-1][::-cfg.keyframe_stride]
-    if len(keys) > cfg.relocalise_keyframes:
-        keys = [keys[i] for i in np.unique(np.linspace(0, len(keys) - 1, cfg.relocalise_keyframes).round().astype(int))]
     K_src = src.K.numpy()
-    for key in [last, *keys]:
+    for key in [last, *chain_keyframes(c.tracked[:-1], cfg)]:
         dst = odf[key]
         T_key_last = invert_transform(c.poses[key]) @ c.poses[last]
         best: tuple[NDArray[np.float64], float] | None = None
