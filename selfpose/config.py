@@ -292,7 +292,8 @@ class AnnotateConfig(Strict):
         0.5, ge=0, le=1, description="an odometry result that keeps a smaller share of the feature motion's matches "
         "disagrees with it")
     loop_closure_stride: int = Field(10, ge=1, description="keyframe spacing for loop-closure candidates")
-    loop_closure_min_gap: int = Field(30, ge=2, description="frames apart for a loop-closure edge")
+    loop_closure_min_gap: int = Field(
+        30, ge=2, description="frames apart in capture order (frame-id steps, lost frames counted) for a loop-closure edge")
     loop_closure_max_distance_m: float = Field(0.5, gt=0)
     loop_closure_max_angle_deg: float = Field(30.0, gt=0)
     slam_method: Literal["odometry", "model"] = Field(

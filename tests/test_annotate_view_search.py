@@ -122,3 +122,27 @@ def test_frame_to_model_tracking_relocalises_a_turned_camera_after_it_was_covere
         dt, dr = _errors(invert_transform(P[5]) @ P[k], invert_transform(cams[5]) @ cams[k])
         assert dt < 0.02 and dr < 1.0, (k, dt, dr)
     assert 9 in off.lost
+
+
+def test_loop_closures_are_sought_across_lost_frames(monkeypatch):
+    """Keyframes apart in capture order are loop-closure candidates even when the frames
+    between them were lost, so a relocalised piece is tied to the frames before the gap by
+    more than its one relocalisation edge."""
+    cams, frames = covered_turn([0, 2, 4, 6, 8, 10, 12, 12, 12, 12, 16, 18, 20])
+    cfg = DEPTH_ONLY.model_copy(update={"loop_closure_stride": 2, "loop_closure_min_gap": 6, "workers": 1})
+    seen: list[tuple[int, int]] = []
+    optimise = slam.optimise_pose_graph
+
+    def spy(tracked, poses, edges):
+        seen.extend((a, b) for a, b, _, _, uncertain in edges if uncertain)
+        return optimise(tracked, poses, edges)
+
+    monkeypatch.setattr(slam, "optimise_pose_graph", spy)
+    track = slam.slam_track(frames, cfg)
+    assert sorted(track.lost) == [7, 8, 9]
+    # keyframes (every 2nd tracked frame) 0, 2, 4, 6 | 11: 4 and 11 are 4 tracked frames apart
+    # (< 6) but 7 frames apart in capture order
+    assert (11, 4) in seen, seen
+    for k in (10, 11, 12):
+        dt, dr = _errors(invert_transform(track.T_world_cam[0]) @ track.T_world_cam[k], invert_transform(cams[0]) @ cams[k])
+        assert dt < 0.02 and dr < 1.0, (k, dt, dr)

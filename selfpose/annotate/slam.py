@@ -466,10 +466,10 @@ def _slam_track(frames: Sequence[Frame], cfg: AnnotateConfig, pool: ThreadPoolEx
     poses, fitness, lost, edges, tracked = chain.poses, chain.fitness, chain.lost, chain.edges, chain.tracked
     # loop closures between keyframes the chain puts close together
     keys = tracked[:: cfg.loop_closure_stride]
-    pos = {i: tracked.index(i) for i in keys}
+    unit = max(1, int(np.median(np.diff(ids)))) if len(ids) > 1 else 1  # the capture's frame-id step
     for a_i, a in enumerate(keys):
         for b in keys[a_i + 1:]:
-            if pos[b] - pos[a] < cfg.loop_closure_min_gap:
+            if abs(b - a) / unit < cfg.loop_closure_min_gap:  # frames apart in capture order, lost ones too
                 continue
             T_ab = invert_transform(poses[a]) @ poses[b]
             ang = np.rad2deg(rotation_angle(np.eye(3), T_ab[:3, :3]))
