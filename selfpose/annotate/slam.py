@@ -3,8 +3,9 @@
 SLAM: RGB-D odometry between consecutive frames (Open3D's tensor odometry steps over a
 repeatable pyramid, :mod:`selfpose.annotate.rgbd_odometry`; hybrid intensity and depth by
 default, point-to-plane needs depth only, so it also works where RGB and depth are not
-registered), loop-closure edges between keyframes that the odometry places close together,
-pose-graph optimisation (Open3D, Levenberg-Marquardt with edge pruning), then rounds of
+registered), loop-closure edges between keyframes that the odometry places close together
+(and at least ``loop_closure_min_gap`` frames apart in capture order, so a piece relocalised
+after lost frames is tied to the frames before the gap), pose-graph optimisation (Open3D, Levenberg-Marquardt with edge pruning), then rounds of
 frame-to-map refinement: every frame is registered (point-to-plane ICP) to a voxelised map
 fused from all frames at their current poses. Device poses get the same refinement (it removes their drift).
 
