@@ -8,9 +8,9 @@ recovery), at the same image size and voxel.
 Variants of the sequence: the normal cadence; every 4th frame with 10 % of those dropped at
 random (seed 0), about 7 deg per step; 50 frames covered (depth zeroed, colour black),
 ``covered50_early`` at 600-649 (in the part choices are made on) and ``covered50`` at
-725-774 (the camera comes back 13 cm and 26 deg from where it was covered). Each (variant, method) is tracked once over all 500 frames and
-scored (ATE after rigid alignment, RPE between consecutive tracked frames) on all of them,
-on 500-749 (where the parameters and the default method were chosen) and on 750-999
+725-774 (the camera comes back 13 cm and 26 deg from where it was covered). Each
+(variant, method) is tracked once over all 500 frames and scored (ATE after rigid
+alignment, RPE between consecutive tracked frames) on all of them, on 500-749 (where the parameters and the default method were chosen) and on 750-999
 (reported, nothing chosen there). Frames tracked count against the frames of the variant
 that have depth (a covered frame cannot be placed: it must be in ``lost``); ms per frame is
 wall time over all frames of the variant, on a shared machine (load in the header).

@@ -5,8 +5,8 @@ repeatable pyramid, :mod:`selfpose.annotate.rgbd_odometry`; hybrid intensity and
 default, point-to-plane needs depth only, so it also works where RGB and depth are not
 registered), loop-closure edges between keyframes that the odometry places close together
 (and at least ``loop_closure_min_gap`` frames apart in capture order, so a piece relocalised
-after lost frames is tied to the frames before the gap), pose-graph optimisation (Open3D, Levenberg-Marquardt with edge pruning), then rounds of
-frame-to-map refinement: every frame is registered (point-to-plane ICP) to a voxelised map
+after lost frames is tied to the frames before the gap), pose-graph optimisation (Open3D,
+Levenberg-Marquardt with edge pruning), then rounds of frame-to-map refinement: every frame is registered (point-to-plane ICP) to a voxelised map
 fused from all frames at their current poses. Device poses get the same refinement (it removes their drift).
 
 Each odometry step starts from a constant-velocity prediction and is checked against the
@@ -327,6 +327,13 @@ def relocalise_in_chain(fid: int, c: Chain, odf: dict, cfg: AnnotateConfig
     return None
 
 
+def depth_agreement_of(src: OdoFrame, dst: OdoFrame, T_dst_src: NDArray[np.float64], cfg: AnnotateConfig) -> float:
+    """The share of ``src``'s depth landing on ``dst``'s that agrees with it at ``T_dst_src``
+    (:func:`~selfpose.annotate.view_search.depth_agreement` within ``cfg.relocalise_depth_tolerance_m``)."""
+    return depth_agreement(src.depth_m, src.K.numpy(), dst.depth_m, dst.K.numpy(), T_dst_src,
+                           cfg.relocalise_depth_tolerance_m)[1]
+
+
 def relocalise_by_rotation(fid: int, c: Chain, odf: dict, cfg: AnnotateConfig
                            ) -> tuple[int, NDArray[np.float64], float] | None:
     """Place frame ``fid`` by depth alone: odometry into the last tracked frame, then into
@@ -348,7 +355,6 @@ def relocalise_by_rotation(fid: int, c: Chain, odf: dict, cfg: AnnotateConfig
     if len(starts) == 1:
         return None
     last = c.tracked[-1]
-    K_src = src.K.numpy()
     for key in [last, *chain_keyframes(c.tracked[:-1], cfg)]:
         dst = odf[key]
         T_key_last = invert_transform(c.poses[key]) @ c.poses[last]
@@ -358,8 +364,7 @@ def relocalise_by_rotation(fid: int, c: Chain, odf: dict, cfg: AnnotateConfig
             T, _, _, _ = odometry(src, dst, T_key_last @ R, cfg, with_information=False)
             if T is None:
                 continue
-            _, agree = depth_agreement(src.depth_m, K_src, dst.depth_m, dst.K.numpy(), T,
-                                       cfg.relocalise_depth_tolerance_m)
+            agree = depth_agreement_of(src, dst, T, cfg)
             if (agree >= cfg.relocalise_min_agreement and (best is None or agree > best[1])
                     and keypoints_allow(motion, src, dst, T, cfg)):
                 best = (T, agree)
@@ -390,8 +395,7 @@ def odometry_chain(ids: Sequence[int], odf: dict, cfg: AnnotateConfig, pool: Thr
             init = np.linalg.matrix_power(invert_transform(c.velocity), steps)
             T, fit, reason = checked_odometry(odf[fid], odf[prev], init, cfg, predicted=c.moving)
             if T is not None and steps > 1 and odf[fid].keypoints is None:  # across lost frames, unchecked so far
-                _, agree = depth_agreement(odf[fid].depth_m, odf[fid].K.numpy(), odf[prev].depth_m,
-                                           odf[prev].K.numpy(), T, cfg.relocalise_depth_tolerance_m)
+                agree = depth_agreement_of(odf[fid], odf[prev], T, cfg)
                 if agree < cfg.relocalise_min_agreement:
                     T, reason = None, f"disagrees with the depth of frame {prev} ({agree:.2f} agrees)"
             if T is not None:
