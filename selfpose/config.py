@@ -296,6 +296,9 @@ class AnnotateConfig(Strict):
         30, ge=2, description="frames apart in capture order (frame-id steps, lost frames counted) for a loop-closure edge")
     loop_closure_max_distance_m: float = Field(0.5, gt=0)
     loop_closure_max_angle_deg: float = Field(30.0, gt=0)
+    loop_closure_min_agreement: float = Field(
+        0.75, ge=0, le=1, description="a loop closure counts when at least this share of its later frame's depth "
+        "agrees with the earlier frame's (within relocalise_depth_tolerance_m), as a relocalisation must")
     slam_method: Literal["odometry", "model"] = Field(
         "odometry", description="SLAM camera poses: 'odometry' (frame-to-frame odometry chain, loop closures, pose "
         "graph) or 'model' (frame-to-model tracking against a TSDF model, constant-velocity prior, relocalisation; "

@@ -146,3 +146,27 @@ def test_loop_closures_are_sought_across_lost_frames(monkeypatch):
     for k in (10, 11, 12):
         dt, dr = _errors(invert_transform(track.T_world_cam[0]) @ track.T_world_cam[k], invert_transform(cams[0]) @ cams[k])
         assert dt < 0.02 and dr < 1.0, (k, dt, dr)
+
+
+def test_a_loop_closure_whose_depth_disagrees_is_not_kept(monkeypatch):
+    """A loop closure where odometry settled on a wrong motion (here: its result moved 12 cm along the view)
+    is dropped by the depth check; the same closure at the right motion is kept."""
+    T0, T1 = camera(0.0), camera(10.0, x=0.08)
+    odf = slam.prepare_odometry_frames([render_room(T0, 0), render_room(T1, 1)], DEPTH_ONLY)
+    truth = invert_transform(T0) @ T1
+    with open3d_single_threaded():
+        kept = slam.loop_closure(odf[1], odf[0], truth, DEPTH_ONLY)
+    assert kept is not None and _errors(kept[0], truth)[0] < 0.01
+    odometry = slam.odometry
+
+    def settles_off(src, dst, init, cfg, **kw):
+        T, fit, info, reason = odometry(src, dst, init, cfg, **kw)
+        wrong = T.copy()
+        wrong[:3, 3] += [0.0, 0.0, 0.12]
+        return wrong, fit, info, reason
+
+    monkeypatch.setattr(slam, "odometry", settles_off)
+    with open3d_single_threaded():
+        assert slam.loop_closure(odf[1], odf[0], truth, DEPTH_ONLY) is None
+        assert slam.loop_closure(odf[1], odf[0], truth,
+                                 DEPTH_ONLY.model_copy(update={"loop_closure_min_agreement": 0.0})) is not None

@@ -5,7 +5,8 @@ repeatable pyramid, :mod:`selfpose.annotate.rgbd_odometry`; hybrid intensity and
 default, point-to-plane needs depth only, so it also works where RGB and depth are not
 registered), loop-closure edges between keyframes that the odometry places close together
 (and at least ``loop_closure_min_gap`` frames apart in capture order, so a piece relocalised
-after lost frames is tied to the frames before the gap), pose-graph optimisation (Open3D,
+after lost frames is tied to the frames before the gap; kept where the later frame's depth
+agrees with the earlier one's, ``loop_closure_min_agreement``), pose-graph optimisation (Open3D,
 Levenberg-Marquardt with edge pruning), then rounds of frame-to-map refinement: every frame is registered (point-to-plane ICP) to a voxelised map
 fused from all frames at their current poses. Device poses get the same refinement (it removes their drift).
 
@@ -480,15 +481,31 @@ def _slam_track(frames: Sequence[Frame], cfg: AnnotateConfig, pool: ThreadPoolEx
             ang = np.rad2deg(rotation_angle(np.eye(3), T_ab[:3, :3]))
             if np.linalg.norm(T_ab[:3, 3]) > cfg.loop_closure_max_distance_m or ang > cfg.loop_closure_max_angle_deg:
                 continue
-            T, fit, info, _ = odometry(odf[b], odf[a], T_ab, cfg)
-            motion = keypoint_motion(odf[b], odf[a], cfg) if T is not None else None
-            if T is not None and (motion is None
-                                  or feature_agreement(motion, T) >= cfg.odometry_feature_min_agreement):
-                edges.append((b, a, T, info, True))
+            closure = loop_closure(odf[b], odf[a], T_ab, cfg)
+            if closure is not None:
+                edges.append((b, a, *closure, True))
     edges = [(a, b, T, info.result() if isinstance(info, Future) else info, unc) for a, b, T, info, unc in edges]
     if any(e[4] for e in edges):
         poses = optimise_pose_graph(tracked, poses, edges)
     return CameraTrack(poses, fitness, lost, "slam")
+
+
+def loop_closure(src: OdoFrame, dst: OdoFrame, T_dst_src: NDArray[np.float64], cfg: AnnotateConfig
+                 ) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+    """A loop-closure edge of keyframe ``src`` into the earlier keyframe ``dst``: odometry
+    from the chain's ``T_dst_src``, kept when the frames' matched keypoints agree with it
+    (at least ``cfg.odometry_feature_min_agreement`` of their motion's matches) and at least
+    ``cfg.loop_closure_min_agreement`` of ``src``'s depth landing on ``dst``'s agrees with it
+    (:func:`depth_agreement_of`). Returns (T_dst_src (4, 4), information (6, 6)) or None."""
+    T, _, info, _ = odometry(src, dst, T_dst_src, cfg)
+    if T is None:
+        return None
+    motion = keypoint_motion(src, dst, cfg)
+    if motion is not None and feature_agreement(motion, T) < cfg.odometry_feature_min_agreement:
+        return None
+    if depth_agreement_of(src, dst, T, cfg) < cfg.loop_closure_min_agreement:
+        return None
+    return T, info
 
 
 def odometry_chain_from(a: Chain, ids: Sequence[int], odf: dict, cfg: AnnotateConfig,
