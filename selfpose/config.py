@@ -834,7 +834,8 @@ class RoundConfig(Strict):
         0, ge=0, description="plain-ADD epochs before the confidence term when fine-tuning (the champion's "
         "confidence head is trained already)")
     finetune_detector: bool = Field(
-        False, description="also fine-tune the detector on the pseudo-labels (off: the champion's detector is kept)")
+        True, description="also fine-tune the detector on the pseudo-labels, from the champion's (off: the "
+        "champion's detector is kept, and the fine-tuned pose model crops from its boxes)")
     finetune_replay_share: float = Field(
         0.0, ge=0, lt=1, description="share of the fine-tuning frames drawn (seeded) from the simulated training "
         "set the champion was trained on (WORKDIR/dataset's sim_* scenes, simulated again if absent), so that "
