@@ -69,7 +69,7 @@ def test_two_rounds_at_once_on_one_store(world, tmp_path):
     assert sorted(new) == sorted(out.name for out in outs.values()), sorted(new)  # one per round, none lost
     for st, out in outs.items():
         v, s = new[out.name], summaries[st]
-        assert [r["version"] for r in s["registered"]] == [int(v.version)]
+        assert [r["version"] for r in s["registered"] if r["name"] == name] == [int(v.version)]
         assert_version_complete(v, out / "finetune" / "pose.pt")
         assert v.tags["promotion"] == ("promoted" if s["decision"]["promote"] else "refused")
         assert v.tags["promotion_reason"] == s["decision"]["reason"]

@@ -95,7 +95,8 @@ def test_kill_in_annotation_then_resume(world, tmp_path):
     states = prefect_task_states(s["prefect_flow_run_id"])
     assert all(states[t] == ["Cached"] for t in ANNOTATION_TASKS[:5]), states
     assert states["annotate-7-labels"] == ["Completed"], states
-    assert states["train"] == ["Completed"] and states["register-model"] == ["Completed"], states
+    # the pose model and the fine-tuned detector (round.finetune_detector) each registered once
+    assert states["train"] == ["Completed"] and set(states["register-model"]) == {"Completed"}, states
     parents = round_parent_runs(out.name)
     assert len(parents) == 2  # the killed attempt and the resume are both recorded
     assert child_runs(s["mlflow_parent_run_id"])["annotate stage1"].data.tags["selfpose.cached"] == "false"
@@ -110,14 +111,14 @@ def _epoch_history(checkpoint: Path) -> list[str]:
 
 
 def test_kill_in_finetune_then_resume(world, tmp_path):
-    """Killed once fine-tuning has written a checkpoint: the resume reuses annotation,
+    """Killed once fine-tuning has written a pose checkpoint: the resume reuses annotation,
     split and the first evaluation, and fine-tuning continues from its checkpoint."""
     out = tmp_path / "round-finetune"
     cfg = write_config(tmp_path / "tiny.yaml", world["root"] / "work", split_seed=1)
     cmd = _round(world, out, cfg)
     before_versions, before_champ = _registry_state(world)
     ft = out / "finetune"
-    assert run_until(cmd, child_env(), lambda: ft.is_dir() and any(ft.rglob("*.pt")),
+    assert run_until(cmd, child_env(), lambda: (ft / "pose.last.pt").is_file(),
                      log=tmp_path / "killed.log"), "the round ended before fine-tuning wrote a checkpoint"
     assert_nothing_partial(out)
     assert not (out / "summary.json").exists()
