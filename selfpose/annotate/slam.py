@@ -6,9 +6,10 @@ default, point-to-plane needs depth only, so it also works where RGB and depth a
 registered), loop-closure edges between keyframes that the odometry places close together
 (and at least ``loop_closure_min_gap`` frames apart in capture order, so a piece relocalised
 after lost frames is tied to the frames before the gap; kept where the later frame's depth
-agrees with the earlier one's, ``loop_closure_min_agreement``), pose-graph optimisation (Open3D,
-Levenberg-Marquardt with edge pruning), then rounds of frame-to-map refinement: every frame is registered (point-to-plane ICP) to a voxelised map
-fused from all frames at their current poses. Device poses get the same refinement (it removes their drift).
+agrees with the earlier one's, ``loop_closure_min_agreement``), pose-graph optimisation
+(Open3D, Levenberg-Marquardt with edge pruning), then rounds of frame-to-map refinement:
+every frame is registered (point-to-plane ICP) to a voxelised map fused from all frames at
+their current poses. Device poses get the same refinement (it removes their drift).
 
 Each odometry step starts from a constant-velocity prediction and is checked against the
 two frames' matched ORB keypoints (:mod:`selfpose.annotate.features`): a result that the
@@ -497,7 +498,7 @@ def loop_closure(src: OdoFrame, dst: OdoFrame, T_dst_src: NDArray[np.float64], c
     (at least ``cfg.odometry_feature_min_agreement`` of their motion's matches) and at least
     ``cfg.loop_closure_min_agreement`` of ``src``'s depth landing on ``dst``'s agrees with it
     (:func:`depth_agreement_of`). Returns (T_dst_src (4, 4), information (6, 6)) or None."""
-    T, _, info, _ = odometry(src, dst, T_dst_src, cfg)
+    T, _, _, _ = odometry(src, dst, T_dst_src, cfg, with_information=False)
     if T is None:
         return None
     motion = keypoint_motion(src, dst, cfg)
@@ -505,7 +506,7 @@ def loop_closure(src: OdoFrame, dst: OdoFrame, T_dst_src: NDArray[np.float64], c
         return None
     if depth_agreement_of(src, dst, T, cfg) < cfg.loop_closure_min_agreement:
         return None
-    return T, info
+    return T, odometry_information(src, dst, T, cfg)  # only for the closures kept
 
 
 def odometry_chain_from(a: Chain, ids: Sequence[int], odf: dict, cfg: AnnotateConfig,
