@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from selfpose.config import DetectorConfig, named_config
+from selfpose.errors import InputError
 from selfpose.metrics import box_iou
 from selfpose.pose.checkpoint import detector_from_checkpoint, load_checkpoint
 from selfpose.pose.data import build_detection_items
@@ -73,3 +74,47 @@ def test_detector_finds_a_small_object_about_20_px_across(tmp_path):
     assert det.cfg.input_scale == cfg.input_scale  # inference resizes as training did
     m = evaluate_detector(det, te)
     assert m["ap50"] >= 0.9, m
+
+
+def test_prepare_images_pads_images_of_two_sizes_into_one_batch():
+    from selfpose.pose.detector import prepare_images
+
+    a = np.full((112, 128, 3), 255, np.uint8)
+    b = np.full((90, 150, 3), 255, np.uint8)
+    t = prepare_images([a, b])
+    assert t.shape == (2, 3, 112, 160)  # the larger height and width, rounded up to 16
+    assert float(t[0, :, :112, :128].min()) == 1.0 and float(t[0, :, :, 128:].max()) == 0.0
+    assert float(t[1, :, :90, :150].min()) == 1.0 and float(t[1, :, 90:].max()) == 0.0
+
+
+def test_detector_trains_on_frames_of_two_sensors(tmp_path):
+    big, _ = render_toy_frames(8, seed=21, width=128, height=112)
+    small, _ = render_toy_frames(8, seed=22, width=96, height=80)
+    cfg = DetectorConfig(input_scale=1.0, widths=(8, 16, 24, 32), epochs=1, batch_size=16, lr=5e-3)
+    items = build_detection_items(big + small, [1], 1.0)
+    det = detector_from_checkpoint(load_checkpoint(
+        train_detector(items, items, [1], cfg, named_config("tiny").pose.train, tmp_path / "det.pt"),
+        "selfpose-detector-v1"))
+    assert all(np.isfinite(p.detach().numpy()).all() for p in det.parameters())
+
+
+def test_fine_tuning_starts_from_the_champion_detector_and_keeps_its_input_scale(tmp_path):
+    train, _ = render_toy_frames(16, seed=21, width=128, height=112)
+    tcfg = named_config("tiny").pose.train
+    champ_cfg = DetectorConfig(input_scale=0.75, widths=(8, 16, 24, 32), epochs=2, batch_size=8, lr=5e-3)
+    champ_path = train_detector(build_detection_items(train, [1], 0.75), [], [1], champ_cfg, tcfg, tmp_path / "c.pt")
+    champ = load_checkpoint(champ_path, "selfpose-detector-v1")
+    # zero epochs: the fine-tuned detector is the champion, not a fresh net, at the champion's scale
+    ft_cfg = DetectorConfig(input_scale=0.5, widths=(8, 16, 24, 32), epochs=0, batch_size=8, lr=1e-3)
+    items = build_detection_items(train, [1], 0.75)
+    ft = load_checkpoint(train_detector(items, [], [1], ft_cfg, tcfg, tmp_path / "f0.pt", init_checkpoint=champ_path),
+                         "selfpose-detector-v1")
+    assert ft["config"]["input_scale"] == 0.75 and ft["config"]["lr"] == 1e-3
+    assert all(torch.equal(ft["state_dict"][k], v) for k, v in champ["state_dict"].items())
+    fresh = load_checkpoint(train_detector(items, [], [1], champ_cfg.model_copy(update={"epochs": 0}), tcfg,
+                                           tmp_path / "s0.pt"), "selfpose-detector-v1")
+    assert not all(torch.equal(fresh["state_dict"][k], v) for k, v in champ["state_dict"].items())
+    # a detector of other objects is refused
+    with pytest.raises(InputError, match="objects"):
+        train_detector(build_detection_items(train, [1], 0.75), [], [2], ft_cfg, tcfg, tmp_path / "x.pt",
+                       init_checkpoint=champ_path)

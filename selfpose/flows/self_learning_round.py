@@ -111,13 +111,17 @@ def validate_round(params: dict[str, Any]) -> tuple[RoundParams, SelfposeConfig]
 
 
 def finetune_config(cfg: SelfposeConfig) -> SelfposeConfig:
-    """The config of the fine-tuning step: the round's epochs, learning rate and weight average."""
-    train = cfg.pose.train.model_copy(update={"epochs_predict": cfg.round.finetune_epochs_predict,
-                                              "epochs_refine": cfg.round.finetune_epochs_refine,
-                                              "lr": cfg.round.finetune_lr,
-                                              "ema_decay": cfg.round.finetune_ema_decay,
-                                              "confidence_warmup_epochs": cfg.round.finetune_confidence_warmup_epochs})
-    return cfg.model_copy(update={"pose": cfg.pose.model_copy(update={"train": train})})
+    """The config of the fine-tuning step: the round's epochs, learning rates and weight average
+    (pose model and detector)."""
+    rc = cfg.round
+    train = cfg.pose.train.model_copy(update={"epochs_predict": rc.finetune_epochs_predict,
+                                              "epochs_refine": rc.finetune_epochs_refine,
+                                              "lr": rc.finetune_lr,
+                                              "ema_decay": rc.finetune_ema_decay,
+                                              "confidence_warmup_epochs": rc.finetune_confidence_warmup_epochs})
+    detector = cfg.pose.detector.model_copy(update={"epochs": rc.finetune_detector_epochs,
+                                                    "lr": rc.finetune_detector_lr})
+    return cfg.model_copy(update={"pose": cfg.pose.model_copy(update={"train": train, "detector": detector})})
 
 
 @flow(name="self-learning-round", validate_parameters=False)

@@ -224,11 +224,16 @@ def decode_detections(
 
 
 def prepare_images(images: list[NDArray[np.uint8]]) -> Tensor:
-    """Stack (h, w, 3) uint8 images (same size) into (B, 3, H16, W16) float, zero-padded to multiples of 16."""
-    h, w = images[0].shape[:2]
-    H, W = -(-h // 16) * 16, -(-w // 16) * 16
+    """Stack (h, w, 3) uint8 images into (B, 3, H16, W16) float in [0, 1], each at the top
+    left, zero-padded to the largest height and width rounded up to multiples of 16 (images
+    of two sensors can share a batch; a box keeps its pixel coordinates)."""
+    if not images:
+        raise ValueError("prepare_images needs at least one image")
+    H = -(-max(im.shape[0] for im in images) // 16) * 16
+    W = -(-max(im.shape[1] for im in images) // 16) * 16
     t = torch.zeros(len(images), 3, H, W)
     for i, im in enumerate(images):
+        h, w = im.shape[:2]
         t[i, :, :h, :w] = torch.from_numpy(np.ascontiguousarray(im.transpose(2, 0, 1))).float() / 255.0
     return t
 

@@ -35,11 +35,13 @@ from torch.utils.data import DataLoader
 from selfpose.annotate.scale import diameter_length_m
 from selfpose.config import DetectorConfig, PoseModelConfig, TrainConfig
 from selfpose.errors import InputError
+from selfpose.io.files import file_digest
 from selfpose.io.models import ObjectModel
 from selfpose.pose.checkpoint import (
     DETECTOR_FORMAT,
     POSE_FORMAT,
     PoseSystem,
+    detector_from_checkpoint,
     load_checkpoint,
     save_checkpoint,
 )
@@ -404,8 +406,11 @@ def train_detector(
     callback: EpochCallback | None = None,
     data_hashes: dict[str, str] | None = None,
     resume: bool = True,
+    init_checkpoint: str | Path | None = None,
 ) -> Path:
-    """Train the detector (Adam, seeded; horizontal-flip and brightness augmentation).
+    """Train the detector (Adam, seeded; horizontal-flip and brightness augmentation), from
+    scratch or, with ``init_checkpoint``, fine-tuned from that detector's weights (its
+    architecture and input scale kept; ``dcfg``'s epochs, batch size and learning rate).
 
     Checkpoint: {format, config, obj_ids, state_dict, data_hashes, history}; ``.last.pt``
     after each epoch for resuming. Returns ``out_path``."""
@@ -416,20 +421,28 @@ def train_detector(
     last_path = out_path.with_suffix(".last.pt")
     torch.set_num_threads(tcfg.num_threads)
     seed_everything(tcfg.seed + 1)
-    det = Detector(dcfg, obj_ids)
+    init_digest = None
+    if init_checkpoint is None:
+        det = Detector(dcfg, obj_ids)
+    else:
+        ck0 = load_checkpoint(init_checkpoint, DETECTOR_FORMAT)
+        if list(ck0["obj_ids"]) != list(obj_ids):
+            raise InputError(init_checkpoint, f"detector is for objects {ck0['obj_ids']}, the data has {obj_ids}")
+        det = detector_from_checkpoint(ck0)
+        dcfg = det.cfg.model_copy(update={k: getattr(dcfg, k) for k in ("epochs", "batch_size", "lr")})
+        det.cfg = dcfg
+        init_digest = file_digest(init_checkpoint)
     opt = torch.optim.Adam(det.parameters(), lr=dcfg.lr)
     meta = {"format": DETECTOR_FORMAT, "config": dcfg.model_dump(mode="json"), "obj_ids": list(obj_ids),
-            "data_hashes": dict(data_hashes or {}), "seed": tcfg.seed}
+            "data_hashes": dict(data_hashes or {}), "seed": tcfg.seed, "init_digest": init_digest}
     history: list[dict[str, Any]] = []
     first = 0
     if resume and last_path.is_file():
         ck = load_checkpoint(last_path, DETECTOR_FORMAT)
-        if all(ck[k] == meta[k] for k in ("config", "obj_ids", "data_hashes", "seed")):
+        if all(ck.get(k) == meta[k] for k in ("config", "obj_ids", "data_hashes", "seed", "init_digest")):
             det.load_state_dict(ck["state_dict"])
             opt.load_state_dict(ck["optimizer"])
             history, first = ck["history"], ck["epoch"] + 1
-    shape = train_items[0].image.shape[:2]
-    shape16 = (-(-shape[0] // 16) * 16, -(-shape[1] // 16) * 16)
     for epoch in range(first, dcfg.epochs):
         t0 = time.perf_counter()
         rng = np.random.default_rng((tcfg.seed, epoch))
@@ -442,7 +455,7 @@ def train_detector(
             imgs = prepare_images([c.image for c in chunk])
             imgs = (imgs * torch.from_numpy(rng.uniform(0.7, 1.3, (len(chunk), 1, 1, 1))).float()).clamp(0, 1)
             loss = detector_loss(det(imgs), [torch.from_numpy(c.boxes) for c in chunk],
-                                 [torch.from_numpy(c.classes) for c in chunk], dcfg, shape16)
+                                 [torch.from_numpy(c.classes) for c in chunk], dcfg, tuple(imgs.shape[-2:]))
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -503,8 +516,11 @@ def train_from_dataset(
     resume: bool = True,
     replay_scenes: list[str] | None = None,
     replay_share: float = 0.0,
+    init_detector: str | Path | None = None,
 ) -> TrainResult:
     """Train the detector and the pose model (``baseline``: DenseFusion-style) on BOP scenes.
+    ``init_checkpoint`` / ``init_detector``: fine-tune from these pose / detector checkpoints
+    (a fine-tuned detector keeps the champion's input scale and architecture).
 
     cfg: a :class:`selfpose.config.SelfposeConfig` (its ``pose`` section is used).
     Validation: ``val_scenes`` if given, else a seeded ``val_fraction`` of the frames.
@@ -546,11 +562,12 @@ def train_from_dataset(
     history: dict[str, list[dict[str, Any]]] = {}
     det_path = None
     if detector:
-        dcfg = sized_detector_config(pc.detector, train_frames, obj_ids)
+        dcfg = (sized_detector_config(pc.detector, train_frames, obj_ids) if init_detector is None else
+                DetectorConfig.model_validate(load_checkpoint(init_detector, DETECTOR_FORMAT)["config"]))
         tr_d = build_detection_items(train_frames, obj_ids, dcfg.input_scale)
         va_d = build_detection_items(val_frames, obj_ids, dcfg.input_scale)
-        det_path = train_detector(tr_d, va_d, obj_ids, dcfg, pc.train, out_dir / "detector.pt",
-                                  callback, hashes, resume)
+        det_path = train_detector(tr_d, va_d, obj_ids, dcfg if init_detector is None else pc.detector, pc.train,
+                                  out_dir / "detector.pt", callback, hashes, resume, init_detector)
         history["detector"] = load_checkpoint(det_path, DETECTOR_FORMAT)["history"]
         del tr_d, va_d
     tr = build_crop_items(train_frames, pc.model, pc.train, pc.train.seed, train=True, obj_ids=obj_ids)
