@@ -23,7 +23,7 @@ pose:
   model: {crop_size: 96, max_points: 1000, baseline_points: 500, rgb_channels: 64, rgb_widths: [32, 64, 128], randla_dims: [16, 64, 128, 256], knn: 16, fusion_dims: [256, 128], refine_dims: [128, 512], loss_model_points: 500, refine_iterations: 2, pose_top_k: 1, recrop_points: null}
   train: {epochs_predict: 200, epochs_refine: 60, batch_size: 16, lr: 0.0001, refine_lr: 0.00005, crops_per_instance: 2, confidence_warmup_epochs: 10, num_threads: 16}
 # Rounds: the paper's fine-tuning from the last weights.
-round: {finetune_epochs_predict: 24, finetune_epochs_refine: 10, finetune_ema_decay: null}
+round: {finetune_epochs_predict: 24, finetune_epochs_refine: 10, finetune_ema_decay: null, finetune_crops_per_instance: 2}
 # Annotation at full quality.
 annotate: {camera_poses: slam, icp_model_points: 30000, refine_camera_poses: 0, fusion_voxel_m: 0.002}
 

@@ -12,8 +12,8 @@ pose:
   detector: {widths: [8, 16, 16, 32], epochs: 30, batch_size: 4}
   model: {crop_size: 32, max_points: 96, baseline_points: 64, rgb_channels: 8, rgb_widths: [8, 8, 16], randla_dims: [8, 16], knn: 8, fusion_dims: [32, 16], refine_dims: [16, 32], loss_model_points: 50, pose_top_k: 1, recrop_points: null}
   train: {epochs_predict: 12, epochs_refine: 2, batch_size: 4, lr: 0.001, refine_lr: 0.0005, confidence_warmup_epochs: 0, num_threads: 1}
-# Rounds: short fine-tuning (the shipped defaults train 48 + 20 epochs).
-round: {finetune_epochs_predict: 8, finetune_epochs_refine: 3, finetune_ema_decay: 0.98}
+# Rounds: short fine-tuning, one crop per label (the shipped defaults train 12 + 5 epochs of 4 crops per label).
+round: {finetune_epochs_predict: 8, finetune_epochs_refine: 3, finetune_ema_decay: 0.98, finetune_crops_per_instance: 1}
 # Annotation on tiny scenes.
 annotate: {camera_poses: slam, icp_model_points: 8000, refine_camera_poses: 0}
 

@@ -824,8 +824,12 @@ class RoundConfig(Strict):
         "labelled", description="what split_fractions share out: the frames the champion labelled (each block "
         "spans the frames nearest its labelled ones: selfpose.split.split_blocks_balanced; a capture that sees the "
         "object part of the time still gives every block its share) or all frames (split_blocks)")
-    finetune_epochs_predict: int = Field(48, ge=0, description="prediction-stage epochs when fine-tuning")
-    finetune_epochs_refine: int = Field(20, ge=0, description="refinement-stage epochs when fine-tuning")
+    finetune_epochs_predict: int = Field(12, ge=0, description="prediction-stage epochs when fine-tuning")
+    finetune_epochs_refine: int = Field(5, ge=0, description="refinement-stage epochs when fine-tuning")
+    finetune_crops_per_instance: int = Field(
+        4, gt=0, description="crops per pseudo-label per fine-tuning epoch, each with its own jittered box "
+        "(pose.train.box_jitter): a few labelled frames give the net several boxes of each view to learn from, "
+        "so that it does not learn the one crop it was shown")
     finetune_lr: float = Field(5e-4, gt=0)
     finetune_ema_decay: float | None = Field(
         0.98, gt=0, lt=1, description="fine-tuning ends each stage on a moving average of its weights "

@@ -292,6 +292,7 @@ def test_finetune_config_takes_the_rounds_epochs_lr_and_weight_average() -> None
                                                             rc.finetune_lr)
     assert ft.ema_decay == rc.finetune_ema_decay == 0.98 and cfg.pose.train.ema_decay is None
     assert ft.confidence_warmup_epochs == rc.finetune_confidence_warmup_epochs
+    assert ft.crops_per_instance == rc.finetune_crops_per_instance == 4 and cfg.pose.train.crops_per_instance == 1
     det = finetune_config(cfg).pose.detector
     assert (det.epochs, det.lr) == (rc.finetune_detector_epochs, rc.finetune_detector_lr)
     assert det.lr != cfg.pose.detector.lr and det.widths == cfg.pose.detector.widths

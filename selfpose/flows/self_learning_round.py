@@ -111,14 +111,15 @@ def validate_round(params: dict[str, Any]) -> tuple[RoundParams, SelfposeConfig]
 
 
 def finetune_config(cfg: SelfposeConfig) -> SelfposeConfig:
-    """The config of the fine-tuning step: the round's epochs, learning rates and weight average
-    (pose model and detector)."""
+    """The config of the fine-tuning step: the round's epochs, crops per label, learning rates and
+    weight average (pose model and detector)."""
     rc = cfg.round
     train = cfg.pose.train.model_copy(update={"epochs_predict": rc.finetune_epochs_predict,
                                               "epochs_refine": rc.finetune_epochs_refine,
                                               "lr": rc.finetune_lr,
                                               "ema_decay": rc.finetune_ema_decay,
-                                              "confidence_warmup_epochs": rc.finetune_confidence_warmup_epochs})
+                                              "confidence_warmup_epochs": rc.finetune_confidence_warmup_epochs,
+                                              "crops_per_instance": rc.finetune_crops_per_instance})
     detector = cfg.pose.detector.model_copy(update={"epochs": rc.finetune_detector_epochs,
                                                     "lr": rc.finetune_detector_lr})
     return cfg.model_copy(update={"pose": cfg.pose.model_copy(update={"train": train, "detector": detector})})
