@@ -362,3 +362,40 @@ def test_a_joint_refinement_that_breaks_a_landmark_is_retried_with_the_most_seen
     out = fusion.refine_jointly(state, inp, models, _Frames(), RCFG)
     assert calls == [(0, 1), (0,)] and out.n_obs == 0
     assert all(np.array_equal(out.cams[f], cams[f]) for f in cams) and out.rows == state.rows
+
+
+def test_turned_poses_are_half_turns_that_keep_the_centre_in_place():
+    rng = np.random.default_rng(1)
+    T = make_transform(axis_angle_to_matrix(rng.normal(size=3)), rng.normal(size=3))
+    c = np.array([0.05, -0.02, 0.1])
+    turned = icp.turned_poses(T, c)
+    assert len(turned) == 3
+    for k, U in enumerate(turned):
+        assert np.allclose(U[:3, :3] @ c + U[:3, 3], T[:3, :3] @ c + T[:3, 3])  # the centre stays
+        rel = T[:3, :3].T @ U[:3, :3]
+        assert np.isclose(np.trace(rel), -1.0)  # a half turn
+        assert np.allclose(rel[:, k], np.eye(3)[k])  # about the object's k-th axis
+
+
+def test_local_icp_starts_again_turned_round_where_the_initial_pose_fails(scene, models):
+    from selfpose.annotate.collect import frame_rows, load_frame
+
+    gt = bop.read_scene_gt(scene.scene_dir / "scene_gt.json")
+    st_ = scene.scene_dir.parent / "turned_store"
+    fr = collect.run_collect(scene.scene_dir, st_, CFG).ref("frames").path
+    row = next(r for r in frame_rows(fr) if int(r["frame_id"]) == 8)
+    f = load_frame(row, CFG, with_rgb=False)
+    T_gt = gt[8][0].T_cam_obj
+    mask = bop.read_mask(scene.scene_dir, 8, 0, visib=True)
+    m = models[1]
+    centre = 0.5 * (m.points.min(0) + m.points.max(0))
+    # the true pose turned round about the object's y axis: ICP from there ends at fitness 0.43
+    T_turned = icp.turned_poses(T_gt, centre)[1]
+    cfg = resolve_lengths(CFG, ROBOT_DIAMETER_M, ROBOT_RANGE_M, ROBOT_FOCAL_PX)
+    off = cfg.model_copy(update={"icp_turned_starts": False})
+    T_off, _, reason_off = icp.local_icp(f.depth, f.K, mask, m, T_turned, off)
+    T_on, _, reason_on = icp.local_icp(f.depth, f.K, mask, m, T_turned, cfg)
+    assert reason_off != "" and add(T_off, T_gt, m.eval_points) > 0.05
+    assert reason_on == "" and add(T_on, T_gt, m.eval_points) < 0.005
+    # the robot turned about its z axis fits the view at 0.72 and passes the gates 40 cm off: the
+    # turned starts run only where the initial pose fails, and multi-view consensus is left to stage 6
