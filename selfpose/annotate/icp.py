@@ -8,10 +8,8 @@ robust kernel (Open3D). The estimate is ``T_cam_obj = inv(T_obj_cam)``.
 
 Open3D rebuilds the target's KD-tree on every call, so the ICP target is a subset of the
 model samples (``icp_target_points``, exact normals); the fitness / RMSE gates are measured
-against all samples. Where ICP from the initial pose fails, it starts again from that pose
-turned half round about each object axis (``icp_turned_starts``, :func:`turned_poses`). Frames
-are processed on ``cfg.workers`` threads with single-threaded Open3D calls (deterministic, see
-:func:`~selfpose.annotate.registration.ordered_map`).
+against all samples. Frames are processed on ``cfg.workers`` threads with single-threaded
+Open3D calls (deterministic, see :func:`~selfpose.annotate.registration.ordered_map`).
 """
 
 from __future__ import annotations
@@ -34,12 +32,7 @@ from selfpose.annotate.registration import open3d_single_threaded, ordered_map
 from selfpose.annotate.scale import resolve_for_rows
 from selfpose.camera import backproject_depth
 from selfpose.config import AnnotateConfig
-from selfpose.geometry import (
-    invert_transform,
-    make_transform,
-    transform_from_list,
-    transform_to_list,
-)
+from selfpose.geometry import invert_transform, make_transform, transform_from_list, transform_to_list
 from selfpose.io.schemas import LOCAL_ICP, PREDICTIONS, SELECTION
 from selfpose.io.store import read_table, to_table, write_table
 
