@@ -260,11 +260,6 @@ class AnnotateConfig(Strict):
     icp_capture_m: float | None = Field(
         None, gt=0, description="local ICP's first scale matches at least this far (metres): the initial poses' "
         "translation error, which is the pose source's, not the object's (None: the derived thresholds)")
-    icp_turned_starts: bool = Field(
-        True, description="where local ICP from the initial pose fails, start it again from that pose turned "
-        "half a turn about each of the object's axes through its centre, and keep the start that passes the "
-        "gates with the best fitness: a network that has seen the object from one side only gives poses "
-        "turned round when it sees the other")
     icp_min_points: int = Field(60, ge=3, description="fewer segmented points: the view is rejected")
     icp_min_fitness: float = Field(0.5, ge=0, le=1, description="lower final fitness: ICP failed")
     icp_max_rmse: float | None = Field(

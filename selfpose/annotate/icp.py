@@ -32,7 +32,7 @@ from selfpose.annotate.registration import open3d_single_threaded, ordered_map
 from selfpose.annotate.scale import resolve_for_rows
 from selfpose.camera import backproject_depth
 from selfpose.config import AnnotateConfig
-from selfpose.geometry import invert_transform, make_transform, transform_from_list, transform_to_list
+from selfpose.geometry import invert_transform, transform_from_list, transform_to_list
 from selfpose.io.schemas import LOCAL_ICP, PREDICTIONS, SELECTION
 from selfpose.io.store import read_table, to_table, write_table
 
@@ -136,19 +136,6 @@ def facing_target(
     return pcd
 
 
-def turned_poses(T_cam_obj: NDArray[np.float64], centre: NDArray[np.float64]) -> list[NDArray[np.float64]]:
-    """``T_cam_obj`` (4, 4) turned half a turn about the object's x, y and z axes through
-    ``centre`` (3,), an object-frame point in metres (the model's box centre): three (4, 4)
-    poses that put the object's centre where ``T_cam_obj`` puts it."""
-    out = []
-    for axis in range(3):
-        R = -np.eye(3)
-        R[axis, axis] = 1.0  # a half turn about this axis
-        turn = make_transform(R, centre - R @ centre)
-        out.append(T_cam_obj @ turn)
-    return out
-
-
 def local_icp(
     depth: NDArray[np.float32],
     K: NDArray[np.float64],
@@ -171,19 +158,6 @@ def local_icp(
         return T_cam_obj_init, None, f"too few segmented depth points ({len(pts)} < {cfg.icp_min_points})"
     if target is None:
         target = icp_target(model, cfg.icp_target_points)
-    first = icp_from(pts, model, T_cam_obj_init, cfg, target)
-    if first[2] == "" or not cfg.icp_turned_starts:
-        return first
-    centre = 0.5 * (model.points.min(0) + model.points.max(0))
-    passed = [r for r in (icp_from(pts, model, T0, cfg, target) for T0 in turned_poses(T_cam_obj_init, centre))
-              if r[2] == ""]
-    return max(passed, key=lambda r: r[1].fitness) if passed else first
-
-
-def icp_from(pts: NDArray[np.float64], model: PreparedModel, T_cam_obj_init: NDArray[np.float64],
-             cfg: AnnotateConfig, target: o3d.geometry.PointCloud) -> tuple[NDArray[np.float64], IcpResult | None, str]:
-    """:func:`local_icp` of the view's points ``pts`` (N, 3), camera frame, metres, from one
-    initial pose (4, 4): (T_cam_obj, ICP result or None, reject reason or "")."""
     if cfg.icp_facing_min_cos is not None:
         target = facing_target(target, T_cam_obj_init, cfg.icp_facing_min_cos)
     res = multiscale_icp(pts, target, invert_transform(T_cam_obj_init), cfg.icp_thresholds_m,
