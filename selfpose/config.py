@@ -838,10 +838,15 @@ class RoundConfig(Strict):
         0, ge=0, description="plain-ADD epochs before the confidence term when fine-tuning (the champion's "
         "confidence head is trained already)")
     finetune_detector: bool = Field(
-        True, description="also fine-tune the detector on the pseudo-labels, from the champion's weights (off: the "
-        "champion's detector is kept, and the fine-tuned pose model crops from its boxes)")
-    finetune_detector_epochs: int = Field(20, ge=0, description="detector epochs when fine-tuning")
-    finetune_detector_lr: float = Field(1e-3, gt=0, description="detector learning rate when fine-tuning")
+        True, description="also train the detector on the pseudo-labels (off: the champion's detector is kept, and "
+        "the fine-tuned pose model crops from its boxes)")
+    finetune_detector_from: Literal["scratch", "champion"] = Field(
+        "scratch", description="the round's detector starts from new weights at pose.detector's learning rate, "
+        "specialised to the round's scenes, or from the champion's weights (its input scale kept) at "
+        "finetune_detector_lr, which still finds the object in views unlike the round's")
+    finetune_detector_epochs: int = Field(20, ge=0, description="detector epochs in the round")
+    finetune_detector_lr: float = Field(1e-3, gt=0, description="detector learning rate when starting from the "
+                                        "champion's weights")
     finetune_replay_share: float = Field(
         0.0, ge=0, lt=1, description="share of the fine-tuning frames drawn (seeded) from the simulated training "
         "set the champion was trained on (WORKDIR/dataset's sim_* scenes, simulated again if absent), so that "

@@ -131,14 +131,11 @@ def test_round_end_to_end(bootstrapped: dict, tiny_yaml: Path, tmp_path: Path) -
             assert json.loads(ev.read_text())["checkpoint"] == (
                 s["champion"]["pose_checkpoint"] if when == "before" else str(out / "finetune" / "pose.pt"))
     assert (s["auc_before"], s["auc_after"]) == (s["test_auc_before"], s["test_auc_after"])  # former names
-    # the detector is fine-tuned from the champion's weights, at the champion's input scale
-    from selfpose.io.files import file_digest
+    # the round's detector is trained from new weights (round.finetune_detector_from: scratch)
     from selfpose.pose.checkpoint import load_checkpoint
 
     ft_det = load_checkpoint(out / "finetune" / "detector.pt", "selfpose-detector-v1")
-    champ_det = load_checkpoint(s["champion"]["detector_checkpoint"], "selfpose-detector-v1")
-    assert ft_det["init_digest"] == file_digest(s["champion"]["detector_checkpoint"])
-    assert ft_det["config"]["input_scale"] == champ_det["config"]["input_scale"]
+    assert ft_det["init_digest"] is None and s["registered"][1]["name"] == det_name
     assert s["icp_auc_before"] is not None and s["icp_auc_after"] is not None  # depth-ICP scores beside
     saved = json.loads((out / "summary.json").read_text())
     assert saved["decision"] == s["decision"]
@@ -294,5 +291,8 @@ def test_finetune_config_takes_the_rounds_epochs_lr_and_weight_average() -> None
     assert ft.confidence_warmup_epochs == rc.finetune_confidence_warmup_epochs
     assert ft.crops_per_instance == rc.finetune_crops_per_instance == 4 and cfg.pose.train.crops_per_instance == 1
     det = finetune_config(cfg).pose.detector
-    assert (det.epochs, det.lr) == (rc.finetune_detector_epochs, rc.finetune_detector_lr)
-    assert det.lr != cfg.pose.detector.lr and det.widths == cfg.pose.detector.widths
+    assert rc.finetune_detector_from == "scratch"
+    assert (det.epochs, det.lr) == (rc.finetune_detector_epochs, cfg.pose.detector.lr)
+    champ = finetune_config(cfg.model_copy(update={"round": rc.model_copy(update={"finetune_detector_from": "champion"})}))
+    assert champ.pose.detector.lr == rc.finetune_detector_lr != cfg.pose.detector.lr
+    assert det.widths == cfg.pose.detector.widths

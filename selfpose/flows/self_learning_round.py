@@ -120,8 +120,9 @@ def finetune_config(cfg: SelfposeConfig) -> SelfposeConfig:
                                               "ema_decay": rc.finetune_ema_decay,
                                               "confidence_warmup_epochs": rc.finetune_confidence_warmup_epochs,
                                               "crops_per_instance": rc.finetune_crops_per_instance})
-    detector = cfg.pose.detector.model_copy(update={"epochs": rc.finetune_detector_epochs,
-                                                    "lr": rc.finetune_detector_lr})
+    detector = cfg.pose.detector.model_copy(update={
+        "epochs": rc.finetune_detector_epochs,
+        "lr": rc.finetune_detector_lr if rc.finetune_detector_from == "champion" else cfg.pose.detector.lr})
     return cfg.model_copy(update={"pose": cfg.pose.model_copy(update={"train": train, "detector": detector})})
 
 
@@ -214,6 +215,7 @@ def self_learning_round(scenes: list[str], models_dir: str, alias: str = "champi
     ft, cached = call_cached(train_task, cfg=ft_cfg, dataset_dir=ds, scenes=split["train_scenes"],
                              out_dir=str(round_dir / "finetune"), init_checkpoint=champ["pose_checkpoint"],
                              init_detector=champ.get("detector_checkpoint"),
+                             detector_from_init=rc.finetune_detector_from == "champion",
                              detector=rc.finetune_detector and champ.get("detector_checkpoint") is not None,
                              replay_scenes=replay or None, replay_share=rc.finetune_replay_share)
     log_run(run, params={"train": ft_cfg.pose.train.model_dump(mode="json"), "replay_share": rc.finetune_replay_share,

@@ -70,10 +70,13 @@ def synth_task(cfg: SelfposeConfig, dataset_dir: str, models_dir: str | None, tr
 def train_task(cfg: SelfposeConfig, dataset_dir: str, scenes: list[str], out_dir: str,
                init_checkpoint: str | None = None, init_detector: str | None = None, baseline: bool = False,
                detector: bool = True, val_scenes: list[str] | None = None,
-               replay_scenes: list[str] | None = None, replay_share: float = 0.0) -> dict:
-    """Train (or fine-tune from ``init_checkpoint`` and, with ``detector``, ``init_detector``)
-    the detector and the pose model (``replay_scenes`` / ``replay_share``: simulated frames mixed into the training frames,
-    selfpose.pose.train.train_from_dataset).
+               replay_scenes: list[str] | None = None, replay_share: float = 0.0,
+               detector_from_init: bool = False) -> dict:
+    """Train (or fine-tune from ``init_checkpoint``) the pose model and, with ``detector``, the
+    detector: from new weights, or from ``init_detector``'s with ``detector_from_init``; without
+    ``detector``, ``init_detector`` is the detector returned. ``replay_scenes`` /
+    ``replay_share``: simulated frames mixed into the training frames
+    (selfpose.pose.train.train_from_dataset).
 
     Resumable: an interrupted run continues from the checkpoints already in ``out_dir``.
     Returns the checkpoint paths, their digests, the per-epoch history and sizes."""
@@ -91,7 +94,7 @@ def train_task(cfg: SelfposeConfig, dataset_dir: str, scenes: list[str], out_dir
     res = train_from_dataset(dataset_dir, scenes, out_dir, cfg, baseline=baseline, detector=detector,
                              init_checkpoint=init_checkpoint, val_scenes=val_scenes, resume=True, callback=report,
                              replay_scenes=replay_scenes, replay_share=replay_share,
-                             init_detector=init_detector if detector else None)
+                             init_detector=init_detector if detector and detector_from_init else None)
     det = res.detector_checkpoint if res.detector_checkpoint is not None else init_detector
     return {
         "pose_checkpoint": str(res.pose_checkpoint),
