@@ -163,6 +163,11 @@ def test_round_end_to_end(bootstrapped: dict, tiny_yaml: Path, tmp_path: Path) -
     assert inputs and inputs[0].dataset.digest == s["label_versions"][0][:36]
     finetune = next(ch for ch in children if ch.data.tags["mlflow.runName"] == "fine-tune")
     assert len(c.get_metric_history(finetune.info.run_id, "posecnn.train_loss")) >= 2
+    # the fine-tune replays the champion's simulated scenes beside the pseudo-labels (round.finetune_replay_share)
+    ft_run = c.get_run(finetune.info.run_id).data
+    replayed = [sid for sid in yaml.safe_load(ft_run.params["replay_scenes"]) if sid.startswith("sim_")]
+    assert float(ft_run.params["replay_share"]) == 0.5 and replayed
+    assert ft_run.metrics["n_train_frames"] > s["split"]["n_train"]
 
     # A finished round re-run with nothing changed (the same starting champions): every heavy
     # step comes from the cache, the same label table is written, nothing new is registered.
