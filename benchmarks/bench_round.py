@@ -57,8 +57,8 @@ PAPER_TABLE1 = {"round 1": (87.30, 95.76), "round 2": (87.98, 95.75)}
 # which split each choice behind Table 1 was made on (docs/architecture.md §7)
 CHOICES = {
     "promotion (round.min_gain)": "validation block (each round, in this run)",
-    "crops per label, fine-tuning epochs, the round's detector start (round.finetune_crops_per_instance, "
-    "finetune_epochs_*, finetune_detector_from)": "composited stage 2's validation block at seed 0, outside this run "
+    "crops per label, fine-tuning epochs, replay share, the round's detector start (round.finetune_crops_per_instance, "
+    "finetune_epochs_*, finetune_replay_share, finetune_detector_from)": "composited stage 2's validation block at seed 0, outside this run "
     "(docs/experiments.md, 2026-12-24); at seed 1 those frames fall in the test block",
     "fine-tuning learning rate, weight average, re-crop points, pose_top_k, detector epochs": "the simulated stages' "
     "test thirds under the random split used before the block protocol (docs/experiments.md), outside this run",
