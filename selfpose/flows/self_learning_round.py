@@ -211,7 +211,7 @@ def self_learning_round(scenes: list[str], models_dir: str, alias: str = "champi
     if rc.finetune_replay_share > 0:  # the champion's simulated training set, as bootstrap made it
         sim_ds = Path(cfg.workdir).resolve() / "dataset"
         call(synth_task, cfg=cfg, dataset_dir=str(sim_ds), models_dir=str(p.models_dir), train=True, stages=False)
-        replay = call(replay_task, sim_dataset_dir=str(sim_ds), dataset_dir=ds)
+        replay = replay_task(sim_dataset_dir=str(sim_ds), dataset_dir=ds)  # links only: not cached
     ft, cached = call_cached(train_task, cfg=ft_cfg, dataset_dir=ds, scenes=split["train_scenes"],
                              out_dir=str(round_dir / "finetune"), init_checkpoint=champ["pose_checkpoint"],
                              init_detector=champ.get("detector_checkpoint"),
