@@ -848,10 +848,11 @@ class RoundConfig(Strict):
     finetune_detector_lr: float = Field(1e-3, gt=0, description="detector learning rate when starting from the "
                                         "champion's weights")
     finetune_replay_share: float = Field(
-        0.5, ge=0, lt=1, description="share of the fine-tuning frames drawn (seeded) from the simulated training "
-        "set the champion was trained on (WORKDIR/dataset's sim_* scenes, simulated again if absent), so that "
-        "views the captured train block lacks are still trained on and the model does not forget them; 0: the "
-        "pseudo-labels alone. Validation stays on the pseudo-labels")
+        0.5, ge=0, lt=1, description="share of the pose model's fine-tuning frames drawn (seeded) from the "
+        "simulated training set the champion was trained on (WORKDIR/dataset's sim_* scenes, simulated again if "
+        "absent), so that views the captured train block lacks are still trained on and the model does not "
+        "forget them; 0: the pseudo-labels alone. The detector trains on the pseudo-labels alone, and validation "
+        "stays on them")
     min_gain: float = Field(0.0, ge=0, description="promote only if the validation AUC rises by more than this")
     eval_max_frames: int | None = Field(None, gt=0, description="cap on validation and on test frames per scene "
                                         "(None: all)")

@@ -46,6 +46,10 @@ def test_fine_tuning_trains_on_the_replayed_frames_and_validates_without_them(tm
                                replay_scenes=["sim_0000"], replay_share=0.5)
     assert (plain.n_train_frames, plain.n_val_frames) == (4, 2)
     assert (mixed.n_train_frames, mixed.n_val_frames) == (8, 2)  # 4 pseudo-labelled + 4 replayed
+    with_det = train_from_dataset(ds, ["stage1"], tmp_path / "det", cfg, detector=True,
+                                  replay_scenes=["sim_0000"], replay_share=0.5)
+    assert (with_det.n_train_frames, with_det.n_detector_frames) == (8, 4)  # the detector: the scene's own frames
+    assert plain.n_detector_frames == 0
     with pytest.raises(ValueError, match="replay_share"):
         train_from_dataset(ds, ["stage1"], tmp_path / "bad", cfg, detector=False, replay_scenes=["sim_0000"],
                            replay_share=1.0)

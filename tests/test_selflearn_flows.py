@@ -167,7 +167,7 @@ def test_round_end_to_end(bootstrapped: dict, tiny_yaml: Path, tmp_path: Path) -
     ft_run = c.get_run(finetune.info.run_id).data
     replayed = [sid for sid in yaml.safe_load(ft_run.params["replay_scenes"]) if sid.startswith("sim_")]
     assert float(ft_run.params["replay_share"]) == 0.5 and replayed
-    assert ft_run.metrics["n_train_frames"] > s["split"]["n_train"]
+    assert ft_run.metrics["n_train_frames"] > s["split"]["n_train"] >= ft_run.metrics["n_detector_frames"] > 0
 
     # A finished round re-run with nothing changed (the same starting champions): every heavy
     # step comes from the cache, the same label table is written, nothing new is registered.

@@ -220,7 +220,8 @@ def self_learning_round(scenes: list[str], models_dir: str, alias: str = "champi
                              replay_scenes=replay or None, replay_share=rc.finetune_replay_share)
     log_run(run, params={"train": ft_cfg.pose.train.model_dump(mode="json"), "replay_share": rc.finetune_replay_share,
                          "replay_scenes": replay},
-            metrics={"n_train_frames": ft["n_train_frames"], "seconds": ft["seconds"]},
+            metrics={"n_train_frames": ft["n_train_frames"], "n_detector_frames": ft["n_detector_frames"],
+                     "seconds": ft["seconds"]},
             history=ft["history"], step_artifacts=[ft["loss_curve"]], cached=cached)
 
     after = evaluate("after", ft["pose_checkpoint"], ft["detector_checkpoint"])

@@ -480,9 +480,10 @@ class TrainResult:
     pose_checkpoint: Path
     detector_checkpoint: Path | None
     history: dict[str, list[dict[str, Any]]]
-    n_train_frames: int
+    n_train_frames: int  # the pose model's, replayed frames included
     n_val_frames: int
     seconds: float
+    n_detector_frames: int = 0  # the detector's training frames (the scenes' own; 0: no detector trained)
 
 
 def replay_frames(pool: list, n_train: int, share: float, seed: int) -> list:
@@ -526,8 +527,8 @@ def train_from_dataset(
     Validation: ``val_scenes`` if given, else a seeded ``val_fraction`` of the frames.
     Replay: with ``replay_scenes`` (scenes of the same dataset) and ``replay_share`` in
     [0, 1), frames drawn from those scenes (seeded, without repeats while they last) are
-    added to the training frames so that they make ``replay_share`` of them; validation
-    never includes them.
+    added to the pose model's training frames so that they make ``replay_share`` of them;
+    the detector trains on ``scenes``' own frames, and validation never includes replayed ones.
     Writes ``out_dir/pose.pt``, ``out_dir/detector.pt`` (if ``detector``), ``history.json``
     and ``loss_curve.png``."""
     from selfpose.io.files import atomic_write_json
@@ -552,6 +553,7 @@ def train_from_dataset(
         train_frames, val_frames = hold_out_frames(frames, pc.train.val_fraction, pc.train.seed)
     if not 0.0 <= replay_share < 1.0:
         raise ValueError(f"replay_share must be in [0, 1), got {replay_share}")
+    own_frames = train_frames  # the detector's: the boxes the pose model crops from are found in these scenes
     if replay_scenes and replay_share > 0:
         pool = list(read_bop_frames(dataset_dir, replay_scenes, pc.train.max_train_frames))
         train_frames = train_frames + replay_frames(pool, len(train_frames), replay_share, pc.train.seed)
@@ -562,9 +564,9 @@ def train_from_dataset(
     history: dict[str, list[dict[str, Any]]] = {}
     det_path = None
     if detector:
-        dcfg = (sized_detector_config(pc.detector, train_frames, obj_ids) if init_detector is None else
+        dcfg = (sized_detector_config(pc.detector, own_frames, obj_ids) if init_detector is None else
                 DetectorConfig.model_validate(load_checkpoint(init_detector, DETECTOR_FORMAT)["config"]))
-        tr_d = build_detection_items(train_frames, obj_ids, dcfg.input_scale)
+        tr_d = build_detection_items(own_frames, obj_ids, dcfg.input_scale)
         va_d = build_detection_items(val_frames, obj_ids, dcfg.input_scale)
         det_path = train_detector(tr_d, va_d, obj_ids, dcfg if init_detector is None else pc.detector, pc.train,
                                   out_dir / "detector.pt", callback, hashes, resume, init_detector)
@@ -572,12 +574,12 @@ def train_from_dataset(
         del tr_d, va_d
     tr = build_crop_items(train_frames, pc.model, pc.train, pc.train.seed, train=True, obj_ids=obj_ids)
     va = build_crop_items(val_frames, pc.model, pc.train, pc.train.seed + 1, train=False, obj_ids=obj_ids)
-    n_tr, n_va = len(train_frames), len(val_frames)
-    del frames, train_frames, val_frames
+    n_tr, n_va, n_det = len(train_frames), len(val_frames), len(own_frames) if detector else 0
+    del frames, train_frames, val_frames, own_frames
     pose_path = train_pose(tr, va, models, pc.model, pc.train, out_dir / "pose.pt", baseline, callback,
                            hashes, resume, init_checkpoint)
     kind = "densefusion" if baseline else "posecnn"
     history[kind] = load_checkpoint(pose_path, POSE_FORMAT)["history"]
     atomic_write_json(out_dir / "history.json", history)
     plot_loss_curves(history, out_dir / "loss_curve.png")
-    return TrainResult(pose_path, det_path, history, n_tr, n_va, time.perf_counter() - t0)
+    return TrainResult(pose_path, det_path, history, n_tr, n_va, time.perf_counter() - t0, n_det)

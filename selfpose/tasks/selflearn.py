@@ -103,6 +103,7 @@ def train_task(cfg: SelfposeConfig, dataset_dir: str, scenes: list[str], out_dir
         "detector_digest": None if det is None else file_digest(det),
         "history": res.history,
         "n_train_frames": res.n_train_frames,
+        "n_detector_frames": res.n_detector_frames,
         "n_val_frames": res.n_val_frames,
         "seconds": res.seconds,
         "loss_curve": str(Path(out_dir) / "loss_curve.png"),
