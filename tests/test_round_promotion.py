@@ -92,8 +92,10 @@ def toy_round(prefect_server, mlflow_uri, tmp_path_factory: pytest.TempPathFacto
     cfg["workdir"] = str(work / "work")
     cfg["seed"] = SEED
     cfg["pose"]["train"].update(val_fraction=0.0)
+    # no replay: this champion was trained on toy views, not on a simulated set in the workdir
     cfg["round"] = {"experiment": EXPERIMENT, "finetune_epochs_predict": 30, "finetune_epochs_refine": 0,
-                    "finetune_lr": 3e-3, "finetune_ema_decay": 0.98, "min_gain": MIN_GAIN, "eval_depth_icp": False}
+                    "finetune_lr": 3e-3, "finetune_ema_decay": 0.98, "min_gain": MIN_GAIN, "eval_depth_icp": False,
+                    "finetune_replay_share": 0.0}
     cfg["annotate"]["camera_poses"] = "device"
     cfg_path = work / "round.yaml"
     cfg_path.write_text(yaml.safe_dump(cfg))
