@@ -68,3 +68,30 @@ def test_replay_task_links_the_simulated_scenes(tmp_path) -> None:
     assert replay_task.fn(str(tmp_path / "sim"), str(tmp_path / "round")) == ids  # again: links replaced
     with pytest.raises(InputError, match="no simulated training scenes"):
         replay_task.fn(str(tmp_path / "none"), str(tmp_path / "round"))
+
+
+def test_a_finished_fine_tune_is_not_resumed_for_another_replay_share(tmp_path) -> None:
+    """Resuming from ``out_dir`` reuses a finished model only if it trained on the same frames: the
+    detector (the scene's own frames) whatever the replay, the pose model only for the same share."""
+    import torch
+
+    def weights(path):
+        ck = torch.load(path, map_location="cpu", weights_only=False)
+        sds = [ck[k] for k in ("state_dict", "net", "refiner") if isinstance(ck.get(k), dict)]
+        return torch.cat([v.flatten().float() for sd in sds for v in sd.values()])
+
+    ds = tmp_path / "ds"
+    write_toy_dataset(ds, {"sim_0000": 6, "stage1": 6}, width=96, height=80)
+    cfg = named_config("tiny")
+    tc = cfg.pose.train.model_copy(update={"epochs_predict": 1, "epochs_refine": 0, "val_fraction": 1 / 3})
+    dc = cfg.pose.detector.model_copy(update={"epochs": 1})
+    cfg = cfg.model_copy(update={"pose": cfg.pose.model_copy(update={"train": tc, "detector": dc})})
+    out = tmp_path / "ft"
+    first = train_from_dataset(ds, ["stage1"], out, cfg, replay_scenes=["sim_0000"], replay_share=0.5)
+    det0, pose0 = weights(first.detector_checkpoint), weights(first.pose_checkpoint)
+    again = train_from_dataset(ds, ["stage1"], out, cfg, replay_scenes=["sim_0000"], replay_share=0.5)
+    assert torch.equal(weights(again.pose_checkpoint), pose0)  # the same frames: resumed as finished
+    other = train_from_dataset(ds, ["stage1"], out, cfg, replay_scenes=["sim_0000"], replay_share=0.25)
+    assert torch.equal(weights(other.detector_checkpoint), det0)  # its frames did not change
+    assert not torch.equal(weights(other.pose_checkpoint), pose0)  # trained again on the other share
+    assert other.n_train_frames < first.n_train_frames

@@ -557,7 +557,12 @@ def train_from_dataset(
     if replay_scenes and replay_share > 0:
         pool = list(read_bop_frames(dataset_dir, replay_scenes, pc.train.max_train_frames))
         train_frames = train_frames + replay_frames(pool, len(train_frames), replay_share, pc.train.seed)
-    hashes = dataset_digest(dataset_dir, list(scenes) + list(val_scenes or []) + list(replay_scenes or []))
+    # what each model trains on, for resuming from a checkpoint: the detector the scenes' own frames,
+    # the pose model those and the replayed frames (their scenes and share)
+    det_hashes = dataset_digest(dataset_dir, list(scenes) + list(val_scenes or []))
+    hashes = det_hashes
+    if replay_scenes and replay_share > 0:
+        hashes = det_hashes | dataset_digest(dataset_dir, replay_scenes) | {"replay_share": repr(float(replay_share))}
     obj_ids = sorted({i.obj_id for f in train_frames for i in f.instances if i.obj_id in models})
     if not obj_ids:
         raise InputError(Path(dataset_dir) / "scenes", f"no GT instances of known models in scenes {scenes}")
@@ -569,7 +574,7 @@ def train_from_dataset(
         tr_d = build_detection_items(own_frames, obj_ids, dcfg.input_scale)
         va_d = build_detection_items(val_frames, obj_ids, dcfg.input_scale)
         det_path = train_detector(tr_d, va_d, obj_ids, dcfg if init_detector is None else pc.detector, pc.train,
-                                  out_dir / "detector.pt", callback, hashes, resume, init_detector)
+                                  out_dir / "detector.pt", callback, det_hashes, resume, init_detector)
         history["detector"] = load_checkpoint(det_path, DETECTOR_FORMAT)["history"]
         del tr_d, va_d
     tr = build_crop_items(train_frames, pc.model, pc.train, pc.train.seed, train=True, obj_ids=obj_ids)
