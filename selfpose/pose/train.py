@@ -554,14 +554,12 @@ def train_from_dataset(
     if not 0.0 <= replay_share < 1.0:
         raise ValueError(f"replay_share must be in [0, 1), got {replay_share}")
     own_frames = train_frames  # the detector's: the boxes the pose model crops from are found in these scenes
+    # what each model trains on, for resuming from a checkpoint: the detector the scenes' own frames,
+    # the pose model those and the replayed frames (their scenes and share)
+    det_hashes = hashes = dataset_digest(dataset_dir, list(scenes) + list(val_scenes or []))
     if replay_scenes and replay_share > 0:
         pool = list(read_bop_frames(dataset_dir, replay_scenes, pc.train.max_train_frames))
         train_frames = train_frames + replay_frames(pool, len(train_frames), replay_share, pc.train.seed)
-    # what each model trains on, for resuming from a checkpoint: the detector the scenes' own frames,
-    # the pose model those and the replayed frames (their scenes and share)
-    det_hashes = dataset_digest(dataset_dir, list(scenes) + list(val_scenes or []))
-    hashes = det_hashes
-    if replay_scenes and replay_share > 0:
         hashes = det_hashes | dataset_digest(dataset_dir, replay_scenes) | {"replay_share": repr(float(replay_share))}
     obj_ids = sorted({i.obj_id for f in train_frames for i in f.instances if i.obj_id in models})
     if not obj_ids:
