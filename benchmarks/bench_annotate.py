@@ -19,7 +19,11 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.common import markdown, protocol_stages, write_results
-from selfpose.annotate.camera_track import read_reference_trajectory, track_accuracy
+from selfpose.annotate.camera_track import (
+    first_segment_only,
+    read_reference_trajectory,
+    track_accuracy,
+)
 from selfpose.annotate.collect import frame_rows, load_frame, run_collect
 from selfpose.annotate.pipeline import AnnotateInputs, run_annotation
 from selfpose.annotate.slam import estimate_camera_poses, frame_to_frame_track
@@ -93,8 +97,8 @@ def bench_kitchen(work: Path) -> list[dict]:
         ref = read_reference_trajectory(KITCHEN)
         for name in ("frame-to-frame odometry", "track-camera"):
             t0 = time.perf_counter()
-            tr = frame_to_frame_track(frames, cfg) if name.startswith("frame") else estimate_camera_poses(
-                frames, cfg, "slam")
+            tr = frame_to_frame_track(frames, cfg) if name.startswith("frame") else first_segment_only(
+                estimate_camera_poses(frames, cfg, "slam"))
             sec = time.perf_counter() - t0
             a = track_accuracy(tr.T_world_cam, ref)
             rec = {"sequence": "7scenes_kitchen_seq", "method": name, "odometry": method, "tracked": a["n_frames"],

@@ -31,7 +31,7 @@ import numpy as np
 import open3d as o3d
 
 from benchmarks.common import write_results
-from selfpose.annotate.camera_track import track_accuracy
+from selfpose.annotate.camera_track import first_segment_only, track_accuracy
 from selfpose.annotate.collect import Frame, clean_depth
 from selfpose.annotate.registration import open3d_single_threaded
 from selfpose.annotate.slam import CameraTrack, estimate_camera_poses, frame_to_frame_track
@@ -112,7 +112,7 @@ def methods(cfg: AnnotateConfig) -> dict[str, Callable[[list[Frame]], CameraTrac
     chain = cfg.model_copy(update={"slam_method": "odometry"})
     return {
         "ours: model": lambda fr: estimate_camera_poses(fr, model, "slam"),
-        "ours: odometry": lambda fr: estimate_camera_poses(fr, chain, "slam"),
+        "ours: odometry": lambda fr: first_segment_only(estimate_camera_poses(fr, chain, "slam")),  # as track-camera
         "open3d frame-to-frame odometry": lambda fr: frame_to_frame_track(fr, cfg),
         "open3d frame-to-model": lambda fr: open3d_frame_to_model(fr, cfg),
     }

@@ -342,6 +342,10 @@ class AnnotateConfig(Strict):
         "started from the last pose turned by every yaw and pitch within these half-ranges, degrees ((0, 0): off); on "
         "every relocalise_global_every-th failed frame in a row")
     relocalise_search_step_deg: float = Field(10.0, gt=0, description="grid step of that rotation search, degrees")
+    new_segment_after: int = Field(
+        3, ge=0, description="odometry chain: the this-many-th failed frame with depth in a row starts a new track "
+        "segment (its own world frame; the failed frames before it are placed backwards from it), which stage 6b ties "
+        "to the object; track-camera keeps the first segment only (0: never, the track waits for a relocalisation)")
     refine_camera_poses: int = Field(0, ge=0, description="rounds of frame-to-map ICP after the pose graph")
     map_voxel_m: float = Field(0.01, gt=0, description="voxel of the scene map used to refine camera poses")
     map_pixel_stride: int = Field(3, ge=1, description="depth pixels sampled per frame for the map")

@@ -47,7 +47,21 @@ def camera_track_from_table(path: str | Path) -> CameraTrack:
     poses = {int(r["frame_id"]): transform_from_list(r["T_world_cam"]) for r in rows if r["tracked"]}
     return CameraTrack(poses, {int(r["frame_id"]): r["fitness"] for r in rows},
                        {int(r["frame_id"]): r["reject_reason"] for r in rows if not r["tracked"]},
-                       rows[0]["source"] if rows else "slam")
+                       rows[0]["source"] if rows else "slam",
+                       {int(r["frame_id"]): int(r["segment"]) for r in rows if r["tracked"] and r.get("segment")})
+
+
+def first_segment_only(track: CameraTrack) -> CameraTrack:
+    """``track`` without the frames of its later segments (SLAM restarted after lost frames,
+    each in a world frame of its own that only an object ties back): those become lost, with
+    the reason. Camera tracking alone has nothing to tie them with."""
+    later = {f: s for f, s in track.segments.items() if s != 0 and f in track.T_world_cam}
+    if not later:
+        return track
+    lost = dict(track.lost) | {f: f"lost track: in track segment {s}, started after lost frames and tied to no "
+                                  "earlier frame" for f, s in later.items()}
+    return CameraTrack({f: T for f, T in track.T_world_cam.items() if f not in later}, dict(track.fitness), lost,
+                       track.source)
 
 
 def write_tracked_scene_camera(frames_path: str | Path, track: CameraTrack, out_dir: str | Path,

@@ -249,7 +249,9 @@ class FusionInputs:
     row. ``cams``: ``T_world_cam`` (4x4 float64, metres; camera frame -> world frame) of the
     tracked frames. ``local_icp``: converged local ICP rows of tracked frames (``T_cam_obj``
     as 16 row-major floats, metres). ``predictions``: frame_id, inst_id, obj_id, T_cam_obj,
-    confidence, mask_png of every prediction. ``device``: a tracked camera pose comes from the device."""
+    confidence, mask_png of every prediction. ``device``: a tracked camera pose comes from the device.
+    ``segments``: the SLAM track segment of each tracked frame (absent: 0; each segment has
+    its own world frame until :func:`tie_segments_to_object`)."""
 
     scene_id: str
     frames: Mapping[int, dict]
@@ -258,6 +260,7 @@ class FusionInputs:
     local_icp: Sequence[dict]
     predictions: Sequence[dict]
     device: bool
+    segments: Mapping[int, int] = field(default_factory=dict)
 
     @property
     def masks(self) -> dict[tuple[int, int], bytes]:
@@ -512,7 +515,8 @@ def refined_with_landmarks(state: FusionState, inp: FusionInputs,
     for k in range(cfg.graph_rounds):
         cams_refined, objs, obs = refine_with_objects(loaded, cams_refined, graph_in, cfg, wide=k == 0,
                                                       odometry_frames=od, motion_weight=motion_weight,
-                                                      motion_information_cache=infos, priors=priors)
+                                                      motion_information_cache=infos, priors=priors,
+                                                      segments=inp.segments)
         graph_in = [(i, m, objs[i]) for i, m, _ in graph_in]
     rows, fused = state.copy_rows(), dict(state.fused)
     for g in rows:
@@ -656,15 +660,62 @@ class FusionResult:
     n_frames: int
 
 
+def anchor_object(inp: FusionInputs, models: Mapping[int, PreparedModel]) -> int | None:
+    """The object with the most converged local ICP views (None without one)."""
+    n_views = Counter(int(r["obj_id"]) for r in inp.local_icp if int(r["obj_id"]) in models)
+    return max(sorted(n_views), key=n_views.__getitem__) if n_views else None
+
+
+def tie_segments_to_object(inp: FusionInputs, models: Mapping[int, PreparedModel],
+                           cfgs: Mapping[int, AnnotateConfig], cfg: AnnotateConfig) -> FusionInputs:
+    """``inp`` with every SLAM track segment in one world frame, tied by the object.
+
+    Each segment's converged local ICP views of the :func:`anchor_object` give its consensus
+    ``T_seg_obj`` (:func:`robust_pose`, that object's gates from ``cfgs``, default ``cfg``);
+    the segment with the most consensus views is the anchor, and every other segment's cameras
+    move by ``C = T_world_obj @ inv(T_seg_obj)`` (the consensus's symmetric equivalent nearest
+    the anchor's). A segment with fewer than ``min_instance_views`` consensus views cannot be
+    tied: its frames lose their camera pose (camera row not tracked, with the reason) and
+    their views. Unchanged with one segment."""
+    seg_of = {f: inp.segments.get(f, 0) for f in inp.cams}
+    oid = anchor_object(inp, models)
+    if len(set(seg_of.values())) < 2 or oid is None:
+        return inp
+    ocfg, syms = cfgs.get(oid, cfg), models[oid].symmetries
+    views = best_views(inp.local_icp, oid)
+    consensus: dict[int, tuple[NDArray[np.float64], int]] = {}
+    for seg in sorted(set(seg_of.values())):
+        Ts = [inp.cams[f] @ T for f, T in views if seg_of[f] == seg]
+        if Ts:
+            T, inl = robust_pose(Ts, ocfg.outlier_rotation_deg, ocfg.outlier_translation_m, syms)
+            consensus[seg] = (T, int(np.sum(inl)))
+    anchor = max(sorted(consensus), key=lambda k: consensus[k][1]) if consensus else None
+    cams, untied = dict(inp.cams), {}
+    for f, seg in seg_of.items():
+        n = consensus.get(seg, (None, 0))[1]
+        if seg == anchor:
+            continue
+        if anchor is not None and n >= ocfg.min_instance_views:
+            T_anchor = consensus[anchor][0]
+            cams[f] = T_anchor @ invert_transform(canonical_representative(consensus[seg][0], T_anchor, syms)) @ cams[f]
+        else:
+            del cams[f]
+            untied[f] = (f"lost track: track segment {seg} (restarted after lost frames) not tied to the object: "
+                         f"{n} consensus views (< {ocfg.min_instance_views})")
+    rows = [c | {"tracked": False, "T_world_cam": None, "reject_reason": untied[int(c["frame_id"])]}
+            if int(c["frame_id"]) in untied else c for c in inp.camera_rows]
+    return replace(inp, cams=cams, camera_rows=rows,
+                   local_icp=[r for r in inp.local_icp if int(r["frame_id"]) in cams])
+
+
 def anchored_to_object(inp: FusionInputs, models: Mapping[int, PreparedModel], cfgs: Mapping[int, AnnotateConfig],
                        cfg: AnnotateConfig) -> FusionInputs:
     """``inp`` with its tracked cameras re-anchored run by run onto the object with the most
     converged local ICP views (:mod:`selfpose.annotate.object_runs`; that object's lengths
     from ``cfgs``, default ``cfg``); unchanged when its runs agree or it has one run."""
-    n_views = Counter(int(r["obj_id"]) for r in inp.local_icp if int(r["obj_id"]) in models)
-    if not n_views:
+    oid = anchor_object(inp, models)
+    if oid is None:
         return inp
-    oid = max(sorted(n_views), key=n_views.__getitem__)
     ocfg, syms = cfgs.get(oid, cfg), models[oid].symmetries
     corr = anchor_corrections(
         best_views(inp.local_icp, oid), inp.cams, ocfg.object_run_gap, ocfg.min_instance_views,
@@ -684,6 +735,7 @@ def fuse_scene(inp: FusionInputs, models: Mapping[int, PreparedModel], cfg: Anno
     if cfgs:  # the joint steps use the lengths of the object with most predictions
         n_pred = Counter(int(p["obj_id"]) for p in inp.predictions if int(p["obj_id"]) in cfgs)
         cfg = cfgs[max(sorted(n_pred), key=n_pred.__getitem__)]
+    inp = tie_segments_to_object(inp, models, cfgs or {}, cfg)
     if cfg.anchor_object_runs:
         inp = anchored_to_object(inp, models, cfgs or {}, cfg)
     frames = FrameCache(inp.frames, cfg)
@@ -709,7 +761,8 @@ def read_fusion_inputs(frames_path: str | Path, predictions_path: str | Path, lo
     preds = read_table(predictions_path, PREDICTIONS).select(
         ["frame_id", "inst_id", "obj_id", "T_cam_obj", "confidence", "mask_png"]).to_pylist()
     return FusionInputs(next(iter(rows_f.values()))["scene_id"] if rows_f else "", rows_f, cam_rows, cams, loc,
-                        preds, any(c["tracked"] and c["source"].startswith("device") for c in cam_rows))
+                        preds, any(c["tracked"] and c["source"].startswith("device") for c in cam_rows),
+                        {int(c["frame_id"]): int(c["segment"]) for c in cam_rows if c["tracked"] and c.get("segment")})
 
 
 @open3d_single_threaded()

@@ -41,6 +41,7 @@ from selfpose.config import AnnotateConfig
 from selfpose.geometry import average_rotations, invert_transform, make_transform, transform_points
 
 reg = o3d.pipelines.registration
+SEGMENT_JOIN_WEIGHT = 1e-3  # share of a motion edge's information kept between two SLAM track segments
 
 
 @dataclass
@@ -111,6 +112,7 @@ def refine_with_objects(
     motion_weight: float = 1.0,
     motion_information_cache: dict | None = None,
     priors: Mapping[tuple[int, int], Sequence[NDArray[np.float64]]] | None = None,
+    segments: Mapping[int, int] | None = None,
 ) -> tuple[dict[int, NDArray[np.float64]], dict[int, NDArray[np.float64]], list[Observation]]:
     """Optimise cameras and objects jointly. ``objects``: (instance, model, T_world_obj).
     ``odometry_frames``: the frames prepared for odometry (:func:`~selfpose.annotate.slam.prepare_odometry_frames`), reused
@@ -118,7 +120,10 @@ def refine_with_objects(
     information (how far the track's relative motion is trusted). ``motion_information_cache``:
     a dict that keeps the motion edges' information matrices from the first call for the
     later rounds (the cameras move millimetres between rounds). ``priors`` {(frame_id, obj_id):
-    [T_cam_obj]}: the first round's rescue starts (see :func:`follow_drift`). Returns (cameras {frame_id: T_world_cam},
+    [T_cam_obj]}: the first round's rescue starts (see :func:`follow_drift`). ``segments`` {frame_id:
+    segment}: two consecutive frames of different SLAM track segments are tied by the object, not
+    by odometry, so their motion edge keeps only ``SEGMENT_JOIN_WEIGHT`` of its information (the
+    graph stays connected). Returns (cameras {frame_id: T_world_cam},
     objects {instance: T_world_obj}, the observations used)."""
     fr = [f for f in frames if f.frame_id in cams]
     for _, m, _ in objects:  # built before the worker threads share it
@@ -151,9 +156,10 @@ def refine_with_objects(
                                 range(len(pairs)), cfg.workers)
         if motion_information_cache is not None:
             motion_information_cache["infos"] = infos
+    seg = segments or {}
     for (a, b), T_ab, info in zip(pairs, rel, infos, strict=True):
-        pg.edges.append(reg.PoseGraphEdge(index[b.frame_id], index[a.frame_id], T_ab,
-                                          info * motion_weight, uncertain=False))
+        w = motion_weight if seg.get(a.frame_id, 0) == seg.get(b.frame_id, 0) else SEGMENT_JOIN_WEIGHT * motion_weight
+        pg.edges.append(reg.PoseGraphEdge(index[b.frame_id], index[a.frame_id], T_ab, info * w, uncertain=False))
     for o in obs:
         pg.edges.append(reg.PoseGraphEdge(obj_index[o.instance], index[o.frame_id], o.T_cam_obj, o.information,
                                           uncertain=True))

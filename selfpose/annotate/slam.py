@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import re
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -79,12 +79,20 @@ ODOMETRY_BLOCK_DEPTH_M = 0.07  # odometry's depth outlier distance: a block aver
 @dataclass
 class CameraTrack:
     """Camera poses of a sequence: ``T_world_cam`` {frame_id: (4, 4)} for tracked frames,
-    ``fitness`` {frame_id: float}, ``lost`` {frame_id: reason}, ``source`` (device|slam|identity)."""
+    ``fitness`` {frame_id: float}, ``lost`` {frame_id: reason}, ``source`` (device|slam|identity),
+    ``segments`` {frame_id: segment} of the tracked frames (absent: segment 0). The poses of
+    one segment share a world frame; a segment that SLAM started after lost frames
+    (``cfg.new_segment_after``) has its own, tied to no other segment's."""
 
     T_world_cam: dict[int, NDArray[np.float64]]
     fitness: dict[int, float]
     lost: dict[int, str]
     source: str
+    segments: dict[int, int] = field(default_factory=dict)
+
+    def segment_of(self, frame_id: int) -> int:
+        """The segment of tracked frame ``frame_id`` (0 unless SLAM started others)."""
+        return self.segments.get(frame_id, 0)
 
 
 @dataclass
@@ -227,6 +235,10 @@ class Chain:
     tracked: list[int]
     velocity: NDArray[np.float64]
     moving: bool = False  # the velocity was measured (not the identity of a chain's start)
+    segments: dict[int, int] = field(default_factory=dict)  # tracked frame -> segment (absent: 0)
+
+    def segment_of(self, frame_id: int) -> int:
+        return self.segments.get(frame_id, 0)
 
 
 def uses_keypoints(cfg: AnnotateConfig) -> bool:
@@ -385,11 +397,14 @@ def odometry_chain(ids: Sequence[int], odf: dict, cfg: AnnotateConfig, pool: Thr
     keyframes (``cfg.relocalise``): from matched keypoints (:func:`relocalise_in_chain`),
     then by depth alone (:func:`relocalise_by_rotation`) on the first failed frame with
     depth in a row and every ``cfg.relocalise_global_every``-th after it; then the frame is
-    lost (the next frame tries again)."""
+    lost (the next frame tries again). The ``cfg.new_segment_after``-th failed frame with
+    depth in a row starts a new segment instead (:func:`start_segment`). A frame placed
+    from another one joins that one's segment."""
     c = Chain({ids[0]: np.eye(4)}, {ids[0]: 1.0}, {}, [], [ids[0]], np.eye(4) if velocity is None else velocity,
               velocity is not None)
     index = {fid: k for k, fid in enumerate(ids)}
     failed = 0
+    pending: list[int] = []  # the failed frames with depth since the last placed one
     for k, fid in enumerate(ids[1:], start=1):
         reason = ""
         for prev in c.tracked[-1:-3:-1]:  # the last tracked frame, then the one before
@@ -401,32 +416,83 @@ def odometry_chain(ids: Sequence[int], odf: dict, cfg: AnnotateConfig, pool: Thr
                 if agree < cfg.relocalise_min_agreement:
                     T, reason = None, f"disagrees with the depth of frame {prev} ({agree:.2f} agrees)"
             if T is not None:
-                c.poses[fid] = c.poses[prev] @ T
-                c.fitness[fid] = fit
-                c.edges.append((fid, prev, T, pool.submit(odometry_information, odf[fid], odf[prev], T, cfg), False))
+                place_from(c, fid, prev, T, fit, odf, cfg, pool)
                 if steps == 1:
                     c.velocity, c.moving = invert_transform(T), True
-                c.tracked.append(fid)
-                failed = 0
+                failed, pending = 0, []
                 break
         else:
             placed = relocalise_in_chain(fid, c, odf, cfg) if cfg.relocalise else None
-            failed += float((odf[fid].depth_m > 0).mean()) >= cfg.min_valid_depth_fraction  # in a row, with depth
+            with_depth = float((odf[fid].depth_m > 0).mean()) >= cfg.min_valid_depth_fraction
+            failed += with_depth  # in a row, with depth
             if placed is None and cfg.relocalise and failed and (failed - 1) % cfg.relocalise_global_every == 0:
                 placed = relocalise_by_rotation(fid, c, odf, cfg)
-            if placed is None:
-                c.lost[fid] = f"lost track: {reason}"
-            else:
+            if placed is not None:
                 key, T, fit = placed
-                c.poses[fid] = c.poses[key] @ T
-                c.fitness[fid] = fit
-                c.edges.append((fid, key, T, pool.submit(odometry_information, odf[fid], odf[key], T, cfg), False))
+                place_from(c, fid, key, T, fit, odf, cfg, pool)
                 c.velocity, c.moving = np.eye(4), False  # no motion prior across the gap
-                c.tracked.append(fid)
-                failed = 0
+                failed, pending = 0, []
+            elif with_depth and cfg.new_segment_after and failed >= cfg.new_segment_after:
+                start_segment(c, fid, pending, odf, cfg, pool, index)
+                failed, pending = 0, []
+            else:
+                c.lost[fid] = f"lost track: {reason}"
+                if with_depth:
+                    pending.append(fid)
         if tick is not None:
             tick()
     return c
+
+
+def place_from(c: Chain, fid: int, ref: int, T_ref_cam: NDArray[np.float64], fit: float, odf: dict,
+               cfg: AnnotateConfig, pool: ThreadPoolExecutor) -> None:
+    """Frame ``fid`` placed in the chain at ``c.poses[ref] @ T_ref_cam``, in ``ref``'s segment,
+    with its odometry edge (information computed on ``pool``)."""
+    c.poses[fid] = c.poses[ref] @ T_ref_cam
+    c.fitness[fid] = fit
+    c.edges.append((fid, ref, T_ref_cam, pool.submit(odometry_information, odf[fid], odf[ref], T_ref_cam, cfg), False))
+    if c.segment_of(ref):
+        c.segments[fid] = c.segment_of(ref)
+    c.tracked.append(fid)
+
+
+def start_segment(c: Chain, fid: int, pending: Sequence[int], odf: dict, cfg: AnnotateConfig,
+                  pool: ThreadPoolExecutor, index: Mapping[int, int]) -> None:
+    """Frame ``fid``, which no step or relocalisation placed, starts a new segment of the
+    chain at the last tracked pose (a guess: the segment has its own world frame, which
+    stage 6b ties to the object, :func:`selfpose.annotate.fusion.tie_segments_to_object`),
+    fitness 1 (it defines the segment's frame), without a motion prior. The ``pending``
+    failed frames before it are then placed backwards from it (:func:`place_backwards`)."""
+    seg = max(c.segments.values(), default=0) + 1
+    c.poses[fid] = c.poses[c.tracked[-1]].copy()
+    c.fitness[fid] = 1.0
+    c.segments[fid] = seg
+    c.tracked.append(fid)
+    c.velocity, c.moving = np.eye(4), False
+    place_backwards(c, fid, pending, odf, cfg, pool, index)
+
+
+def place_backwards(c: Chain, fid: int, pending: Sequence[int], odf: dict, cfg: AnnotateConfig,
+                    pool: ThreadPoolExecutor, index: Mapping[int, int]) -> None:
+    """The ``pending`` failed frames just before the placed frame ``fid`` (capture order),
+    placed backwards from it: each by odometry into the frame after it (identity start,
+    checked as every step, and its depth must agree with that frame's as a relocalisation's,
+    ``cfg.relocalise_min_agreement``), until one fails or is not the frame right before.
+    Placed frames leave ``c.lost``; ``c.tracked`` stays in capture order (``index``: position
+    by frame id). Used where a segment starts only: after an ordinary step, frames placed
+    backwards across a jerk bent the track (docs/experiments.md, 2026-12-24 late)."""
+    nxt = fid
+    for p in reversed(list(pending)):
+        if index[nxt] - index[p] != 1:  # only the frames right before it, one step at a time
+            break
+        T, fit, _ = checked_odometry(odf[p], odf[nxt], np.eye(4), cfg)
+        if T is None or depth_agreement_of(odf[p], odf[nxt], T, cfg) < cfg.relocalise_min_agreement:
+            break
+        place_from(c, p, nxt, T, fit, odf, cfg, pool)
+        c.lost.pop(p, None)
+        nxt = p
+    if nxt != fid:
+        c.tracked.sort(key=index.__getitem__)
 
 
 def join_chains(a: Chain, b: Chain, odf: dict, cfg: AnnotateConfig, pool: ThreadPoolExecutor) -> Chain | None:
@@ -441,8 +507,20 @@ def join_chains(a: Chain, b: Chain, odf: dict, cfg: AnnotateConfig, pool: Thread
             edge = (first, prev, T, pool.submit(odometry_information, odf[first], odf[prev], T, cfg), False)
             return Chain(a.poses | {f: T_w_b @ P for f, P in b.poses.items()},
                          a.fitness | b.fitness | {first: fit}, a.lost | b.lost, a.edges + [edge] + b.edges,
-                         a.tracked + b.tracked, b.velocity, b.moving)
+                         a.tracked + b.tracked, b.velocity, b.moving, appended_segments(a, prev, b))
     return None
+
+
+def appended_segments(a: Chain, ref: int, b: Chain) -> dict[int, int]:
+    """The segments of chain ``b`` appended to ``a`` from a's frame ``ref``: b's first
+    segment continues ref's, its later ones are numbered after a's."""
+    top = max(a.segments.values(), default=0)
+    out = dict(a.segments)
+    for f in b.tracked:
+        seg = a.segment_of(ref) if b.segment_of(f) == 0 else top + b.segment_of(f)
+        if seg:
+            out[f] = seg
+    return out
 
 
 def _slam_track(frames: Sequence[Frame], cfg: AnnotateConfig, pool: ThreadPoolExecutor,
@@ -471,12 +549,12 @@ def _slam_track(frames: Sequence[Frame], cfg: AnnotateConfig, pool: ThreadPoolEx
     else:
         chain = odometry_chain(ids, odf, cfg, pool, tick)
     poses, fitness, lost, edges, tracked = chain.poses, chain.fitness, chain.lost, chain.edges, chain.tracked
-    # loop closures between keyframes the chain puts close together
+    # loop closures between keyframes the chain puts close together (in one segment's frame)
     keys = tracked[:: cfg.loop_closure_stride]
     unit = max(1, int(np.median(np.diff(ids)))) if len(ids) > 1 else 1  # the capture's frame-id step
     for a_i, a in enumerate(keys):
         for b in keys[a_i + 1:]:
-            if abs(b - a) / unit < cfg.loop_closure_min_gap:  # frames apart in capture order, lost ones too
+            if abs(b - a) / unit < cfg.loop_closure_min_gap or chain.segment_of(a) != chain.segment_of(b):
                 continue
             T_ab = invert_transform(poses[a]) @ poses[b]
             ang = np.rad2deg(rotation_angle(np.eye(3), T_ab[:3, :3]))
@@ -486,9 +564,12 @@ def _slam_track(frames: Sequence[Frame], cfg: AnnotateConfig, pool: ThreadPoolEx
             if closure is not None:
                 edges.append((b, a, *closure, True))
     edges = [(a, b, T, info.result() if isinstance(info, Future) else info, unc) for a, b, T, info, unc in edges]
-    if any(e[4] for e in edges):
-        poses = optimise_pose_graph(tracked, poses, edges)
-    return CameraTrack(poses, fitness, lost, "slam")
+    for seg in sorted(set(chain.segment_of(f) for f in tracked)):  # each segment's graph on its own
+        mine = [f for f in tracked if chain.segment_of(f) == seg]
+        seg_edges = [e for e in edges if chain.segment_of(e[0]) == seg]
+        if any(e[4] for e in seg_edges):
+            poses |= optimise_pose_graph(mine, poses, seg_edges)
+    return CameraTrack(poses, fitness, lost, "slam", dict(chain.segments))
 
 
 def loop_closure(src: OdoFrame, dst: OdoFrame, T_dst_src: NDArray[np.float64], cfg: AnnotateConfig
@@ -516,7 +597,7 @@ def odometry_chain_from(a: Chain, ids: Sequence[int], odf: dict, cfg: AnnotateCo
     T = a.poses[a.tracked[-1]]
     return Chain(a.poses | {f: T @ P for f, P in b.poses.items()}, a.fitness | {f: v for f, v in b.fitness.items()
                  if f != a.tracked[-1]}, a.lost | b.lost, a.edges + b.edges, a.tracked + b.tracked[1:], b.velocity,
-                 b.moving)
+                 b.moving, appended_segments(a, a.tracked[-1], b))
 
 
 def optimise_pose_graph(
@@ -558,21 +639,24 @@ def refine_track(frames: Sequence[Frame], track: CameraTrack, cfg: AnnotateConfi
     thr = cfg.map_icp_threshold_m
     pts = {f.frame_id: np.asarray(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(
         frame_points(f, cfg.map_pixel_stride))).voxel_down_sample(cfg.map_source_voxel_m).points) for f in frames}
-    ref_id = next(iter(poses))
-    for _ in range(cfg.refine_camera_poses):
-        world = build_map(frames, poses, cfg)
-        target = IndexedTarget.build(np.asarray(world.points), np.asarray(world.normals))
-        new = {}
-        for fid, T in poses.items():
-            new[fid], fitness[fid], _ = point_to_plane_icp(pts[fid], target, T, thr, cfg.map_icp_iterations)
-        # keep the world frame where it was: re-anchor on the first frame
-        anchor = poses[ref_id] @ invert_transform(new[ref_id])
-        poses = {fid: anchor @ T for fid, T in new.items()}
+    for seg in sorted(set(track.segment_of(f) for f in poses)):  # each segment against its own map
+        mine = {fid: T for fid, T in poses.items() if track.segment_of(fid) == seg}
+        ref_id = next(iter(mine))
+        for _ in range(cfg.refine_camera_poses if len(mine) > 1 else 0):
+            world = build_map(frames, mine, cfg)
+            target = IndexedTarget.build(np.asarray(world.points), np.asarray(world.normals))
+            new = {}
+            for fid, T in mine.items():
+                new[fid], fitness[fid], _ = point_to_plane_icp(pts[fid], target, T, thr, cfg.map_icp_iterations)
+            # keep the segment's frame where it was: re-anchor on its first frame
+            anchor = mine[ref_id] @ invert_transform(new[ref_id])
+            mine = {fid: anchor @ T for fid, T in new.items()}
+        poses |= mine
     for fid in list(poses):
         if fitness[fid] < cfg.odometry_min_fitness:
             lost[fid] = f"lost track: disagrees with the map (fitness {fitness[fid]:.2f})"
             del poses[fid]
-    return CameraTrack(poses, fitness, lost, track.source)
+    return CameraTrack(poses, fitness, lost, track.source, {f: s for f, s in track.segments.items() if f in poses})
 
 
 def device_track(frames: Sequence[Frame]) -> CameraTrack:
@@ -590,7 +674,8 @@ def track_to_rows(scene_id: str, frame_ids: Sequence[int], track: CameraTrack) -
         rows.append({"scene_id": scene_id, "frame_id": fid,
                      "T_world_cam": transform_to_list(T) if T is not None else None,
                      "source": track.source if len(frame_ids) > 1 else "identity", "tracked": T is not None,
-                     "fitness": float(track.fitness.get(fid, 0.0)), "reject_reason": track.lost.get(fid, "")})
+                     "fitness": float(track.fitness.get(fid, 0.0)), "reject_reason": track.lost.get(fid, ""),
+                     "segment": track.segment_of(fid) if T is not None else None})
     return rows
 
 

@@ -10,6 +10,7 @@ from prefect.artifacts import create_markdown_artifact
 
 from selfpose.annotate.camera_track import (
     camera_track_from_table,
+    first_segment_only,
     read_reference_trajectory,
     track_accuracy,
     write_tracked_scene_camera,
@@ -34,7 +35,7 @@ def track_camera_flow(scene_dir: str, out_dir: str, config_path: str | None = No
     r1 = StageRecord.from_json(STAGE_TASKS["collect"](scene_dir=str(Path(scene_dir).resolve()), store_root=st, cfg=cfg))
     r6 = StageRecord.from_json(STAGE_TASKS["camera_poses"](frames=r1.tables["frames"].to_json(), store_root=st,
                                                            cfg=cfg, source=source))
-    track = camera_track_from_table(r6.tables["camera_poses"].path)
+    track = first_segment_only(camera_track_from_table(r6.tables["camera_poses"].path))
     write_tracked_scene_camera(r1.tables["frames"].path, track, out_dir, cfg)
     ref = read_reference_trajectory(scene_dir)
     out = {"scene_id": Path(scene_dir).name, "source": source, "n_frames": r1.frames,

@@ -42,6 +42,7 @@ CAMERA_POSES = pa.schema(
         ("tracked", pa.bool_()),
         ("fitness", pa.float64()),
         ("reject_reason", pa.string()),
+        ("segment", pa.int32()),  # SLAM track segment (its own world frame until stage 6b ties it to the object)
     ]
 )
 
