@@ -22,7 +22,10 @@
 - Training throughput (samples/s) and pad-and-mask batches vs batch-1 gradient accumulation.
 
 ``python -m benchmarks.bench_pose [--dataset DIR] [--config FILE] [--max-frames N] [--epochs E R]
-[--segment-epochs S] [--config-stages]``.
+[--segment-epochs S] [--config-stages] [--train-sim]``. ``--train-sim``: the two compared models
+train on the simulated training scenes beside the stages' train blocks (stages composited into
+a real capture hold the object in a minority of their frames, too few to train from scratch),
+and the sim-only row is left out.
 Without ``--dataset`` the protocol's dataset is simulated first: the config's training
 scenes, and the captured stages of docs/architecture.md §7 that ``bench_annotate`` uses
 (:func:`benchmarks.common.protocol_stages`: 389 / 415 / 429 frames: 822 train / 206 validation / 205 test frames);
@@ -166,6 +169,9 @@ def main(argv: list[str] | None = None) -> None:
                     help="the baseline segmentation net's epochs (default: the config's epochs_segment)")
     ap.add_argument("--config-stages", action="store_true",
                     help="without --dataset: simulate the config's stages, not the protocol's (smoke runs)")
+    ap.add_argument("--train-sim", action="store_true",
+                    help="both models train on the simulated training scenes as well as the stages' train blocks "
+                         "(as the round's fine-tune replays them): the composited stages' case")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--name", default="pose", help="results/NAME.{json,md} and results/NAME/ (smoke runs: "
                     "another name, so the protocol's results stay)")
@@ -205,11 +211,14 @@ def main(argv: list[str] | None = None) -> None:
           f"blocks); sim {sims}: {len(sim_frames)}", flush=True)
     out_dir = RESULTS_DIR / args.name
     refiner = DepthRefiner.from_models_dir(ds / "models", cfg.annotate)
+    both = fit_f + sim_fit if args.train_sim else fit_f  # what the two compared models train on
     runs = {
-        "6DPoseCNN": (fit_f, val_f, False, True),
-        "DenseFusion-style": (fit_f, val_f, True, False),
+        "6DPoseCNN": (both, val_f, False, True),
+        "DenseFusion-style": (both, val_f, True, False),
         "6DPoseCNN sim-only": (sim_fit, sim_val, False, True),
     }
+    if args.train_sim:  # the compared models train on the simulation too: no sim-only row to set apart
+        del runs["6DPoseCNN sim-only"]
     records, curves, hists, estimators, info = [], {}, {}, {}, {}
     for name, (fr, va, baseline, det) in runs.items():
         wd = work / name.replace(" ", "_")
@@ -272,7 +281,8 @@ def main(argv: list[str] | None = None) -> None:
                **_batching(fit_f, models, pc)}
     for v in VARIANTS:  # 6DPoseCNN minus the baseline, same variant, detector boxes
         summary[f"auc_gain_vs_baseline ({v[0]})"] = auc("6DPoseCNN", v[0]) - auc("DenseFusion-style", v[0])
-    summary["domain_gap_auc (refiner)"] = auc("6DPoseCNN", "refiner") - auc("6DPoseCNN sim-only", "refiner")
+    if "6DPoseCNN sim-only" in runs:
+        summary["domain_gap_auc (refiner)"] = auc("6DPoseCNN", "refiner") - auc("6DPoseCNN sim-only", "refiner")
     records.append({**summary, "variant": "summary"})
     out_dir.mkdir(parents=True, exist_ok=True)
     plot_accuracy_curves(curves, out_dir / "accuracy_curve.png", "captured stages, test split")
@@ -289,6 +299,8 @@ def main(argv: list[str] | None = None) -> None:
               "the epoch kept and the refiner switch chosen on the validation blocks; the test blocks scored "
               "once per row. The sim-only model trains on the simulation alone, validated on held-out "
               "simulated frames.")
+    table += ("\n\nBoth compared models train on the simulated training scenes and the stages' train blocks."
+              if args.train_sim else "\n\nBoth compared models train on the stages' train blocks only.")
     table += f"\n\ndataset: {args.dataset or 'simulated (protocol stages)'}; config: {args.config or 'configs/default.yaml'}; max frames per scene: {args.max_frames}; " \
              f"epochs {pc.train.epochs_predict}+{pc.train.epochs_refine} (baseline segmentation " \
              f"{pc.train.epochs_segment}); threads {args.threads}\n"
