@@ -9,7 +9,10 @@ degrees ahead along the orbit (a fast head turn with frames dropped), then walke
 
 from __future__ import annotations
 
+import shutil
+
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 from annotate_scene import make_scene
 
@@ -18,6 +21,7 @@ from selfpose.annotate.camera_track import first_segment_only
 from selfpose.annotate.collect import Frame
 from selfpose.annotate.fusion import FusionInputs, tie_segments_to_object
 from selfpose.annotate.modelset import prepare_models
+from selfpose.annotate.pipeline import AnnotateInputs, run_annotation
 from selfpose.annotate.scale import resolve_lengths
 from selfpose.config import ROBOT_FOCAL_PX, ROBOT_RANGE_M, AnnotateConfig
 from selfpose.geometry import (
@@ -27,6 +31,7 @@ from selfpose.geometry import (
     rotation_angle,
     transform_to_list,
 )
+from selfpose.io import bop
 
 CFG = AnnotateConfig(odometry_method="point_to_plane", relocalise=False, icp_model_points=4000)
 JUMP = 28  # orbit frames skipped (1.5 deg each)
@@ -111,3 +116,39 @@ def test_appended_chains_keep_their_segments_apart():
     # b's first segment goes on from a's frame 2 (segment 1); b's segment 1 comes after a's last
     assert slam.appended_segments(a, 2, b) == {2: 1, 3: 1, 4: 1, 5: 2}
     assert slam.appended_segments(a, 1, b) == {2: 1, 5: 2}
+
+
+def jumped_scene(sc, order: list[int], dst) -> tuple:
+    """A copy of make_scene's BOP scene ``sc`` with its frames ``order`` renumbered 0, 1, ...
+    (images, cameras, ground truth and initial poses). Returns (scene dir, initial poses file)."""
+    dst.mkdir(parents=True)
+    cams, gt = bop.read_scene_camera(sc.scene_dir), bop.read_scene_gt(sc.scene_dir / "scene_gt.json")
+    info, init = bop.read_scene_gt_info(sc.scene_dir / "scene_gt_info.json"), bop.read_scene_gt(sc.init_poses)
+    for sub in ("rgb", "depth"):
+        (dst / sub).mkdir()
+        for n, k in enumerate(order):
+            shutil.copy(sc.scene_dir / sub / f"{k:06d}.png", dst / sub / f"{n:06d}.png")
+    bop.write_scene_camera(dst, {n: cams[k] for n, k in enumerate(order)})
+    bop.write_scene_gt(dst / "scene_gt.json", {n: gt[k] for n, k in enumerate(order)})
+    bop.write_scene_gt_info(dst / "scene_gt_info.json", {n: info[k] for n, k in enumerate(order)})
+    return dst, bop.write_scene_gt(dst.parent / "init_poses.json", {n: init[k] for n, k in enumerate(order)})
+
+
+def test_a_capture_whose_track_breaks_is_labelled_through_the_object(tmp_path):
+    """Stages 1-7 on the jumped orbit with SLAM camera poses: the frames after the jump are
+    a second segment, tied to the first by the object, and labelled as accurately; without
+    segments they have no camera pose and no label."""
+    sc = make_scene(tmp_path / "orbit", n_frames=52, arc_deg=76.5, seed=5)
+    scene, init = jumped_scene(sc, list(range(12)) + list(range(12 + JUMP, 24 + JUMP)), tmp_path / "scenes" / "jump")
+
+    def run(out, cfg):
+        return run_annotation(AnnotateInputs(scene, sc.models_dir, out, init_poses=init, camera_poses="slam"), cfg)
+
+    s = run(tmp_path / "out", CFG)
+    acc = s["accuracy"]
+    assert s["frames_labelled"] >= 22 and acc["share_add_below_1cm"] == 1.0 and acc["median_add_m"] < 0.003
+    rows = pq.read_table(s["tables"]["camera_poses"]["path"]).to_pylist()
+    assert {r["segment"] for r in rows if r["frame_id"] < 12} == {0}
+    assert {r["segment"] for r in rows if r["frame_id"] >= 12 and r["tracked"]} == {1}
+    stuck = run(tmp_path / "stuck", CFG.model_copy(update={"new_segment_after": 0}))
+    assert stuck["frames_labelled"] <= 14
