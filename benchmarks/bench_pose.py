@@ -297,8 +297,8 @@ def main(argv: list[str] | None = None) -> None:
     table += ("\n\nEach stage in contiguous blocks (train / validation / test, round.split_fractions "
               f"{tuple(round(x, 3) for x in cfg.round.split_fractions)}, order {'/'.join(block_order(cfg.round.split_seed))}); "
               "the epoch kept and the refiner switch chosen on the validation blocks; the test blocks scored "
-              "once per row. The sim-only model trains on the simulation alone, validated on held-out "
-              "simulated frames.")
+              "once per row." + (" The sim-only model trains on the simulation alone, validated on held-out "
+                                 "simulated frames." if "6DPoseCNN sim-only" in runs else ""))
     table += ("\n\nBoth compared models train on the simulated training scenes and the stages' train blocks."
               if args.train_sim else "\n\nBoth compared models train on the stages' train blocks only.")
     table += f"\n\ndataset: {args.dataset or 'simulated (protocol stages)'}; config: {args.config or 'configs/default.yaml'}; max frames per scene: {args.max_frames}; " \
