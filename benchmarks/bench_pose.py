@@ -22,7 +22,9 @@
 - Training throughput (samples/s) and pad-and-mask batches vs batch-1 gradient accumulation.
 
 ``python -m benchmarks.bench_pose [--dataset DIR] [--config FILE] [--max-frames N] [--epochs E R]
-[--segment-epochs S] [--config-stages] [--train-sim]``. ``--train-sim``: the two compared models
+[--segment-epochs S] [--config-stages] [--train-sim | --from-sim]``. ``--from-sim``: the
+round's recipe with ground-truth labels, each compared model trained on the simulated scenes and
+then fine-tuned from those weights on the stages' train blocks (:func:`_fine_tuned`). ``--train-sim``: the two compared models
 train on the simulated training scenes beside the stages' train blocks (stages composited into
 a real capture hold the object in a minority of their frames, too few to train from scratch),
 and the sim-only row is left out.
@@ -102,6 +104,41 @@ def _train_models(name, train_frames, val_frames, models, pc, out: Path, baselin
     return pose_path, det_path, t_det, t_pose, len(tr)
 
 
+def _fine_tuned(name, stage_frames, sim_fit, sim_val, val_frames, models, cfg, out: Path, baseline: bool,
+                detector: bool):
+    """The round's recipe with ground-truth labels: the model trained on the simulation first
+    (``sim_fit`` / ``sim_val``, the config's epochs), then fine-tuned from those weights on
+    ``stage_frames`` with the round's fine-tuning settings (epochs, learning rate, crops per
+    label, weight average) and ``round.finetune_replay_share`` of simulated frames replayed,
+    validated on ``val_frames``; the detector, as the round's, from new weights on the
+    stages' frames alone. Returns :func:`_train_models`' tuple (times summed) and the
+    simulation-trained (pose, detector) checkpoints (no detector for the baseline)."""
+    from selfpose.flows.self_learning_round import finetune_config
+    from selfpose.pose.train import replay_frames
+
+    sim_path, sim_det, _, t_sim, _ = _train_models(f"{name} (simulation)", sim_fit, sim_val, models, cfg.pose,
+                                                   out / "sim", baseline, detector)
+    ft = finetune_config(cfg).pose
+    det_path, t_det = None, 0.0
+    if detector:
+        obj_ids = sorted({i.obj_id for f in stage_frames for i in f.instances if i.obj_id in models})
+        t0 = time.perf_counter()
+        det_path = train_detector(build_detection_items(stage_frames, obj_ids, ft.detector.input_scale),
+                                  build_detection_items(val_frames, obj_ids, ft.detector.input_scale),
+                                  obj_ids, ft.detector, ft.train, out / "detector.pt", resume=False)
+        t_det = time.perf_counter() - t0
+    frames = stage_frames + replay_frames(sim_fit, len(stage_frames), cfg.round.finetune_replay_share, ft.train.seed)
+    obj_ids = sorted({i.obj_id for f in frames for i in f.instances if i.obj_id in models})
+    tr = build_crop_items(frames, ft.model, ft.train, ft.train.seed, train=True, obj_ids=obj_ids)
+    va = build_crop_items(val_frames, ft.model, ft.train, ft.train.seed + 1, train=False, obj_ids=obj_ids)
+    t0 = time.perf_counter()
+    pose_path = train_pose(tr, va, models, ft.model, ft.train, out / "pose.pt", baseline=baseline, resume=False,
+                           init_checkpoint=sim_path,
+                           callback=lambda r: print(f"  {name} fine-tune {r.stage} {r.epoch}: loss {r.train_loss:.4f} "
+                                                    f"{ {k: round(v, 4) for k, v in r.metrics.items()} }", flush=True))
+    return pose_path, det_path, t_det, t_sim + time.perf_counter() - t0, len(tr), (sim_path, sim_det)
+
+
 def _latency(est: PoseEstimator, frames, n: int = 40) -> dict[str, float]:
     f = frames[0]
     for _ in range(3):
@@ -172,6 +209,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--train-sim", action="store_true",
                     help="both models train on the simulated training scenes as well as the stages' train blocks "
                          "(as the round's fine-tune replays them): the composited stages' case")
+    ap.add_argument("--from-sim", action="store_true",
+                    help="the round's recipe with ground-truth labels: each compared model trained on the simulated "
+                         "scenes, then fine-tuned from those weights on the stages' train blocks (round.finetune_*, "
+                         "simulated frames replayed)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--name", default="pose", help="results/NAME.{json,md} and results/NAME/ (smoke runs: "
                     "another name, so the protocol's results stay)")
@@ -211,6 +252,8 @@ def main(argv: list[str] | None = None) -> None:
           f"blocks); sim {sims}: {len(sim_frames)}", flush=True)
     out_dir = RESULTS_DIR / args.name
     refiner = DepthRefiner.from_models_dir(ds / "models", cfg.annotate)
+    if args.train_sim and args.from_sim:
+        sys.exit("bench_pose: --train-sim and --from-sim are two recipes; give one")
     both = fit_f + sim_fit if args.train_sim else fit_f  # what the two compared models train on
     runs = {
         "6DPoseCNN": (both, val_f, False, True),
@@ -220,9 +263,16 @@ def main(argv: list[str] | None = None) -> None:
     if args.train_sim:  # the compared models train on the simulation too: no sim-only row to set apart
         del runs["6DPoseCNN sim-only"]
     records, curves, hists, estimators, info = [], {}, {}, {}, {}
+    sim_trained: dict[str, tuple] = {}
     for name, (fr, va, baseline, det) in runs.items():
         wd = work / name.replace(" ", "_")
-        pose_path, det_path, t_det, t_pose, n_crops = _train_models(name, fr, va, models, pc, wd, baseline, det)
+        if args.from_sim and name in ("6DPoseCNN", "DenseFusion-style"):
+            pose_path, det_path, t_det, t_pose, n_crops, sim_trained[name] = _fine_tuned(
+                name, fit_f, sim_fit, sim_val, val_f, models, cfg, wd, baseline, det)
+        elif args.from_sim:  # the sim-only row: the 6DPoseCNN fine-tune's own start
+            (pose_path, det_path), t_det, t_pose, n_crops = sim_trained["6DPoseCNN"], 0.0, 0.0, 0
+        else:
+            pose_path, det_path, t_det, t_pose, n_crops = _train_models(name, fr, va, models, pc, wd, baseline, det)
         if det_path is None:  # the baseline uses the 6DPoseCNN run's detector (same train frames)
             det_path = work / "6DPoseCNN" / "detector.pt"
         est = PoseEstimator.load(pose_path, det_path)
@@ -300,7 +350,11 @@ def main(argv: list[str] | None = None) -> None:
               "once per row." + (" The sim-only model trains on the simulation alone, validated on held-out "
                                  "simulated frames." if "6DPoseCNN sim-only" in runs else ""))
     table += ("\n\nBoth compared models train on the simulated training scenes and the stages' train blocks."
-              if args.train_sim else "\n\nBoth compared models train on the stages' train blocks only.")
+              if args.train_sim else
+              "\n\nBoth compared models train on the simulated training scenes, then are fine-tuned from those weights "
+              "on the stages' train blocks with the round's settings (simulated frames replayed); the sim-only row is "
+              "the 6DPoseCNN fine-tune's start." if args.from_sim else
+              "\n\nBoth compared models train on the stages' train blocks only.")
     table += f"\n\ndataset: {args.dataset or 'simulated (protocol stages)'}; config: {args.config or 'configs/default.yaml'}; max frames per scene: {args.max_frames}; " \
              f"epochs {pc.train.epochs_predict}+{pc.train.epochs_refine} (baseline segmentation " \
              f"{pc.train.epochs_segment}); threads {args.threads}\n"
