@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from selfpose.annotate.collect import frame_rows, load_frame
-from selfpose.annotate.slam import CameraTrack
+from selfpose.annotate.slam import CameraTrack, segments_from_rows
 from selfpose.config import AnnotateConfig
 from selfpose.errors import InputError
 from selfpose.geometry import transform_from_list
@@ -47,8 +47,7 @@ def camera_track_from_table(path: str | Path) -> CameraTrack:
     poses = {int(r["frame_id"]): transform_from_list(r["T_world_cam"]) for r in rows if r["tracked"]}
     return CameraTrack(poses, {int(r["frame_id"]): r["fitness"] for r in rows},
                        {int(r["frame_id"]): r["reject_reason"] for r in rows if not r["tracked"]},
-                       rows[0]["source"] if rows else "slam",
-                       {int(r["frame_id"]): int(r["segment"]) for r in rows if r["tracked"] and r.get("segment")})
+                       rows[0]["source"] if rows else "slam", segments_from_rows(rows))
 
 
 def first_segment_only(track: CameraTrack) -> CameraTrack:

@@ -43,7 +43,7 @@ from selfpose.annotate.objectgraph import refine_with_objects
 from selfpose.annotate.records import StageRecord
 from selfpose.annotate.registration import open3d_single_threaded, ordered_map
 from selfpose.annotate.scale import resolve_for_rows
-from selfpose.annotate.slam import OdoFrame, prepare_odometry_frames
+from selfpose.annotate.slam import OdoFrame, prepare_odometry_frames, segments_from_rows
 from selfpose.annotate.symmetry import (
     NO_SYMMETRY,
     Symmetries,
@@ -762,7 +762,7 @@ def read_fusion_inputs(frames_path: str | Path, predictions_path: str | Path, lo
         ["frame_id", "inst_id", "obj_id", "T_cam_obj", "confidence", "mask_png"]).to_pylist()
     return FusionInputs(next(iter(rows_f.values()))["scene_id"] if rows_f else "", rows_f, cam_rows, cams, loc,
                         preds, any(c["tracked"] and c["source"].startswith("device") for c in cam_rows),
-                        {int(c["frame_id"]): int(c["segment"]) for c in cam_rows if c["tracked"] and c.get("segment")})
+                        segments_from_rows(cam_rows))
 
 
 @open3d_single_threaded()

@@ -679,6 +679,12 @@ def track_to_rows(scene_id: str, frame_ids: Sequence[int], track: CameraTrack) -
     return rows
 
 
+def segments_from_rows(rows: Sequence[dict]) -> dict[int, int]:
+    """{frame_id: segment} of the tracked camera_poses rows in a segment other than 0 (the
+    inverse of :func:`track_to_rows`' ``segment`` column; absent or null: segment 0)."""
+    return {int(r["frame_id"]): int(r["segment"]) for r in rows if r["tracked"] and r.get("segment")}
+
+
 def estimate_camera_poses(frames: Sequence[Frame], cfg: AnnotateConfig, source: str,
                           progress: Callable[[int, int], None] | None = None) -> CameraTrack:
     """Camera poses of a sequence from ``source`` ("slam" or "device"), then refined. SLAM
