@@ -438,8 +438,12 @@ class AnnotateConfig(Strict):
     graph_rescue_min_gain: float = Field(
         0.05, ge=0, le=1, description="a rescue observation replaces the first one only if its fitness is higher by this")
     graph_drift_chunk: int = Field(
-        8, ge=0, description="first round: frames observed in order this many at a time, each chunk predicted "
+        2, ge=0, description="first round: frames observed in order this many at a time, each chunk predicted "
         "from the camera correction of the chunks before (follows track drift); 0 = all from the raw track")
+    graph_start_from_observations: bool = Field(
+        True, description="the pose graph starts each observed camera where its object observations place it "
+        "(else at the track's pose): Open3D's line process weighs an observation by its residual at the start, so a "
+        "correct observation of a drifted camera would be pruned before it could pull the camera")
     graph_motion_weight_device: float = Field(
         1.0, gt=0, description="scales the information of camera-motion edges of device camera poses")
     graph_motion_weight_slam: float = Field(

@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from selfpose.annotate import collect, slam
-from selfpose.annotate.objectgraph import Observation, camera_correction
+from selfpose.annotate.objectgraph import Observation, camera_correction, observed_cameras
 from selfpose.config import AnnotateConfig
 from selfpose.geometry import axis_angle_to_matrix, invert_transform, make_transform, rotation_angle
 from selfpose.metrics import ate_rmse
@@ -30,6 +30,27 @@ def test_camera_correction_recovers_a_common_drift(seed, shift_m, angle_deg):
     C = camera_correction(obs, cams, {0: T_wo})
     assert np.allclose(C @ D, np.eye(4), atol=1e-6)
     assert camera_correction([], cams, {0: T_wo}) is None
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 10_000))
+def test_observed_cameras_start_where_their_observations_place_them(seed):
+    """Each observed camera of a track drifted differently per frame moves to the camera its
+    observations imply (two objects: both agree); an unobserved camera stays where it was."""
+    rng = np.random.default_rng(seed)
+
+    def pose(scale_m):
+        return make_transform(axis_angle_to_matrix(rng.normal(size=3) * 0.05), rng.normal(size=3) * scale_m)
+
+    objects = {0: pose(1.0), 1: pose(1.0)}
+    true = {k: pose(1.0) for k in range(5)}
+    cams = {k: pose(0.03) @ T for k, T in true.items()}  # a different drift in every frame
+    obs = [Observation(k, i, invert_transform(true[k]) @ T_wo, 0.8, 0.002, np.eye(6))
+           for k in range(4) for i, T_wo in objects.items() if k or i == 0]
+    out = observed_cameras(obs, cams, objects)
+    for k in range(4):
+        assert np.allclose(out[k], true[k], atol=1e-6)
+    assert np.array_equal(out[4], cams[4])
 
 
 def test_two_odometry_chains_track_like_one(tmp_path):

@@ -123,7 +123,8 @@ def refine_with_objects(
     [T_cam_obj]}: the first round's rescue starts (see :func:`follow_drift`). ``segments`` {frame_id:
     segment}: two consecutive frames of different SLAM track segments are tied by the object, not
     by odometry, so their motion edge keeps only ``SEGMENT_JOIN_WEIGHT`` of its information (the
-    graph stays connected). Returns (cameras {frame_id: T_world_cam},
+    graph stays connected). With ``cfg.graph_start_from_observations`` each observed camera
+    starts where its observations place it (:func:`observed_cameras`). Returns (cameras {frame_id: T_world_cam},
     objects {instance: T_world_obj}, the observations used)."""
     fr = [f for f in frames if f.frame_id in cams]
     for _, m, _ in objects:  # built before the worker threads share it
@@ -136,6 +137,8 @@ def refine_with_objects(
         obs, start = observe_all(fr, cams, objects, cfg, wide), dict(cams)
     if not obs:
         return dict(cams), {i: T for i, _, T in objects}, []
+    if cfg.graph_start_from_observations:
+        start = observed_cameras(obs, start, {i: T for i, _, T in objects})
     od = odometry_frames if odometry_frames is not None else prepare_odometry_frames(fr, cfg)
     pg = reg.PoseGraph()
     index = {}
@@ -205,6 +208,20 @@ def camera_correction(obs: Sequence[Observation], cams: Mapping[int, NDArray[np.
     Cs = np.asarray([objects[o.instance] @ invert_transform(o.T_cam_obj) @ invert_transform(cams[o.frame_id])
                      for o in obs])
     return make_transform(average_rotations(Cs[:, :3, :3]), np.median(Cs[:, :3, 3], axis=0))
+
+
+def observed_cameras(obs: Sequence[Observation], cams: Mapping[int, NDArray[np.float64]],
+                     objects: Mapping[int, NDArray[np.float64]]) -> dict[int, NDArray[np.float64]]:
+    """``cams`` ({frame_id: (4, 4) T_world_cam}) with each observed camera moved to where its
+    observations place it, ``T_world_obj @ inv(T_cam_obj)`` (several objects: their
+    :func:`camera_correction`); unobserved cameras unchanged."""
+    by_frame: dict[int, list[Observation]] = {}
+    for o in obs:
+        by_frame.setdefault(o.frame_id, []).append(o)
+    out = dict(cams)
+    for fid, own in by_frame.items():
+        out[fid] = camera_correction(own, cams, objects) @ cams[fid]
+    return out
 
 
 def moved_m(o: Observation, T_world_cam: NDArray[np.float64], objects: Mapping[int, NDArray[np.float64]]) -> float:
