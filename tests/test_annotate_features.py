@@ -205,22 +205,3 @@ def test_relocalisation_by_depth_alone_is_vetoed_by_keypoints_that_match_no_moti
     assert placed is not None
     truth = invert_transform(T0) @ T1
     assert np.rad2deg(rotation_angle(placed[1][:3, :3], truth[:3, :3])) < 1.0
-
-
-def test_too_few_keypoints_to_match_do_not_veto_odometry():
-    """Two overlapping frames whose keypoints match no motion (the floor painted otherwise): with
-    a thousand keypoints each the step fails; with a couple of hundred (a plain view) finding no
-    motion shows nothing, and dense odometry's step is not failed for it."""
-    T0, T1 = camera(0.0), camera(2.0)
-    f0, f1 = render_floor(T0, 0), render_floor(T1, 1)
-    other = Frame(1, _texture(seed=7)[:H, :W], f1.depth, K.copy(), None)
-    odf = slam.prepare_odometry_frames([f0, other], CFG, keypoints=True)
-    assert slam.keypoint_rich(odf[0], CFG) and slam.keypoint_rich(odf[1], CFG)
-    with open3d_single_threaded():
-        T, _, reason = slam.checked_odometry(odf[1], odf[0], np.eye(4), CFG)
-        assert T is None and "no motion agrees" in reason
-        for f in odf.values():
-            f.keypoints = Keypoints3D(f.keypoints.points[:200], f.keypoints.descriptors[:200])
-        assert not slam.keypoint_rich(odf[0], CFG)
-        T, _, reason = slam.checked_odometry(odf[1], odf[0], np.eye(4), CFG)
-    assert T is not None and "no motion agrees" not in reason

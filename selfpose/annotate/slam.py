@@ -248,9 +248,7 @@ def uses_keypoints(cfg: AnnotateConfig) -> bool:
     return cfg.odometry_features > 0 and cfg.odometry_method != "point_to_plane"
 
 
-# frames with this many keypoints per required inlier are textured enough that two overlapping
-# ones match: below it (a few hundred keypoints), finding no motion does not show that they miss
-KEYPOINTS_PER_INLIER = 16
+KEYPOINTS_PER_INLIER = 4  # frames with this many keypoints per required inlier are textured enough to match
 
 
 def keypoint_motion(src: OdoFrame, dst: OdoFrame, cfg: AnnotateConfig) -> FeatureMotion | None:
