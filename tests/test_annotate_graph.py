@@ -9,7 +9,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from selfpose.annotate import collect, slam
-from selfpose.annotate.objectgraph import Observation, camera_correction, observed_cameras
+from selfpose.annotate.objectgraph import (
+    Observation,
+    between_nodes,
+    camera_correction,
+    chained_information,
+    graph_node_positions,
+    observed_cameras,
+)
 from selfpose.config import AnnotateConfig
 from selfpose.geometry import axis_angle_to_matrix, invert_transform, make_transform, rotation_angle
 from selfpose.metrics import ate_rmse
@@ -51,6 +58,53 @@ def test_observed_cameras_start_where_their_observations_place_them(seed):
     for k in range(4):
         assert np.allclose(out[k], true[k], atol=1e-6)
     assert np.array_equal(out[4], cams[4])
+
+
+def test_graph_nodes_are_the_observed_frames_the_ends_and_segment_changes():
+    ids = list(range(10, 20))
+    segments = {fid: int(fid >= 15) for fid in ids}
+    assert graph_node_positions(ids, {12, 15}, segments) == [0, 2, 4, 5, 9]
+    assert graph_node_positions(ids, set(ids), {}) == list(range(10))
+
+
+def test_chained_information_adds_the_steps_covariances():
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(6, 6))
+    info = A @ A.T + 6 * np.eye(6)
+    assert np.array_equal(chained_information([info]), info)
+    assert np.allclose(chained_information([info] * 4), info / 4)
+    assert np.allclose(chained_information([info, 3 * info]), info * 0.75)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 10_000))
+def test_frames_between_nodes_follow_the_nodes_along_the_track(seed):
+    """Node frames take their solved poses; where the solved nodes share one world correction,
+    every frame between them gets it too; between two different corrections the frames move
+    from one to the other (each stays between its two carried poses)."""
+    rng = np.random.default_rng(seed)
+
+    def pose(angle, shift):
+        axis = rng.normal(size=3)
+        return make_transform(axis_angle_to_matrix(axis / np.linalg.norm(axis) * angle), rng.normal(size=3) * shift)
+
+    ids = list(range(8))
+    cams = {k: pose(0.3, 1.0) for k in ids}
+    nodes = [0, 3, 7]
+    C = pose(0.1, 0.05)
+    out = between_nodes(ids, nodes, {ids[p]: C @ cams[ids[p]] for p in nodes}, cams)
+    for k in ids:
+        assert np.allclose(out[k], C @ cams[k], atol=1e-9)
+    D = pose(0.1, 0.05)
+    solved = {0: C @ cams[0], 3: D @ cams[3], 7: D @ cams[7]}
+    out = between_nodes(ids, nodes, solved, cams)
+    assert all(np.array_equal(out[k], solved[k]) for k in (0, 3, 7))
+    for k in (1, 2):
+        a, b = C @ cams[k], D @ cams[k]
+        gap = np.linalg.norm(a[:3, 3] - b[:3, 3])
+        assert np.linalg.norm(out[k][:3, 3] - a[:3, 3]) <= gap * k / 3 + 1e-9
+        assert np.linalg.norm(out[k][:3, 3] - b[:3, 3]) <= gap * (3 - k) / 3 + 1e-9
+        assert rotation_angle(out[k][:3, :3], a[:3, :3]) <= rotation_angle(a[:3, :3], b[:3, :3]) + 1e-9
 
 
 def test_two_odometry_chains_track_like_one(tmp_path):

@@ -140,15 +140,6 @@ def refine_with_objects(
     if cfg.graph_start_from_observations:
         start = observed_cameras(obs, start, {i: T for i, _, T in objects})
     od = odometry_frames if odometry_frames is not None else prepare_odometry_frames(fr, cfg)
-    pg = reg.PoseGraph()
-    index = {}
-    for f in fr:
-        index[f.frame_id] = len(pg.nodes)
-        pg.nodes.append(reg.PoseGraphNode(start[f.frame_id]))
-    obj_index = {}
-    for i, _, T_wo in objects:
-        obj_index[i] = len(pg.nodes)
-        pg.nodes.append(reg.PoseGraphNode(T_wo))
     pairs = list(zip(fr[:-1], fr[1:], strict=True))
     rel = [invert_transform(cams[a.frame_id]) @ cams[b.frame_id] for a, b in pairs]
     infos = motion_information_cache.get("infos") if motion_information_cache is not None else None
@@ -160,9 +151,23 @@ def refine_with_objects(
         if motion_information_cache is not None:
             motion_information_cache["infos"] = infos
     seg = segments or {}
-    for (a, b), T_ab, info in zip(pairs, rel, infos, strict=True):
-        w = motion_weight if seg.get(a.frame_id, 0) == seg.get(b.frame_id, 0) else SEGMENT_JOIN_WEIGHT * motion_weight
-        pg.edges.append(reg.PoseGraphEdge(index[b.frame_id], index[a.frame_id], T_ab, info * w, uncertain=False))
+    weights = [motion_weight if seg.get(a.frame_id, 0) == seg.get(b.frame_id, 0) else SEGMENT_JOIN_WEIGHT * motion_weight
+               for a, b in pairs]
+    ids = [f.frame_id for f in fr]
+    nodes = graph_node_positions(ids, {o.frame_id for o in obs}, seg)
+    pg = reg.PoseGraph()
+    index = {}
+    for p in nodes:
+        index[ids[p]] = len(pg.nodes)
+        pg.nodes.append(reg.PoseGraphNode(start[ids[p]]))
+    obj_index = {}
+    for i, _, T_wo in objects:
+        obj_index[i] = len(pg.nodes)
+        pg.nodes.append(reg.PoseGraphNode(T_wo))
+    for p, q in zip(nodes[:-1], nodes[1:], strict=True):
+        T_ab = invert_transform(cams[ids[p]]) @ cams[ids[q]]
+        info = chained_information([infos[k] * weights[k] for k in range(p, q)])
+        pg.edges.append(reg.PoseGraphEdge(index[ids[q]], index[ids[p]], T_ab, info, uncertain=False))
     for o in obs:
         pg.edges.append(reg.PoseGraphEdge(obj_index[o.instance], index[o.frame_id], o.T_cam_obj, o.information,
                                           uncertain=True))
@@ -171,9 +176,52 @@ def refine_with_objects(
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         reg.global_optimization(pg, reg.GlobalOptimizationLevenbergMarquardt(),
                                 reg.GlobalOptimizationConvergenceCriteria(), opt)
-    new_cams = {fid: np.asarray(pg.nodes[k].pose).copy() for fid, k in index.items()}
+    solved = {ids[p]: np.asarray(pg.nodes[index[ids[p]]].pose).copy() for p in nodes}
+    new_cams = between_nodes(ids, nodes, solved, cams)
     new_objs = {i: np.asarray(pg.nodes[k].pose).copy() for i, k in obj_index.items()}
     return new_cams, new_objs, obs
+
+
+def graph_node_positions(ids: Sequence[int], observed: set[int], segments: Mapping[int, int]) -> list[int]:
+    """Positions in ``ids`` (frame ids in track order) of the frames that get a pose-graph
+    node: the observed ones, the first and the last, and both frames at each change of track
+    segment. The others are placed along the track between their nodes (:func:`between_nodes`),
+    which keeps the graph, and Open3D's dense solver (cubic in the nodes), as small as the
+    frames the objects constrain."""
+    keep = {0, len(ids) - 1}
+    for p, fid in enumerate(ids):
+        if fid in observed:
+            keep.add(p)
+        if p and segments.get(fid, 0) != segments.get(ids[p - 1], 0):
+            keep.update((p - 1, p))
+    return sorted(keep)
+
+
+def chained_information(infos: Sequence[NDArray[np.float64]]) -> NDArray[np.float64]:
+    """(6, 6) information of a chain of relative motions with (6, 6) ``infos`` each: the
+    pseudo-inverse of the sum of their covariances (the steps' errors independent and small);
+    one step's information unchanged."""
+    if len(infos) == 1:
+        return np.asarray(infos[0], dtype=np.float64)
+    return np.linalg.pinv(sum(np.linalg.pinv(np.asarray(i, dtype=np.float64)) for i in infos))
+
+
+def between_nodes(ids: Sequence[int], nodes: Sequence[int], solved: Mapping[int, NDArray[np.float64]],
+                  cams: Mapping[int, NDArray[np.float64]]) -> dict[int, NDArray[np.float64]]:
+    """{frame_id: T_world_cam} for every frame of ``ids`` (track order): the ``solved`` poses of
+    the node frames (positions ``nodes``, sorted, first and last included); each frame between
+    two nodes carried from both along the track ``cams`` (its relative motion) and blended by
+    its position between them (rotations: weighted chordal mean; translations: linear)."""
+    out = {ids[p]: solved[ids[p]] for p in nodes}
+    for p, q in zip(nodes[:-1], nodes[1:], strict=True):
+        from_p = solved[ids[p]] @ invert_transform(cams[ids[p]])
+        from_q = solved[ids[q]] @ invert_transform(cams[ids[q]])
+        for k in range(p + 1, q):
+            t = (k - p) / (q - p)
+            a, b = from_p @ cams[ids[k]], from_q @ cams[ids[k]]
+            R = average_rotations(np.stack([a[:3, :3], b[:3, :3]]), np.array([1.0 - t, t]))
+            out[ids[k]] = make_transform(R, (1.0 - t) * a[:3, 3] + t * b[:3, 3])
+    return out
 
 
 def frame_observations(f: Frame, T_world_cam: NDArray[np.float64],
