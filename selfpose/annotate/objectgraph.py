@@ -1,9 +1,11 @@
 """Joint refinement of camera poses and object poses: a pose graph with the objects as
 landmarks (part of stage 6).
 
-Nodes: the tracked cameras (``T_world_cam``) and each object instance (``T_world_obj``).
-Edges: consecutive cameras (the relative motion of the track, certain, weighted by the
-RGB-D odometry information of the two depth images) and camera-object observations: each
+Nodes: the tracked cameras that observe an object, the track's ends and segment changes
+(``T_world_cam``; the cameras between them follow them along the track) and each object
+instance (``T_world_obj``). Edges: consecutive camera nodes (the relative motion of the
+track, certain, weighted by the chained RGB-D odometry information of its steps' depth
+images) and camera-object observations: each
 view's model-to-depth ICP started from the current Eq. 3 prediction (a few millimetres
 off, so it converges where the 15-degree initial pose did not), marked uncertain so that
 wrong observations are pruned by Open3D's line process. Optimised with Levenberg-Marquardt;
