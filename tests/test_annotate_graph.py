@@ -61,10 +61,9 @@ def test_observed_cameras_start_where_their_observations_place_them(seed):
 
 
 def test_graph_nodes_are_the_observed_frames_the_ends_and_segment_changes():
-    ids = list(range(10, 20))
-    segments = {fid: int(fid >= 15) for fid in ids}
-    assert graph_node_positions(ids, {12, 15}, segments) == [0, 2, 4, 5, 9]
-    assert graph_node_positions(ids, set(ids), {}) == list(range(10))
+    ids = list(range(10, 20))  # segment 0 up to frame 14, segment 1 from frame 15: the join between positions 4 and 5
+    assert graph_node_positions(ids, {12, 15}, {4}) == [0, 2, 4, 5, 9]
+    assert graph_node_positions(ids, set(ids), set()) == list(range(10))
 
 
 def test_chained_information_adds_the_steps_covariances():

@@ -153,10 +153,10 @@ def refine_with_objects(
         if motion_information_cache is not None:
             motion_information_cache["infos"] = infos
     seg = segments or {}
-    weights = [motion_weight if seg.get(a.frame_id, 0) == seg.get(b.frame_id, 0) else SEGMENT_JOIN_WEIGHT * motion_weight
-               for a, b in pairs]
+    joins = {k for k, (a, b) in enumerate(pairs) if seg.get(a.frame_id, 0) != seg.get(b.frame_id, 0)}
+    weights = [SEGMENT_JOIN_WEIGHT * motion_weight if k in joins else motion_weight for k in range(len(pairs))]
     ids = [f.frame_id for f in fr]
-    nodes = graph_node_positions(ids, {o.frame_id for o in obs}, seg)
+    nodes = graph_node_positions(ids, {o.frame_id for o in obs}, joins)
     pg = reg.PoseGraph()
     index = {}
     for p in nodes:
@@ -184,18 +184,15 @@ def refine_with_objects(
     return new_cams, new_objs, obs
 
 
-def graph_node_positions(ids: Sequence[int], observed: set[int], segments: Mapping[int, int]) -> list[int]:
+def graph_node_positions(ids: Sequence[int], observed: set[int], joins: set[int]) -> list[int]:
     """Positions in ``ids`` (frame ids in track order) of the frames that get a pose-graph
-    node: the observed ones, the first and the last, and both frames at each change of track
-    segment. The others are placed along the track between their nodes (:func:`between_nodes`),
-    which keeps the graph, and Open3D's dense solver (cubic in the nodes), as small as the
-    frames the objects constrain."""
-    keep = {0, len(ids) - 1}
-    for p, fid in enumerate(ids):
-        if fid in observed:
-            keep.add(p)
-        if p and segments.get(fid, 0) != segments.get(ids[p - 1], 0):
-            keep.update((p - 1, p))
+    node: the observed ones, the first and the last, and both frames of each join ``k`` in
+    ``joins`` (positions k and k + 1 lie in different track segments). The others are placed
+    along the track between their nodes (:func:`between_nodes`), which keeps the graph, and
+    Open3D's dense solver (cubic in the nodes), as small as the frames the objects constrain."""
+    keep = {0, len(ids) - 1} | {p for p, fid in enumerate(ids) if fid in observed}
+    for k in joins:
+        keep.update((k, k + 1))
     return sorted(keep)
 
 
