@@ -66,7 +66,9 @@ class Texture:
         p = np.asarray(points_world, dtype=np.float32)
         a = self.color_a.astype(np.float32)
         if self.checker > 0:
-            q = np.floor(p * np.float32(1.0 / self.tile_m)).astype(np.int32)
+            # the lattice is offset by half a tile: a surface on a lattice plane (the floor,
+            # z = 0) would otherwise flip parity from pixel to pixel with float rounding
+            q = np.floor(p * np.float32(1.0 / self.tile_m) + np.float32(0.5)).astype(np.int32)
             parity = ((q[:, 0] + q[:, 1] + q[:, 2]) & 1).astype(np.float32)
             col = a + parity[:, None] * (self.color_b - self.color_a).astype(np.float32)
         else:
