@@ -280,6 +280,10 @@ class AnnotateConfig(Strict):
         0.08, gt=0, description="a step farther than this from its prediction (constant velocity, or the matched "
         "keypoints' motion) has failed (retried against the frame before, then lost track)")
     odometry_min_fitness: float = Field(0.3, ge=0, le=1, description="lower overlap: lost track")
+    odometry_anchor_check: float = Field(
+        0.5, ge=0, description="a step that carries an object's stage-2 detection (its anchor) more than this many box "
+        "sizes from the object's box in the next frame is redone from a start that carries it there, and the redo kept "
+        "if it halves that distance: a floor or table plane slides under odometry (selfpose/annotate/anchors.py; 0: off)")
     odometry_features: int = Field(
         1000, ge=0, description="ORB keypoints per frame (selfpose/annotate/features.py): their matches give the "
         "motion that odometry restarts from when its constant-velocity result disagrees with them, and place a lost "

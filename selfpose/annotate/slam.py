@@ -14,7 +14,10 @@ their current poses. Device poses get the same refinement (it removes their drif
 Each odometry step starts from a constant-velocity prediction and is checked against the
 two frames' matched ORB keypoints (:mod:`selfpose.annotate.features`): a result that the
 keypoints' motion does not agree with is redone from that motion, which reaches the head
-turns, jerks and dropped frames that put the prediction out of odometry's reach. A frame
+turns, jerks and dropped frames that put the prediction out of odometry's reach. It is
+also checked against the objects' stage-2 detections (:mod:`selfpose.annotate.anchors`): a
+step that carries an object's box away from the object's box in the next frame (a floor
+sliding under odometry) is redone from a start that carries it there. A frame
 whose step fails (too little overlap, implausible motion, disagreement with the keypoints,
 an exception) is tried against the frame before, then relocalised against keyframes from
 the keypoints' motion; if that fails too it is "lost" and recorded with the reason, and the
@@ -41,6 +44,7 @@ import numpy as np
 import open3d as o3d
 from numpy.typing import NDArray
 
+from selfpose.annotate.anchors import ObjectAnchor, anchor_error, anchored_start, frame_anchors
 from selfpose.annotate.collect import Frame, frame_rows, load_frame
 from selfpose.annotate.features import (
     FeatureMotion,
@@ -68,8 +72,8 @@ from selfpose.annotate.view_search import depth_agreement, rotation_starts
 from selfpose.camera import backproject_depth
 from selfpose.config import AnnotateConfig
 from selfpose.geometry import invert_transform, rotation_angle, transform_to_list
-from selfpose.io.schemas import CAMERA_POSES
-from selfpose.io.store import to_table, write_table
+from selfpose.io.schemas import CAMERA_POSES, DETECTIONS
+from selfpose.io.store import read_table, to_table, write_table
 
 odo = o3d.t.pipelines.odometry
 reg = o3d.pipelines.registration
@@ -100,7 +104,8 @@ class OdoFrame:
     """A frame prepared for odometry: block-reduced ``depth_m`` (H, W) float32 metres (0
     invalid), ``intensity`` (H, W) float32 in [0, 1] (grey from RGB, or the normalised depth
     where the frame has no colour), ``depth`` the same depth as an Open3D image, ``K`` of
-    the reduced image, ``keypoints`` (from the full-resolution frame) or None; its image
+    the reduced image, ``keypoints`` (from the full-resolution frame) or None, ``anchors``
+    the objects' detections (:mod:`selfpose.annotate.anchors`, full resolution); its image
     pyramids are kept once built (:meth:`pyramid`)."""
 
     frame_id: int
@@ -109,6 +114,7 @@ class OdoFrame:
     depth: o3d.t.geometry.Image
     K: o3d.core.Tensor
     keypoints: Keypoints3D | None = None
+    anchors: dict[int, ObjectAnchor] = field(default_factory=dict)  # obj_id -> its stage-2 box (anchors.py)
     _pyramids: dict = field(default_factory=dict, repr=False, compare=False)
 
     def pyramid(self, n_levels: int, depth_max: float, with_intensity: bool) -> list:
@@ -145,18 +151,27 @@ def odometry_scale(f: Frame, cfg: AnnotateConfig) -> int:
     return max(1, int(np.ceil(f.depth.shape[1] / cfg.odometry_max_width)))
 
 
-def prepare_odometry_frames(frames: Sequence[Frame], cfg: AnnotateConfig,
-                            keypoints: bool = False) -> dict[int, OdoFrame]:
+def prepare_odometry_frames(frames: Sequence[Frame], cfg: AnnotateConfig, keypoints: bool = False,
+                            boxes: Mapping[int, Sequence[tuple[int, list[float]]]] | None = None
+                            ) -> dict[int, OdoFrame]:
     """{frame_id: frame prepared for odometry} at the first frame's :func:`odometry_scale`,
     prepared on ``cfg.workers`` threads; ``keypoints``: with ``cfg.odometry_features`` ORB
-    keypoints each."""
+    keypoints each; ``boxes`` {frame_id: [(obj_id, [x, y, w, h])]}: the stage-2 detections,
+    which become the frames' object anchors (:func:`~selfpose.annotate.anchors.frame_anchors`)."""
     if not frames:
         return {}
     scale = odometry_scale(frames[0], cfg)
     n_keypoints = cfg.odometry_features if keypoints else 0
+    boxes = boxes or {}
+
+    def prepare(f: Frame) -> OdoFrame:
+        o = prepare_odometry_frame(f, scale, n_keypoints, cfg.odometry_max_depth_m)
+        if boxes.get(f.frame_id):
+            o.anchors = frame_anchors(f.depth, f.K, boxes[f.frame_id])
+        return o
+
     with open3d_single_threaded():
-        prepared = ordered_map(
-            lambda f: prepare_odometry_frame(f, scale, n_keypoints, cfg.odometry_max_depth_m), frames, cfg.workers)
+        prepared = ordered_map(prepare, frames, cfg.workers)
     return {f.frame_id: p for f, p in zip(frames, prepared, strict=True)}
 
 
@@ -212,13 +227,17 @@ def frame_points(f: Frame, stride: int) -> NDArray[np.float64]:
     return backproject_depth(f.depth, f.K, m)[0]
 
 
+Boxes = Mapping[int, Sequence[tuple[int, list[float]]]]  # frame_id -> [(obj_id, [x, y, w, h])], stage 2's
+
+
 def slam_track(frames: Sequence[Frame], cfg: AnnotateConfig,
-               progress: Callable[[int, int], None] | None = None) -> CameraTrack:
-    """Odometry chain + loop closures + pose graph (no refinement; see :func:`refine_track`)."""
+               progress: Callable[[int, int], None] | None = None, boxes: Boxes | None = None) -> CameraTrack:
+    """Odometry chain + loop closures + pose graph (no refinement; see :func:`refine_track`);
+    ``boxes``: the objects' detections, which check the odometry steps (:func:`anchored_odometry`)."""
     if not frames:
         return CameraTrack({}, {}, {}, "slam")
     with open3d_single_threaded(), ThreadPoolExecutor(max_workers=max(1, cfg.workers - 1)) as pool:
-        return _slam_track(frames, cfg, pool, progress)
+        return _slam_track(frames, cfg, pool, progress, boxes)
 
 
 @dataclass
@@ -297,6 +316,36 @@ def checked_odometry(src: OdoFrame, dst: OdoFrame, init: NDArray[np.float64], cf
     if T2 is not None:
         return T2, fit2, ""
     return None, fit, reason or reason2
+
+
+ANCHOR_GAIN = 0.5  # a retry from the anchored start is kept when it brings the anchor at least this much closer
+
+
+def anchored_odometry(src: OdoFrame, dst: OdoFrame, T_dst_src: NDArray[np.float64], fit: float,
+                      init: NDArray[np.float64], cfg: AnnotateConfig) -> tuple[NDArray[np.float64], float]:
+    """An accepted step ``T_dst_src`` checked against the objects' detections: when it
+    carries the source frame's anchors more than ``cfg.odometry_anchor_check`` box sizes from
+    the destination's boxes (:func:`~selfpose.annotate.anchors.anchor_error`; a plane slides
+    under odometry), it is redone (:func:`checked_odometry`) from the start that carries them
+    there (:func:`~selfpose.annotate.anchors.anchored_start`, with the rotation of ``init``,
+    then none), and the redo that brings them closest is kept if it cuts the distance by
+    ``ANCHOR_GAIN``. A failed step is not redone this way: a start placed by the anchors
+    lands near them whatever the motion, so only a step that odometry accepted is evidence
+    to weigh them against. Frames without a common anchor keep the step. Returns
+    (T_dst_src, fitness)."""
+    e0 = anchor_error(T_dst_src, src.anchors, dst.anchors) if cfg.odometry_anchor_check > 0 else None
+    if e0 is None or e0 <= cfg.odometry_anchor_check:
+        return T_dst_src, fit
+    best, best_e = (T_dst_src, fit), ANCHOR_GAIN * e0
+    for R in (init[:3, :3], np.eye(3)):
+        start = anchored_start(R, src.anchors, dst.anchors)
+        T, f, _ = checked_odometry(src, dst, start, cfg)
+        e = anchor_error(T, src.anchors, dst.anchors) if T is not None else None
+        if e is not None and e <= best_e:
+            best, best_e = (T, f), e
+            if e <= cfg.odometry_anchor_check:
+                break
+    return best
 
 
 def odometry_from_keypoints(src: OdoFrame, dst: OdoFrame, motion: FeatureMotion, cfg: AnnotateConfig
@@ -411,6 +460,8 @@ def odometry_chain(ids: Sequence[int], odf: dict, cfg: AnnotateConfig, pool: Thr
             steps = k - index[prev]  # constant velocity over the frames between
             init = np.linalg.matrix_power(invert_transform(c.velocity), steps)
             T, fit, reason = checked_odometry(odf[fid], odf[prev], init, cfg, predicted=c.moving)
+            if T is not None:
+                T, fit = anchored_odometry(odf[fid], odf[prev], T, fit, init, cfg)
             if T is not None and steps > 1 and odf[fid].keypoints is None:  # across lost frames, unchecked so far
                 agree = depth_agreement_of(odf[fid], odf[prev], T, cfg)
                 if agree < cfg.relocalise_min_agreement:
@@ -524,12 +575,12 @@ def appended_segments(a: Chain, ref: int, b: Chain) -> dict[int, int]:
 
 
 def _slam_track(frames: Sequence[Frame], cfg: AnnotateConfig, pool: ThreadPoolExecutor,
-                progress: Callable[[int, int], None] | None) -> CameraTrack:
+                progress: Callable[[int, int], None] | None, boxes: Boxes | None = None) -> CameraTrack:
     """:func:`slam_track`; the chain's information matrices are computed on ``pool`` meanwhile.
     With ``cfg.workers`` >= 2 the two halves of the sequence are tracked concurrently, then
     joined by one odometry step; sequentially from the first half's end if that fails or if
     the second half lost most of its frames (its first frame was bad)."""
-    odf = prepare_odometry_frames(frames, cfg, keypoints=uses_keypoints(cfg))
+    odf = prepare_odometry_frames(frames, cfg, keypoints=uses_keypoints(cfg), boxes=boxes)
     ids = [f.frame_id for f in frames]
     done = [0]
 
@@ -686,10 +737,12 @@ def segments_from_rows(rows: Sequence[dict]) -> dict[int, int]:
 
 
 def estimate_camera_poses(frames: Sequence[Frame], cfg: AnnotateConfig, source: str,
-                          progress: Callable[[int, int], None] | None = None) -> CameraTrack:
+                          progress: Callable[[int, int], None] | None = None, boxes: Boxes | None = None
+                          ) -> CameraTrack:
     """Camera poses of a sequence from ``source`` ("slam" or "device"), then refined. SLAM
-    by ``cfg.slam_method``: the odometry chain (:func:`slam_track`) or frame-to-model
-    tracking (:func:`selfpose.annotate.model_track.model_track`)."""
+    by ``cfg.slam_method``: the odometry chain (:func:`slam_track`, its steps checked against
+    the objects' detections ``boxes`` where given) or frame-to-model tracking
+    (:func:`selfpose.annotate.model_track.model_track`)."""
     if len(frames) == 1:
         return CameraTrack({frames[0].frame_id: np.eye(4)}, {frames[0].frame_id: 1.0}, {}, "identity")
     if source == "device":
@@ -699,21 +752,26 @@ def estimate_camera_poses(frames: Sequence[Frame], cfg: AnnotateConfig, source: 
 
         track = model_track(frames, cfg, progress)
     else:
-        track = slam_track(frames, cfg, progress)
+        track = slam_track(frames, cfg, progress, boxes)
     return refine_track(frames, track, cfg)
 
 
 def run_camera_poses(
     frames_path: str | Path, store_root: str | Path, cfg: AnnotateConfig, source: str | None = None,
-    progress: Callable[[int, int], None] | None = None,
+    progress: Callable[[int, int], None] | None = None, detections_path: str | Path | None = None,
 ) -> StageRecord:
-    """Stage 6a: the camera_poses table (all accepted frames; lost ones with the reason)."""
+    """Stage 6a: the camera_poses table (all accepted frames; lost ones with the reason);
+    ``detections_path``: stage 2's table, whose boxes check the SLAM steps."""
     t0 = time.perf_counter()
     rows_f = frame_rows(frames_path)
     source = source or cfg.camera_poses
     frames = ordered_map(lambda r: load_frame(r, cfg, with_rgb=cfg.odometry_method != "point_to_plane"), rows_f,
                          cfg.workers)
-    track = estimate_camera_poses(frames, cfg, source, progress)
+    boxes: dict[int, list[tuple[int, list[float]]]] = {}
+    if detections_path is not None:
+        for d in read_table(detections_path, DETECTIONS).to_pylist():
+            boxes.setdefault(int(d["frame_id"]), []).append((int(d["obj_id"]), list(d["bbox"])))
+    track = estimate_camera_poses(frames, cfg, source, progress, boxes)
     scene_id = rows_f[0]["scene_id"] if rows_f else ""
     rows = track_to_rows(scene_id, [f.frame_id for f in frames], track)
     ref = write_table(store_root, "camera_poses", to_table(rows, CAMERA_POSES))

@@ -141,7 +141,7 @@ def local_icp(ctx: StageContext, t: Mapping[str, Path]) -> StageRecord:
 def camera_poses(ctx: StageContext, t: Mapping[str, Path]) -> StageRecord:
     from selfpose.annotate.slam import run_camera_poses
 
-    return run_camera_poses(t["frames"], ctx.store_root, ctx.cfg, ctx.source)
+    return run_camera_poses(t["frames"], ctx.store_root, ctx.cfg, ctx.source, detections_path=t["detections"])
 
 
 def fusion(ctx: StageContext, t: Mapping[str, Path]) -> StageRecord:
@@ -174,8 +174,9 @@ STAGES: tuple[Stage, ...] = (
           "Stage 4: automatic selection with the manual override."),
     Stage("local_icp", "annotate-5-local-icp", local_icp, ("frames", "predictions", "selection"), ("local_icp",),
           ("models_dir",), "Stage 5: local ICP (Eq. 1)."),
-    Stage("camera_poses", "annotate-6a-camera-poses", camera_poses, ("frames",), ("camera_poses",), ("source",),
-          "Stage 6a: camera poses (device or SLAM), refined against the scene map."),
+    Stage("camera_poses", "annotate-6a-camera-poses", camera_poses, ("frames", "detections"), ("camera_poses",),
+          ("source",), "Stage 6a: camera poses (device or SLAM, its steps checked against the detections), refined "
+          "against the scene map."),
     Stage("fusion", "annotate-6b-fusion", fusion, ("frames", "predictions", "local_icp", "camera_poses"),
           ("fused_cloud", "global_pose", "camera_poses_refined"), ("out_dir", "models_dir"),
           "Stage 6b: fused cloud and global pose (Eq. 2)."),
