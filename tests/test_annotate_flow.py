@@ -57,6 +57,8 @@ def test_flow_labels_match_ground_truth_and_rerun_hits_the_cache(prefect_server,
     assert (out / "fused_cloud.ply").stat().st_size > 1000
     assert json.loads((out / "summary.json").read_text())["frames_labelled"] == 20
     assert [st["stage"] for st in s["stages"]][-1] == "labels"
+    # stage 6a got stage 2's boxes (its odometry checks; selfpose/annotate/anchors.py)
+    assert next(st for st in s["stages"] if st["stage"] == "camera_poses")["extra"]["n_frames_with_boxes"] == 20
     # same inputs: every stage is reused
     s2 = _run(scene, out)
     assert set(s2["cached_stages"]) == {st["stage"] for st in s["stages"]}

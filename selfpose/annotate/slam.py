@@ -776,7 +776,8 @@ def run_camera_poses(
     rows = track_to_rows(scene_id, [f.frame_id for f in frames], track)
     ref = write_table(store_root, "camera_poses", to_table(rows, CAMERA_POSES))
     return StageRecord("camera_poses", {"camera_poses": ref}, time.perf_counter() - t0, len(frames),
-                       {"n_tracked": len(track.T_world_cam), "n_lost": len(track.lost), "source": source})
+                       {"n_tracked": len(track.T_world_cam), "n_lost": len(track.lost), "source": source,
+                        "n_frames_with_boxes": len(boxes)})
 
 
 def frame_to_frame_track(frames: Sequence[Frame], cfg: AnnotateConfig) -> CameraTrack:

@@ -95,7 +95,8 @@ class Stage:
     ``task_name``: its Prefect task (``annotate-N-...``); ``fn``: runs it; ``inputs``/
     ``outputs``: the tables it reads/writes, by name (an input is an output of an earlier
     stage); ``settings``: the run settings (:data:`SETTINGS`) it reads, which with its
-    input tables, the config and the code make its cache key."""
+    input tables, the config and the code make its cache key; ``optional``: input tables it
+    uses when a run has them (camera tracking alone runs no detection)."""
 
     name: str
     task_name: str
@@ -104,6 +105,7 @@ class Stage:
     outputs: tuple[str, ...]
     settings: tuple[str, ...] = ()
     doc: str = ""
+    optional: tuple[str, ...] = ()
 
 
 def collect(ctx: StageContext, t: Mapping[str, Path]) -> StageRecord:
@@ -141,7 +143,7 @@ def local_icp(ctx: StageContext, t: Mapping[str, Path]) -> StageRecord:
 def camera_poses(ctx: StageContext, t: Mapping[str, Path]) -> StageRecord:
     from selfpose.annotate.slam import run_camera_poses
 
-    return run_camera_poses(t["frames"], ctx.store_root, ctx.cfg, ctx.source, detections_path=t["detections"])
+    return run_camera_poses(t["frames"], ctx.store_root, ctx.cfg, ctx.source, detections_path=t.get("detections"))
 
 
 def fusion(ctx: StageContext, t: Mapping[str, Path]) -> StageRecord:
@@ -174,9 +176,9 @@ STAGES: tuple[Stage, ...] = (
           "Stage 4: automatic selection with the manual override."),
     Stage("local_icp", "annotate-5-local-icp", local_icp, ("frames", "predictions", "selection"), ("local_icp",),
           ("models_dir",), "Stage 5: local ICP (Eq. 1)."),
-    Stage("camera_poses", "annotate-6a-camera-poses", camera_poses, ("frames", "detections"), ("camera_poses",),
-          ("source",), "Stage 6a: camera poses (device or SLAM, its steps checked against the detections), refined "
-          "against the scene map."),
+    Stage("camera_poses", "annotate-6a-camera-poses", camera_poses, ("frames",), ("camera_poses",), ("source",),
+          "Stage 6a: camera poses (device or SLAM, its steps checked against the detections where the run has them), "
+          "refined against the scene map.", optional=("detections",)),
     Stage("fusion", "annotate-6b-fusion", fusion, ("frames", "predictions", "local_icp", "camera_poses"),
           ("fused_cloud", "global_pose", "camera_poses_refined"), ("out_dir", "models_dir"),
           "Stage 6b: fused cloud and global pose (Eq. 2)."),
@@ -192,7 +194,7 @@ def check_graph(stages: tuple[Stage, ...] = STAGES) -> None:
     written twice, names are unique and settings are known."""
     written: set[str] = set()
     for s in stages:
-        if missing := [t for t in s.inputs if t not in written]:
+        if missing := [t for t in (*s.inputs, *s.optional) if t not in written]:
             raise ValueError(f"stage {s.name} reads {missing} before any stage writes them")
         if twice := written & set(s.outputs):
             raise ValueError(f"stage {s.name} writes {sorted(twice)} again")
@@ -206,7 +208,8 @@ def check_graph(stages: tuple[Stage, ...] = STAGES) -> None:
 def run_stage(stage: Stage, ctx: StageContext, tables: Mapping[str, str | Path]) -> StageRecord:
     """Run ``stage`` on the input tables it names (``tables``: table name -> Parquet path,
     more may be given); ValueError when it does not write exactly its declared outputs."""
-    rec = stage.fn(ctx, {name: Path(tables[name]) for name in stage.inputs})
+    given = [*stage.inputs, *(name for name in stage.optional if tables.get(name))]
+    rec = stage.fn(ctx, {name: Path(tables[name]) for name in given})
     if set(rec.tables) != set(stage.outputs):
         raise ValueError(f"stage {stage.name} wrote {sorted(rec.tables)}, declared {sorted(stage.outputs)}")
     return rec

@@ -135,7 +135,7 @@ def build_summary(
     out = {
         "scene_id": labels[0]["scene_id"] if labels else Path(scene_dir).name,
         "stages": [{"stage": r.stage, "row": TABLE2_ROWS.get(r.stage, r.stage), "seconds": round(r.seconds, 4),
-                    "frames": r.frames} for r in records],
+                    "frames": r.frames, "extra": r.extra} for r in records],
         "seconds_stage_1": round(s1, 4),
         "seconds_stages_2_7": round(s27, 4),
         "frames_labelled": n_lab_frames,

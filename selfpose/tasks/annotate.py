@@ -88,17 +88,20 @@ def task_context(params: dict[str, Any]) -> StageContext:
 def stage_task(stage: Stage) -> Task:
     """The Prefect task of ``stage``, named ``stage.task_name``. Its parameters: the input
     tables by name (``{"name", "version", "path"}`` dicts), ``store_root``, ``cfg`` and the
-    stage's settings (default None); it returns the stage's record as a JSON dict."""
+    stage's settings (default None) and its optional input tables (default None); it returns
+    the stage's record as a JSON dict."""
 
     def fn(**params: Any) -> dict:
         tables = {name: params[name]["path"] for name in stage.inputs}
+        tables |= {name: params[name]["path"] for name in stage.optional if params.get(name)}
         return run_stage(stage, task_context(params), tables).to_json()
 
     P = inspect.Parameter
     fn.__signature__ = inspect.Signature(  # type: ignore[attr-defined]
         [P(n, P.KEYWORD_ONLY, annotation=dict) for n in stage.inputs]
         + [P("store_root", P.KEYWORD_ONLY, annotation=str), P("cfg", P.KEYWORD_ONLY, annotation=AnnotateConfig)]
-        + [P(n, P.KEYWORD_ONLY, default=None, annotation=str | None) for n in stage.settings],
+        + [P(n, P.KEYWORD_ONLY, default=None, annotation=str | None) for n in stage.settings]
+        + [P(n, P.KEYWORD_ONLY, default=None, annotation=dict | None) for n in stage.optional],
         return_annotation=dict)
     fn.__name__ = fn.__qualname__ = f"{stage.name}_task"
     fn.__doc__ = stage.doc
