@@ -79,6 +79,7 @@ odo = o3d.t.pipelines.odometry
 reg = o3d.pipelines.registration
 GREY_WEIGHTS = np.array([0.299, 0.587, 0.114], dtype=np.float32)  # Open3D's RGBToGray weights
 ODOMETRY_BLOCK_DEPTH_M = 0.07  # odometry's depth outlier distance: a block averages within it
+Boxes = Mapping[int, Sequence[tuple[int, list[float]]]]  # frame_id -> [(obj_id, [x, y, w, h])], stage 2's
 
 @dataclass
 class CameraTrack:
@@ -152,8 +153,7 @@ def odometry_scale(f: Frame, cfg: AnnotateConfig) -> int:
 
 
 def prepare_odometry_frames(frames: Sequence[Frame], cfg: AnnotateConfig, keypoints: bool = False,
-                            boxes: Mapping[int, Sequence[tuple[int, list[float]]]] | None = None
-                            ) -> dict[int, OdoFrame]:
+                            boxes: Boxes | None = None) -> dict[int, OdoFrame]:
     """{frame_id: frame prepared for odometry} at the first frame's :func:`odometry_scale`,
     prepared on ``cfg.workers`` threads; ``keypoints``: with ``cfg.odometry_features`` ORB
     keypoints each; ``boxes`` {frame_id: [(obj_id, [x, y, w, h])]}: the stage-2 detections,
@@ -225,9 +225,6 @@ def frame_points(f: Frame, stride: int) -> NDArray[np.float64]:
     m = np.zeros(f.depth.shape, dtype=bool)
     m[::stride, ::stride] = True
     return backproject_depth(f.depth, f.K, m)[0]
-
-
-Boxes = Mapping[int, Sequence[tuple[int, list[float]]]]  # frame_id -> [(obj_id, [x, y, w, h])], stage 2's
 
 
 def slam_track(frames: Sequence[Frame], cfg: AnnotateConfig,
@@ -318,7 +315,7 @@ def checked_odometry(src: OdoFrame, dst: OdoFrame, init: NDArray[np.float64], cf
     return None, fit, reason or reason2
 
 
-ANCHOR_GAIN = 0.5  # a retry from the anchored start is kept when it brings the anchor at least this much closer
+ANCHOR_GAIN = 0.5  # a redo from the anchored start is kept when it brings the anchors at least this much closer
 
 
 def anchored_odometry(src: OdoFrame, dst: OdoFrame, T_dst_src: NDArray[np.float64], fit: float,
