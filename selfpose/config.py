@@ -227,6 +227,11 @@ class AnnotateConfig(Strict):
         None, gt=0, description="segmentation from the model leaves out the dominant plane around the object (the "
         "surface it stands on) within this many depth-noise sigmas of it, e.g. 3 for small objects on a table "
         "(None: keeps it; removing it costs the robot labels: docs/experiments.md)")
+    predict_every: int = Field(
+        1, ge=1, description="stage 3 runs the trained pose model on every k-th frame that has a stage-2 box (the "
+        "first, then every k-th after it): the global pose is fused from those views and every tracked frame is "
+        "still labelled, but the consensus and the view checks that reject a false instance see k times fewer "
+        "views; given initial poses (--init-poses) are used on every frame")
     # 4 selection
     min_confidence: float = Field(0.15, ge=0, le=1, description="6DPoseCNN confidence x detector score below: not selected")
     min_mask_area: float | None = Field(

@@ -34,7 +34,7 @@ from selfpose.geometry import (
 )
 from selfpose.io import bop
 from selfpose.io.files import atomic_write_json
-from selfpose.io.schemas import LOCAL_ICP, PREDICTIONS
+from selfpose.io.schemas import DETECTIONS, LOCAL_ICP, PREDICTIONS
 from selfpose.io.store import read_table
 from selfpose.metrics import add, ate_rmse
 
@@ -362,3 +362,56 @@ def test_a_joint_refinement_that_breaks_a_landmark_is_retried_with_the_most_seen
     out = fusion.refine_jointly(state, inp, models, _Frames(), RCFG)
     assert calls == [(0, 1), (0,)] and out.n_obs == 0
     assert all(np.array_equal(out.cams[f], cams[f]) for f in cams) and out.rows == state.rows
+
+
+@given(st.sets(st.integers(0, 60), max_size=40), st.sets(st.integers(0, 60), max_size=40), st.integers(1, 7))
+@settings(max_examples=60, deadline=None)
+def test_predicted_frames_are_every_kth_boxed_frame(frame_ids, boxed_ids, every):
+    rows = [{"frame_id": f} for f in sorted(frame_ids, reverse=True)]
+    by_frame = {f: [{"obj_id": 1}] for f in boxed_ids}
+    got = [int(r["frame_id"]) for r in initial_pose.predicted_frames(rows, by_frame, every)]
+    boxed = sorted(frame_ids & boxed_ids)
+    assert got == boxed[::every]
+    assert all(f in by_frame for f in got)
+    if boxed:
+        assert got[0] == boxed[0] and len(got) == -(-len(boxed) // every)
+
+
+def test_predicted_frames_rejects_a_stride_below_one():
+    with pytest.raises(ValueError, match="at least 1"):
+        initial_pose.predicted_frames([], {}, 0)
+
+
+class GtPredictor:
+    """A pose predictor that returns the scene's ground-truth poses and records the frames
+    (by their depth image) it is asked about."""
+
+    def __init__(self, poses_by_depth: dict) -> None:
+        self.poses_by_depth = poses_by_depth
+        self.calls: list[int] = []
+
+    def predict(self, rgb, depth_m, K, detections=()):  # noqa: ANN001
+        from selfpose.annotate.protocols import PoseHypothesis
+
+        fid, insts = self.poses_by_depth[depth_m.tobytes()]
+        self.calls.append(fid)
+        return [PoseHypothesis(i.obj_id, i.T_cam_obj, 0.9, None, list(d.bbox)) for i, d in zip(insts, detections, strict=True)]
+
+
+@pytest.mark.parametrize("every", [1, 3])
+def test_the_pose_model_runs_on_every_kth_boxed_frame(scene, models, staged, tmp_path, every):
+    st_, rec = staged
+    fr = rec["frames"].ref("frames").path
+    gt = bop.read_scene_gt(scene.scene_dir / "scene_gt.json")
+    rows = collect.frame_rows(fr)
+    by_depth = {collect.load_frame(r, CFG).depth.tobytes(): (int(r["frame_id"]), gt[int(r["frame_id"])])
+                for r in rows}
+    pred = GtPredictor(by_depth)
+    cfg = CFG.model_copy(update={"predict_every": every})
+    r3 = initial_pose.run_initial_pose(fr, rec["boxes"].ref("detections").path, tmp_path, cfg, models,
+                                       predictor=pred)
+    table = read_table(r3.ref("predictions").path, PREDICTIONS).to_pylist()
+    boxed = sorted({int(d["frame_id"]) for d in read_table(rec["boxes"].ref("detections").path, DETECTIONS).to_pylist()})
+    assert pred.calls == boxed[::every]
+    assert sorted({int(p["frame_id"]) for p in table}) == boxed[::every]
+    assert r3.extra["n_frames_predicted"] == len(boxed[::every])

@@ -147,6 +147,16 @@ def _best_box(dets: list[dict], obj_id: int, ref_box: list[float] | None) -> lis
     return cands[int(np.argmax(ious))] if max(ious) > 0 else ref_box
 
 
+def predicted_frames(rows_f: list[dict], by_frame: Mapping[int, list[dict]], every: int) -> list[dict]:
+    """The frame rows stage 3 runs the pose model on: of the frames with a stage-2 box, in
+    frame order, the first and every ``every``-th after it. Raises ValueError for
+    ``every`` < 1."""
+    if every < 1:
+        raise ValueError(f"every must be at least 1, got {every}")
+    boxed = [r for r in sorted(rows_f, key=lambda r: int(r["frame_id"])) if by_frame.get(int(r["frame_id"]))]
+    return boxed[::every]
+
+
 def run_initial_pose(
     frames_path: str | Path,
     detections_path: str | Path,
@@ -205,11 +215,12 @@ def run_initial_pose(
             })
         return out
 
+    todo = predicted_frames(rows_f, by_frame, cfg.predict_every) if predictor is not None else rows_f
     for m in models.values():  # built here, not lazily inside the worker threads
         _ = m.kdtree
     # per frame on cfg.workers threads (a learned predictor runs its own torch threads: one at a time)
-    per_frame = ordered_map(frame_predictions, rows_f, cfg.workers if predictor is None else 1)
+    per_frame = ordered_map(frame_predictions, todo, cfg.workers if predictor is None else 1)
     out = [p for preds in per_frame for p in preds]
     ref = write_table(store_root, "predictions", to_table(out, PREDICTIONS))
     return StageRecord("initial_pose", {"predictions": ref}, time.perf_counter() - t0, len(rows_f),
-                       {"n_predictions": len(out)})
+                       {"n_predictions": len(out), "n_frames_predicted": len(todo)})
