@@ -5,6 +5,7 @@ from __future__ import annotations
 import shutil
 
 import numpy as np
+import open3d as o3d
 import pytest
 from annotate_scene import make_scene
 from hypothesis import given, settings
@@ -415,3 +416,35 @@ def test_the_pose_model_runs_on_every_kth_boxed_frame(scene, models, staged, tmp
     assert pred.calls == boxed[::every]
     assert sorted({int(p["frame_id"]) for p in table}) == boxed[::every]
     assert r3.extra["n_frames_predicted"] == len(boxed[::every])
+
+
+def test_the_retry_reuses_the_objects_registration_from_scratch(models, monkeypatch):
+    """with_global_fallback forced twice on one object with one ``registrations`` memo (the
+    fall-back, then the weak-confirmation retry, at the same unrefined cameras) registers the
+    object once and appends the same pose both times; without the memo it registers twice."""
+    from selfpose.annotate import fusion
+
+    model = next(iter(models.values()))
+    oid = model.model.obj_id
+    cams = {fid: make_transform(np.eye(3), [0.02 * fid, 0.0, 0.0]) for fid in range(4)}
+    preds = [{"frame_id": f, "inst_id": 0, "obj_id": oid, "T_cam_obj": transform_to_list(np.eye(4)),
+              "confidence": 0.9, "mask_png": b""} for f in cams]
+    inp = fusion.FusionInputs("s", {}, [], cams, [], preds, False)
+    state = FusionState([], {}, {})
+    T = make_transform(axis_angle_to_matrix([0.1, 0.2, 0.0]), [0.0, 0.1, 1.0])
+    calls = []
+
+    def register(mine, masks, cams_, frames, m, cfg):
+        calls.append(len(mine))
+        return T, T, 0.6, 0.001, [], o3d.geometry.PointCloud()
+
+    monkeypatch.setattr(fusion, "register_from_scratch", register)
+    memo: dict = {}
+    first = fusion.with_global_fallback(state, inp, models, _Frames(), RCFG, frozenset({oid}), registrations=memo)
+    again = fusion.with_global_fallback(first, inp, models, _Frames(), RCFG, frozenset({oid}), registrations=memo)
+    assert calls == [4] and set(memo) == {oid}
+    assert [g["accepted"] for g in again.rows] == [False, True]
+    assert again.rows[0]["T_world_obj"] == again.rows[1]["T_world_obj"] == transform_to_list(T)
+    fusion.with_global_fallback(state, inp, models, _Frames(), RCFG, frozenset({oid}))
+    fusion.with_global_fallback(state, inp, models, _Frames(), RCFG, frozenset({oid}))
+    assert calls == [4, 4, 4]

@@ -422,7 +422,8 @@ def better_confirmed(kept: Sequence[dict], new: Mapping, inp: FusionInputs, mode
 
 def with_global_fallback(state: FusionState, inp: FusionInputs, models: Mapping[int, PreparedModel],
                          frames: FrameCache, cfg: AnnotateConfig, force: frozenset[int] = frozenset(),
-                         cfgs: Mapping[int, AnnotateConfig] | None = None) -> FusionState:
+                         cfgs: Mapping[int, AnnotateConfig] | None = None,
+                         registrations: dict[int, tuple | None] | None = None) -> FusionState:
     """Global registration (:func:`register_from_scratch`, at the unrefined cameras
     ``inp.cams``) for each object whose per-view consensus is weak, or that is in ``force``:
     a new accepted instance replaces the object's accepted ones (rejected, with the reason).
@@ -431,7 +432,9 @@ def with_global_fallback(state: FusionState, inp: FusionInputs, models: Mapping[
     worse confirmed by the confident views (:func:`better_confirmed`): a weak consensus is
     still the better pose where the registration fits worse, or where a model that fits part
     of the cloud in a wrong pose scores the higher fitness. ``cfgs``: each object's own
-    lengths (default ``cfg`` for all)."""
+    lengths (default ``cfg`` for all). ``registrations``: {obj_id: register_from_scratch's
+    result}, filled here and read back, so that a later call with the same inputs (the
+    retry of :func:`retry_weakly_confirmed`) does not register the object again."""
     rows, fused = state.copy_rows(), dict(state.fused)
     masks = inp.masks
     scene_cfg = cfg
@@ -440,7 +443,12 @@ def with_global_fallback(state: FusionState, inp: FusionInputs, models: Mapping[
         mine = best_prediction_per_view(inp.predictions, oid, inp.cams)
         if not mine or (oid not in force and consensus_is_strong(rows, oid, len(mine), cfg)):
             continue
-        got = register_from_scratch(mine, masks, inp.cams, frames, models[oid], cfg)
+        if registrations is not None and oid in registrations:
+            got = registrations[oid]
+        else:
+            got = register_from_scratch(mine, masks, inp.cams, frames, models[oid], cfg)
+            if registrations is not None:
+                registrations[oid] = got
         if got is None:
             continue
         T_first, T_final, fit, rmse, views_pts, pcd = got
@@ -561,16 +569,20 @@ def weakly_confirmed_objects(state: FusionState, cfg: AnnotateConfig) -> set[int
 
 
 def retry_weakly_confirmed(state: FusionState, inp: FusionInputs, models: Mapping[int, PreparedModel],
-                           frames: FrameCache, cfg: AnnotateConfig) -> FusionState:
+                           frames: FrameCache, cfg: AnnotateConfig,
+                           cfgs: Mapping[int, AnnotateConfig] | None = None,
+                           registrations: dict[int, tuple | None] | None = None) -> FusionState:
     """A global pose that too few of its views' own confident local ICP poses confirm (the
-    track drifted): the global registration gets a chance for its object, then the joint
-    refinement runs again. The new state is kept only if, for every such object, its new
-    instances' best share beats its old accepted instances' best; otherwise ``state``."""
+    track drifted): the global registration gets a chance for its object (with its own
+    lengths from ``cfgs``, and the ``registrations`` already made: :func:`with_global_fallback`),
+    then the joint refinement runs again. The new state is kept only if, for every such
+    object, its new instances' best share beats its old accepted instances' best; otherwise
+    ``state``."""
     weak = weakly_confirmed_objects(state, cfg)
     if not (cfg.global_registration_fallback and weak):
         return state
-    tried = refine_jointly(with_global_fallback(state, inp, models, frames, cfg, frozenset(weak)),
-                           inp, models, frames, cfg)
+    tried = refine_jointly(with_global_fallback(state, inp, models, frames, cfg, frozenset(weak), cfgs,
+                                                registrations), inp, models, frames, cfg)
     new = view_shares(tried, inp, models, cfg, skip=state.shares)
     old_best = {oid: max(state.shares[g["instance"]][0] for g in state.rows if g["accepted"] and g["obj_id"] == oid)
                 for oid in weak}
@@ -740,11 +752,12 @@ def fuse_scene(inp: FusionInputs, models: Mapping[int, PreparedModel], cfg: Anno
         inp = anchored_to_object(inp, models, cfgs or {}, cfg)
     frames = FrameCache(inp.frames, cfg)
     state = consensus_instances(inp, models, frames, cfg, cfgs)
+    registrations: dict[int, tuple | None] = {}  # each object registered from scratch once
     if cfg.global_registration_fallback:
-        state = with_global_fallback(state, inp, models, frames, cfg, cfgs=cfgs)
+        state = with_global_fallback(state, inp, models, frames, cfg, cfgs=cfgs, registrations=registrations)
     state = refine_jointly(state, inp, models, frames, cfg)
     state = replace(state, shares=view_shares(state, inp, models, cfg))
-    state = retry_weakly_confirmed(state, inp, models, frames, cfg)
+    state = retry_weakly_confirmed(state, inp, models, frames, cfg, cfgs, registrations)
     P, C, N = fused_cloud_arrays(state, cfg)
     return FusionResult(final_pose_rows(state, cfg), refined_camera_rows(inp, state, cfg), P, C, N, state.n_obs,
                         len({int(r["frame_id"]) for r in inp.local_icp}))
