@@ -35,6 +35,7 @@ from selfpose.annotate.registration import (
     ordered_map,
     point_to_plane_icp,
     projective_icp,
+    worker_pool,
 )
 from selfpose.annotate.slam import OdoFrame, odometry_information, prepare_odometry_frames
 from selfpose.annotate.symmetry import canonical_representative, canonical_representatives
@@ -329,36 +330,36 @@ def follow_drift(
         return [got[i] for i, _, _ in objects if i in got]
 
     def observe_chunk(part: Sequence[Frame], C: NDArray[np.float64], ref: float | None) -> list[list[Observation]]:
-        with open3d_single_threaded():
-            return ordered_map(lambda f: observe_frame(f, C, ref), part, cfg.workers)
+        return pool_map(lambda f: observe_frame(f, C, ref), part)
 
     def median_fitness(got: list[list[Observation]]) -> float:
         return float(np.median([o.fitness for per_frame in got for o in per_frame] or [0.0]))
 
-    n = cfg.graph_drift_chunk
-    for k in range(0, len(frames), n):
-        part = frames[k:k + n]
-        ref = float(np.median(fits)) if fits else None
-        got = observe_chunk(part, C, ref)
-        if k == 0 and priors:  # the track may start far from the objects' estimate: try the priors' correction
-            first, m_first, _ = objects[0]
-            guess = camera_correction(
-                [Observation(f.frame_id, first, T, 0.0, 0.0, np.eye(6)) for f in part
-                 if priors.get((f.frame_id, m_first.model.obj_id))
-                 for T in canonical_representatives(priors[(f.frame_id, m_first.model.obj_id)],
-                                                    invert_transform(cams[f.frame_id]) @ T_wo[first],
-                                                    m_first.symmetries)[0]], cams, T_wo)
-            if guess is not None:
-                other = observe_chunk(part, guess, ref)
-                if median_fitness(other) > median_fitness(got) + cfg.graph_rescue_min_gain:
-                    C, got = guess, other
-        for f in part:
-            start[f.frame_id] = C @ cams[f.frame_id]
-        mine = [o for per_frame in got for o in per_frame]
-        latest = [o for per_frame in got[len(got) // 2:] for o in per_frame]
-        C_new = camera_correction(latest or mine, cams, T_wo)
-        if C_new is not None:
-            C = C_new
-        fits += [o.fitness for o in mine]
-        obs += mine
+    with open3d_single_threaded(), worker_pool(cfg.workers) as pool_map:  # one pool for every chunk
+        n = cfg.graph_drift_chunk
+        for k in range(0, len(frames), n):
+            part = frames[k:k + n]
+            ref = float(np.median(fits)) if fits else None
+            got = observe_chunk(part, C, ref)
+            if k == 0 and priors:  # the track may start far from the objects' estimate: try the priors' correction
+                first, m_first, _ = objects[0]
+                guess = camera_correction(
+                    [Observation(f.frame_id, first, T, 0.0, 0.0, np.eye(6)) for f in part
+                     if priors.get((f.frame_id, m_first.model.obj_id))
+                     for T in canonical_representatives(priors[(f.frame_id, m_first.model.obj_id)],
+                                                        invert_transform(cams[f.frame_id]) @ T_wo[first],
+                                                        m_first.symmetries)[0]], cams, T_wo)
+                if guess is not None:
+                    other = observe_chunk(part, guess, ref)
+                    if median_fitness(other) > median_fitness(got) + cfg.graph_rescue_min_gain:
+                        C, got = guess, other
+            for f in part:
+                start[f.frame_id] = C @ cams[f.frame_id]
+            mine = [o for per_frame in got for o in per_frame]
+            latest = [o for per_frame in got[len(got) // 2:] for o in per_frame]
+            C_new = camera_correction(latest or mine, cams, T_wo)
+            if C_new is not None:
+                C = C_new
+            fits += [o.fitness for o in mine]
+            obs += mine
     return obs, start

@@ -70,6 +70,18 @@ def ordered_map(fn: Callable[[A], B], items: Sequence[A], workers: int) -> list[
         return list(ex.map(fn, items))
 
 
+@contextmanager
+def worker_pool(workers: int) -> Iterator[Callable[[Callable[[A], B], Sequence[A]], list[B]]]:
+    """A map like :func:`ordered_map` whose ``workers`` threads start once and serve every
+    call inside the ``with`` block (for many short maps in a row); the mapped function must
+    not itself map on the same pool."""
+    if workers <= 1:
+        yield lambda fn, items: [fn(x) for x in items]
+        return
+    with ThreadPoolExecutor(max_workers=workers) as ex:
+        yield lambda fn, items: [fn(x) for x in items] if len(items) <= 1 else list(ex.map(fn, items))
+
+
 @dataclass
 class IndexedTarget:
     """Target surface: (M, 3) points, (M, 3) unit normals, a KD-tree over the points."""
