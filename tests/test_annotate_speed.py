@@ -13,7 +13,7 @@ import pytest
 from selfpose.annotate.icp import icp_target, multiscale_icp
 from selfpose.annotate.modelset import PreparedModel
 from selfpose.annotate.objectgraph import icp_subsample
-from selfpose.annotate.registration import open3d_single_threaded, ordered_map
+from selfpose.annotate.registration import open3d_single_threaded, ordered_map, worker_pool
 from selfpose.geometry import axis_angle_to_matrix, invert_transform, make_transform
 from selfpose.io.models import ObjectModel
 
@@ -43,6 +43,23 @@ def test_ordered_map_keeps_the_items_order_whatever_the_timing():
     assert len({name for _, name in got}) == 2  # really ran on two threads
     assert ordered_map(lambda x: x + 1, [1, 2, 3], workers=1) == [2, 3, 4]
     assert ordered_map(lambda x: x, [], workers=4) == []
+
+
+def test_worker_pool_keeps_the_order_and_serves_every_map_with_the_same_threads():
+    def slow_first(x: int) -> tuple[int, str]:
+        time.sleep(0.02 if x % 3 == 0 else 0.0)
+        return x * x, threading.current_thread().name
+
+    names: set[str] = set()
+    with worker_pool(2) as pool_map:
+        for start in range(0, 30, 6):
+            got = pool_map(slow_first, list(range(start, start + 6)))
+            assert [v for v, _ in got] == [x * x for x in range(start, start + 6)]
+            names |= {name for _, name in got}
+        assert pool_map(lambda x: x, []) == []
+    assert len(names) == 2  # five maps, two threads in all
+    with worker_pool(1) as pool_map:
+        assert pool_map(lambda x: (x, threading.current_thread().name), [4]) == [(4, threading.current_thread().name)]
 
 
 def test_open3d_single_threaded_limits_and_restores():
