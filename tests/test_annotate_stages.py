@@ -448,3 +448,37 @@ def test_the_retry_reuses_the_objects_registration_from_scratch(models, monkeypa
     fusion.with_global_fallback(state, inp, models, _Frames(), RCFG, frozenset({oid}))
     fusion.with_global_fallback(state, inp, models, _Frames(), RCFG, frozenset({oid}))
     assert calls == [4, 4, 4]
+
+
+def test_an_instance_its_confident_views_refute_is_no_landmark_unless_most_seen(models, monkeypatch):
+    """Instance 0 (most views) and 1 are refuted by their confident views at the tracked
+    cameras, instance 2 is confirmed: the graph's landmarks are 0 (its object's most seen
+    instance, kept whatever its views say) and 2, not 1."""
+    from dataclasses import replace
+
+    from selfpose.annotate import fusion
+
+    model = next(iter(models.values()))
+    oid = model.model.obj_id
+    rows = [pose_row("s", i, oid, np.eye(4), make_transform(np.eye(3), [0.5 * i, 0, 0]), n, 0, 0.6, 0.001, 900)
+            for i, n in enumerate((60, 20, 10))]
+    state = FusionState(rows, {i: FusedInstance(model, [], None) for i in range(3)}, {})
+    cams = {0: np.eye(4), 1: make_transform(np.eye(3), [0.05, 0, 0])}
+    inp = fusion.FusionInputs("s", {0: {}, 1: {}}, [], cams, [], [], False)
+    shares = {0: (0.0, 5), 1: (0.0, 5), 2: (1.0, 5)}
+    monkeypatch.setattr(fusion, "confirmed_view_share", lambda g, loc, cams_, m, cfg: shares[g["instance"]])
+    calls = []
+
+    def refined(state, inp, landmarks, loaded, od, infos, cfg, consensus_priors=False):
+        calls.append(tuple(sorted(i for i, _, _ in landmarks)))
+        return replace(state, n_obs=3)
+
+    monkeypatch.setattr(fusion, "refined_with_landmarks", refined)
+    assert fusion.no_view_confirms(0.0, RCFG.min_instance_views, RCFG)
+    assert not fusion.no_view_confirms(0.0, RCFG.min_instance_views - 1, RCFG)
+    fusion.refine_jointly(state, inp, models, _Frames(), RCFG)
+    assert calls == [(0, 2)]
+    shares[1] = (0.5, 5)  # confirmed by half its views: a landmark again
+    calls.clear()
+    fusion.refine_jointly(state, inp, models, _Frames(), RCFG)
+    assert calls == [(0, 1, 2)]

@@ -467,6 +467,20 @@ def with_global_fallback(state: FusionState, inp: FusionInputs, models: Mapping[
     return replace(state, rows=rows, fused=fused)
 
 
+def refuted_by_views(g: Mapping, inp: FusionInputs, model: PreparedModel, cfg: AnnotateConfig) -> bool:
+    """Whether at least ``cfg.min_instance_views`` confident views check the instance row
+    ``g`` at the tracked cameras ``inp.cams`` and none of them confirms it
+    (:func:`confirmed_view_share`): the rule by which :func:`final_pose_rows` rejects an
+    instance, applied before the joint refinement."""
+    return no_view_confirms(*confirmed_view_share(g, inp.local_icp, inp.cams, model, cfg), cfg)
+
+
+def no_view_confirms(share: float, n_confident: int, cfg: AnnotateConfig) -> bool:
+    """At least ``cfg.min_instance_views`` confident views checked an instance and none of
+    them confirmed it (``share`` 0): a false instance."""
+    return n_confident >= cfg.min_instance_views and share == 0.0
+
+
 def refine_jointly(state: FusionState, inp: FusionInputs, models: Mapping[int, PreparedModel],
                    frames: FrameCache, cfg: AnnotateConfig) -> FusionState:
     """Joint refinement of cameras and objects (the objects as landmarks,
@@ -474,25 +488,29 @@ def refine_jointly(state: FusionState, inp: FusionInputs, models: Mapping[int, P
     ``inp.cams``, then each instance fused again at the refined cameras with its fitness (and
     with ``cfg.graph_reregister`` Eq. 2, always for an instance outside the graph) there.
 
-    The landmarks are the accepted instances at least ``cfg.graph_min_fitness`` fit. A
+    The landmarks are the accepted instances at least ``cfg.graph_min_fitness`` fit, except
+    one that its confident views refute at the tracked cameras (:func:`refuted_by_views`)
+    unless it is its object's instance seen in most views. A
     refinement that breaks one of them (:func:`breaks_landmarks`: its fitness falls below
     ``cfg.global_min_fitness``) is dropped: one false instance fitted to the clutter can pull
     every camera away. It is then tried once more with only each object's instance seen in
     most views, its rescue starts only from the views of its consensus. Without the graph
     (disabled, no instance fit for it, one camera, or both tries break a landmark) the
     cameras are ``inp.cams`` and ``n_obs`` 0."""
-    graph_in = [(g["instance"], models[g["obj_id"]], transform_from_list(g["T_world_obj"]))
-                for g in state.rows if g["accepted"] and g["fitness"] >= cfg.graph_min_fitness]
+    fit = [(g["instance"], models[g["obj_id"]], transform_from_list(g["T_world_obj"]))
+           for g in state.rows if g["accepted"] and g["fitness"] >= cfg.graph_min_fitness]
     unrefined = replace(state, cams=dict(inp.cams), n_obs=0)
-    if not (cfg.object_pose_graph and graph_in and len(inp.cams) > 1):
+    if not (cfg.object_pose_graph and fit and len(inp.cams) > 1):
         return unrefined
-    loaded = ordered_map(lambda fid: frames.peek(fid, with_rgb=False), sorted(inp.cams), cfg.workers)
-    od, infos = prepare_odometry_frames(loaded, cfg), {}
     most_seen = {}
-    for i, m, T in graph_in:
+    for i, m, T in fit:
         oid = m.model.obj_id
         if oid not in most_seen or state.rows[i]["n_views"] > state.rows[most_seen[oid][0]]["n_views"]:
             most_seen[oid] = (i, m, T)
+    kept = {i for i, _, _ in most_seen.values()}
+    graph_in = [(i, m, T) for i, m, T in fit if i in kept or not refuted_by_views(state.rows[i], inp, m, cfg)]
+    loaded = ordered_map(lambda fid: frames.peek(fid, with_rgb=False), sorted(inp.cams), cfg.workers)
+    od, infos = prepare_odometry_frames(loaded, cfg), {}
     for landmarks, consensus_priors in ((graph_in, False), (list(most_seen.values()), True)):
         refined = refined_with_landmarks(state, inp, landmarks, loaded, od, infos, cfg, consensus_priors)
         if not breaks_landmarks(refined.rows, state.rows, {i for i, _, _ in landmarks}, cfg.global_min_fitness):
@@ -616,7 +634,7 @@ def final_pose_rows(state: FusionState, cfg: AnnotateConfig) -> list[dict]:
             g["accepted"] = False
             g["reject_reason"] = f"global ICP failed: fitness {g['fitness']:.2f} < {cfg.global_min_fitness}"
         share, n_conf = state.shares.get(g["instance"], (float("nan"), 0))
-        if g["accepted"] and n_conf >= cfg.min_instance_views and share == 0.0:
+        if g["accepted"] and no_view_confirms(share, n_conf, cfg):
             g["accepted"] = False
             g["reject_reason"] = f"no confident view confirms the global pose (0 of {n_conf})"
     return rows
