@@ -64,10 +64,8 @@ def ordered_map(fn: Callable[[A], B], items: Sequence[A], workers: int) -> list[
     """``[fn(x) for x in items]`` computed on up to ``workers`` threads; the results are in
     the items' order whatever the threads' timing (``fn`` must not depend on shared mutable
     state). ``workers`` <= 1 runs in the calling thread."""
-    if workers <= 1 or len(items) <= 1:
-        return [fn(x) for x in items]
-    with ThreadPoolExecutor(max_workers=min(workers, len(items))) as ex:
-        return list(ex.map(fn, items))
+    with worker_pool(min(workers, len(items))) as pool_map:
+        return pool_map(fn, items)
 
 
 @contextmanager
