@@ -77,8 +77,8 @@ def annotate_flow(
     tables: dict[str, dict] = {}
     for stage in STAGES:
         result, was_cached = run_task(STAGE_TASKS[stage.name], lambda r: [v["path"] for v in r["tables"].values()],
-                                      refresh_cache, **{n: tables[n] for n in (*stage.inputs, *stage.optional)
-                                                        if n in tables}, store_root=st, cfg=cfg,
+                                      refresh_cache, **{n: tables[n] for n in stage.inputs},
+                                      **{n: tables[n] for n in stage.optional if n in tables}, store_root=st, cfg=cfg,
                                       **{k: settings[k] for k in stage.settings})
         rec = StageRecord.from_json(result)
         if was_cached:  # done at once: the progress moves with the next stage that runs, or at the end
