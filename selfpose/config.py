@@ -680,6 +680,11 @@ class PoseModelConfig(Strict):
     refine_solver: Literal["point_to_plane", "point_to_point"] = Field(
         "point_to_plane", description="the correspondence refiner's pose solve: a weighted point-to-plane "
         "Gauss-Newton step, or weighted Kabsch on the corrected correspondences")
+    refine_gate: float | None = Field(
+        0.1, gt=0, description="correspondence refiner: a step leaves out the target points farther than this "
+        "many object diameters from the model surface at the current estimate (ICP's maximum correspondence "
+        "distance; at least 3 x the crop's median target distance, so an estimate far off keeps its points), in "
+        "training and at inference; None: every target point counts")
     loss_model_points: int = Field(100, ge=8, description="model points in the ADD loss")
     refine_model_points: int = Field(100000, ge=16, description="surface points (with normals) the "
                                      "correspondence refiner matches against; dense enough that their tangent planes "

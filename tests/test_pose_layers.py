@@ -382,3 +382,63 @@ def test_refiner_perturbations_are_sized_to_each_objects_diameter():
     dt = P[:, :3, 3]
     assert abs(float(dt[obj_index == 0].std()) - 0.008) < 0.0008
     assert abs(float(dt[obj_index == 1].std()) - 0.0005) < 0.00005  # 1 % of 5 cm, not the robot's 8 mm
+
+
+def _seen_box_with_a_table(T_true: torch.Tensor, table_z_offset: float = 0.12) -> tuple[torch.Tensor, torch.Tensor]:
+    """Camera-frame points (1, N, 3): the faces of a 0.3 x 0.2 x 0.1 m box at T_true that a
+    camera at -z sees, plus a 0.5 m square of 'table' points ``table_z_offset`` behind its
+    centre, all kept as target (a segmentation that let the support surface through)."""
+    obs, _ = _box_surface(600, seed=1)
+    obs = obs[obs[:, 2] < 0.0499]
+    g = torch.Generator().manual_seed(2)
+    table = torch.cat([(torch.rand(400, 2, generator=g) - 0.5) * 0.5, torch.full((400, 1), table_z_offset)], 1)
+    points = torch.cat([obs, table]) + T_true[0, :3, 3]
+    return points[None], torch.ones(1, len(points), dtype=torch.bool)
+
+
+def test_the_refiners_gate_leaves_out_target_points_off_the_model():
+    """Plain ICP steps (untrained: equal weights) on a box whose target includes a table:
+    with a gate of 0.1 diameters the table points drop out and the steps reach the box;
+    without one they pull it off."""
+    T_true = torch.eye(4)[None].clone()
+    T_true[0, :3, 3] = torch.tensor([0.05, -0.02, 1.2])
+    points, target = _seen_box_with_a_table(T_true)
+    T0 = T_true.clone()
+    T0[0, :3, 3] += torch.tensor([0.004, -0.003, 0.006])
+    err = {}
+    for gate in (None, 0.1):
+        ref = CorrespondenceRefiner(8, (16, 32), n_objects=1, n_model_points=4000, gate=gate)
+        ref.set_model(0, *_box_surface(4000))
+        with torch.no_grad():
+            T = ref.iterate(points, torch.zeros(1, points.shape[1], 8), target, T0, torch.tensor([0]), 6)[-1]
+        err[gate] = float((T[0, :3, 3] - T_true[0, :3, 3]).norm())
+    assert err[0.1] < 0.001
+    assert err[None] > 0.005
+
+
+def test_the_refiners_gate_widens_to_keep_the_points_of_an_estimate_far_off():
+    T_true = torch.eye(4)[None].clone()
+    T_true[0, :3, 3] = torch.tensor([0.0, 0.0, 1.0])
+    points, target = _seen_box_with_a_table(T_true)
+    far = T_true.clone()
+    far[0, :3, 3] += torch.tensor([0.0, 0.0, 0.5])  # every point over 0.1 diameters from the model
+    gated = CorrespondenceRefiner(8, (16, 32), n_objects=1, n_model_points=4000, gate=0.1)
+    plain = CorrespondenceRefiner(8, (16, 32), n_objects=1, n_model_points=4000)
+    for r in (gated, plain):
+        r.set_model(0, *_box_surface(4000))
+    colour = torch.zeros(1, points.shape[1], 8)
+    with torch.no_grad():
+        assert torch.equal(gated(points, colour, target, far, torch.tensor([0])),
+                           plain(points, colour, target, far, torch.tensor([0])))
+    with pytest.raises(ValueError, match="gate must be positive"):
+        CorrespondenceRefiner(8, (16, 32), n_objects=1, n_model_points=16, gate=0.0)
+
+
+def test_the_refiners_diameters_come_from_its_surface_samples_and_follow_the_buffer():
+    ref = CorrespondenceRefiner(8, (16, 32), n_objects=2, n_model_points=4000)
+    ref.set_model(0, *_box_surface(4000))
+    d = ref.diameters_m()
+    assert float(d[0]) == pytest.approx(float(np.linalg.norm([0.3, 0.2, 0.1])), rel=0.03)
+    assert float(d[1]) == 0.0  # unset
+    ref.set_model(1, *_box_surface(4000, size=(0.05, 0.04, 0.03)))
+    assert float(ref.diameters_m()[1]) == pytest.approx(float(np.linalg.norm([0.05, 0.04, 0.03])), rel=0.03)

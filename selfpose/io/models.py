@@ -101,8 +101,10 @@ def mesh_diameter(vertices: NDArray[np.float64]) -> float:
         pts = np.asarray(hull.vertices)
     except RuntimeError:
         pts = vertices
-    d = np.linalg.norm(pts[:, None, :] - pts[None, :, :], axis=-1)
-    return float(d.max())
+    from scipy.spatial.distance import cdist
+
+    # rows in chunks: a dense surface's hull can have thousands of vertices
+    return float(max(cdist(pts[i:i + 1024], pts).max() for i in range(0, len(pts), 1024)))
 
 
 def read_mesh_file(path: str | Path, units_per_m: float = MM_PER_M) -> tuple[NDArray, NDArray, NDArray]:

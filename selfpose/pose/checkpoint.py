@@ -63,7 +63,7 @@ class PoseSystem(nn.Module):
             if kind == "densefusion" and mcfg.baseline_segmentation == "learned" else None
         if kind == "posecnn" and mcfg.refiner == "correspondence":
             self.refiner = CorrespondenceRefiner(mcfg.rgb_channels, mcfg.refine_dims, len(obj_ids),
-                                                 mcfg.refine_model_points, mcfg.refine_solver)
+                                                 mcfg.refine_model_points, mcfg.refine_solver, mcfg.refine_gate)
         else:  # DenseFusion's refiner: residual pose regression on the points in the estimate's frame
             self.refiner = PoseRefiner(mcfg.rgb_channels, mcfg.refine_dims, len(obj_ids))
 

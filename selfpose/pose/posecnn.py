@@ -276,6 +276,10 @@ class CorrespondenceRefiner(IterativeRefiner):
     (weighted Kabsch) gives T_new = T_est @ Delta. With c = 0 and equal weights a step is one
     point-to-plane ICP step on the target points (the start); training teaches the weights
     (background, occlusion edges) and the corrections (sliding along the surface, noise).
+    With ``gate`` (object diameters), a step leaves out the target points farther than that
+    from the model surface at the current estimate, as ICP bounds its correspondence distance
+    (:meth:`within_gate`): points of a support surface, clutter or an occluder that the
+    segmentation kept, where the learned weights did not learn to drop them.
 
     The model points are buffers (saved in the state_dict); :meth:`set_model` fills them.
     forward(points (B,N,3) m camera frame, colour (B,N,C), target (B,N) bool, T_est (B,4,4),
@@ -283,10 +287,16 @@ class CorrespondenceRefiner(IterativeRefiner):
 
     OFFSET_UNIT_M = 0.02  # offsets enter the MLP in units of 2 cm, clamped to +-5 units
 
+    GATE_MEDIANS = 3.0  # the gate is at least this many times the crop's median target distance
+
     def __init__(self, colour_channels: int, dims: tuple[int, int], n_objects: int, n_model_points: int,
-                 solver: Literal["point_to_plane", "point_to_point"] = "point_to_plane") -> None:
+                 solver: Literal["point_to_plane", "point_to_point"] = "point_to_plane",
+                 gate: float | None = None) -> None:
         super().__init__(colour_channels, dims, extra_channels=7)
-        self.n_objects, self.solver = n_objects, solver
+        if gate is not None and gate <= 0:
+            raise ValueError(f"gate must be positive (object diameters) or None, got {gate}")
+        self.n_objects, self.solver, self.gate = n_objects, solver, gate
+        self._diameters: tuple[tuple[int, int], Tensor] | None = None  # (buffer version, (n_objects,) m)
         self.register_buffer("model_xyz", torch.zeros(n_objects, n_model_points, 3))
         self.register_buffer("model_normals", torch.zeros(n_objects, n_model_points, 3))
         self.head_mlp = PointMLP(2 * dims[-1], [dims[0]])
@@ -324,30 +334,60 @@ class CorrespondenceRefiner(IterativeRefiner):
             out[b] = cached[1].query(P[b])[1]
         return torch.from_numpy(out)
 
-    def model_evidence(self, p_obj: Tensor, obj_index: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    @torch.no_grad()
+    def diameters_m(self) -> Tensor:
+        """(n_objects,) each object's diameter in metres: the largest distance between two of
+        its surface samples (0 for an object whose buffer is unset); kept until the model
+        buffer changes."""
+        from selfpose.io.models import mesh_diameter
+
+        key = (self.model_xyz._version, self.model_xyz.data_ptr())
+        if self._diameters is None or self._diameters[0] != key:
+            d = [mesh_diameter(m.numpy().astype(np.float64)) if bool(m.abs().sum() > 0) else 0.0
+                 for m in self.model_xyz]
+            self._diameters = (key, torch.tensor(d, dtype=self.model_xyz.dtype))
+        return self._diameters[1]
+
+    def within_gate(self, target: Tensor, distance: Tensor, obj_index: Tensor) -> Tensor:
+        """(B, N) bool: the target points (B, N) bool whose distance (B, N) m to the model
+        surface is under ``gate`` x their object's diameter (ICP's maximum correspondence
+        distance), or under ``GATE_MEDIANS`` x the crop's median target distance where that is
+        larger: an estimate far off keeps its points instead of a few chance ones, and every
+        crop keeps at least the half of its target nearest to the model. Without a gate, the
+        target."""
+        if self.gate is None:
+            return target
+        tau = self.gate * self.diameters_m().to(distance)[obj_index][:, None]
+        median = torch.nanmedian(torch.where(target, distance, torch.nan), dim=1, keepdim=True).values
+        tau = torch.maximum(tau, self.GATE_MEDIANS * torch.nan_to_num(median, nan=0.0))
+        return target & (distance < tau)
+
+    def model_evidence(self, p_obj: Tensor, obj_index: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """Point-to-plane offsets o (B, N, 3) m to the nearest model points, their unit normals
-        (B, N, 3), and the MLP's evidence features (B, N, 7): o and the distance in 2 cm units
-        (clamped), the normal."""
+        (B, N, 3), the MLP's evidence features (B, N, 7): o and the distance in 2 cm units
+        (clamped), the normal; and the distances (B, N) m to the nearest model points."""
         nearest = self.nearest_model_point(p_obj, obj_index)
         obj = obj_index[:, None].expand_as(nearest)  # index the buffers directly: no (B, M, 3) copy
         qn, nn_ = self.model_xyz[obj, nearest], self.model_normals[obj, nearest]
         d = qn - p_obj
         o = (d * nn_).sum(-1, keepdim=True) * nn_
         u = self.OFFSET_UNIT_M
-        feats = torch.cat([(o / u).clamp(-5, 5), (d.norm(dim=-1, keepdim=True) / u).clamp(max=5), nn_], dim=-1)
-        return o, nn_, feats
+        dist = d.norm(dim=-1)
+        feats = torch.cat([(o / u).clamp(-5, 5), (dist[..., None] / u).clamp(max=5), nn_], dim=-1)
+        return o, nn_, feats, dist
 
     def step(self, points: Tensor, colour: Tensor, target: Tensor, T_est: Tensor, obj_index: Tensor
              ) -> tuple[Tensor, Tensor]:
         p_obj = to_object_frame(points, T_est)
-        o, normals, evidence = self.model_evidence(p_obj, obj_index)
+        o, normals, evidence, dist = self.model_evidence(p_obj, obj_index)
         scale, f, g = self.encode(p_obj, colour, target, evidence)
         h = self.head_mlp(torch.cat([f, g[:, None, :].expand_as(f)], dim=-1))
         c = _select(self.corr(h), obj_index, 3) * scale
-        w = torch.sigmoid(_select(self.weight(h), obj_index, 1)[..., 0]) * target
+        used = self.within_gate(target, dist, obj_index)
+        w = torch.sigmoid(_select(self.weight(h), obj_index, 1)[..., 0]) * used
         model_xyz = p_obj + o + c
         if self.solver == "point_to_plane":
-            delta = invert_pose(weighted_point_to_plane(p_obj, model_xyz, normals, w + 1e-6 * target))
+            delta = invert_pose(weighted_point_to_plane(p_obj, model_xyz, normals, w + 1e-6 * used))
         else:
-            delta = weighted_kabsch(model_xyz, p_obj, w + 1e-6 * target)
+            delta = weighted_kabsch(model_xyz, p_obj, w + 1e-6 * used)
         return T_est @ delta, model_xyz
