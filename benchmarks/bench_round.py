@@ -64,6 +64,9 @@ CHOICES = {
     "test thirds under the random split used before the block protocol (docs/experiments.md), outside this run",
     "annotation gates and ICP thresholds (annotate.*)": "the simulated stages, bench_generalize's tune cells, the "
     "kitchen's frames 500-749 and composited stage 1, outside this run",
+    "the refiner's gate (pose.model.refine_gate)": "composited stage 2's validation blocks at seeds 0 and 1, with "
+    "the round-1 champions and fine-tuned models of the runs before, outside this run (docs/experiments.md, "
+    "2026-12-25 morning); why the refiner failed was first seen on seed 0's test block",
     "split fractions and block order (round.split_fractions, split_seed)": "not tuned (config)",
 }
 
