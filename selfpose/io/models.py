@@ -94,6 +94,7 @@ def model_path(models_dir: str | Path, obj_id: int) -> Path:
 def mesh_diameter(vertices: NDArray[np.float64]) -> float:
     """Largest distance between two vertices (metres), exact on the convex hull."""
     import open3d as o3d
+    from scipy.spatial.distance import cdist
 
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(vertices))
     try:
@@ -101,8 +102,6 @@ def mesh_diameter(vertices: NDArray[np.float64]) -> float:
         pts = np.asarray(hull.vertices)
     except RuntimeError:
         pts = vertices
-    from scipy.spatial.distance import cdist
-
     # rows in chunks: a dense surface's hull can have thousands of vertices
     return float(max(cdist(pts[i:i + 1024], pts).max() for i in range(0, len(pts), 1024)))
 

@@ -18,6 +18,7 @@ from scipy.spatial import cKDTree
 from torch import Tensor, nn
 
 from selfpose.config import PoseModelConfig
+from selfpose.io.models import mesh_diameter
 from selfpose.pose.cnn import RGBFeatureNet
 from selfpose.pose.layers import (
     PointMLP,
@@ -339,8 +340,6 @@ class CorrespondenceRefiner(IterativeRefiner):
         """(n_objects,) each object's diameter in metres: the largest distance between two of
         its surface samples (0 for an object whose buffer is unset); kept until the model
         buffer changes."""
-        from selfpose.io.models import mesh_diameter
-
         key = (self.model_xyz._version, self.model_xyz.data_ptr())
         if self._diameters is None or self._diameters[0] != key:
             d = [mesh_diameter(m.numpy().astype(np.float64)) if bool(m.abs().sum() > 0) else 0.0
