@@ -441,6 +441,9 @@ class AnnotateConfig(Strict):
     graph_first_icp_thresholds_m: tuple[float, ...] | None = Field(
         None, description="graph_first_icp_thresholds in metres")
     graph_icp_iterations: int = Field(3, ge=1, description="per scale")
+    graph_depth_check: bool = Field(
+        True, description="an object observation constrains the graph only where a label at its pose passes stage "
+        "7's depth checks (visible, agreeing with the frame's depth, not seen through)")
     graph_rescue_fitness_ratio: float = Field(
         0.9, ge=0, le=1, description="first round: an observation below this x the median fitness so far is "
         "redone from the frame's local ICP poses (the fittest is kept); 0 = never")

@@ -1,5 +1,5 @@
-"""Stage 6's drift handling: the camera correction of the object graph's first round and the
-two odometry chains of the SLAM track."""
+"""Stage 6's object graph: the camera correction of its first round, its nodes, the depth
+check of its object observations, and the two odometry chains of the SLAM track."""
 
 from __future__ import annotations
 
@@ -9,17 +9,25 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from selfpose.annotate import collect, slam
+from selfpose.annotate.collect import Frame
+from selfpose.annotate.modelset import PreparedModel
 from selfpose.annotate.objectgraph import (
     Observation,
     between_nodes,
     camera_correction,
     chained_information,
     graph_node_positions,
+    observation_rejected,
+    observe,
     observed_cameras,
 )
+from selfpose.annotate.scale import resolve_lengths
+from selfpose.camera import camera_rays
 from selfpose.config import AnnotateConfig
 from selfpose.geometry import axis_angle_to_matrix, invert_transform, make_transform, rotation_angle
+from selfpose.io.models import surface_points
 from selfpose.metrics import ate_rmse
+from selfpose.sim.robot import make_robot_model
 
 
 @settings(max_examples=25, deadline=None)
@@ -125,3 +133,31 @@ def test_two_odometry_chains_track_like_one(tmp_path):
         assert np.linalg.norm(rel[:3, 3] - rel_gt[:3, 3]) < 0.01
         assert np.rad2deg(rotation_angle(rel[:3, :3], rel_gt[:3, :3])) < 1.0
     assert errs[2] < 0.03 and errs[2] < errs[1] + 0.01
+
+
+
+def test_an_observation_of_clutter_where_the_object_is_not_is_rejected():
+    """The robot predicted 2.4 m ahead, seen obliquely from above. Where the frame shows it,
+    ICP from 8 mm off observes it. Where it is gone and only a plane against its top face
+    remains, ICP pulls the model behind the plane onto the few points near its outline and
+    passes its fitness gate; the depth check rejects that observation: at that pose the
+    robot would be hidden."""
+    K = np.array([[250.0, 0, 160], [0, 250.0, 144], [0, 0, 1]])
+    W, H = 320, 288
+    robot = make_robot_model()
+    m = PreparedModel(robot, *surface_points(robot, 20000, 0))
+    cfg = resolve_lengths(AnnotateConfig(), robot.diameter_m, 2.4, 250.0)
+    T = make_transform(axis_angle_to_matrix(np.array([-2.2, 0.3, 0.2])), np.array([0.05, -0.02, 2.4]))
+    T_pred = T @ make_transform(axis_angle_to_matrix(np.deg2rad([0.5, -0.5, 0.3])), np.array([0.006, -0.004, 0.003]))
+    seen = Frame(0, None, m.raycaster.depth(K, W, H, T, [0, 0, W, H]), K, None)
+    normal, on_top = T[:3, 2], T[:3, :3] @ [0.0, 0.0, m.points[:, 2].max()] + T[:3, 3]
+    rays = camera_rays(K, W, H)
+    t = (on_top @ normal) / (rays @ normal)  # each pixel's ray meets the plane at depth t (rays have z = 1)
+    plane = Frame(1, None, np.where(t > 0, t, 0.0).astype(np.float32), K, None)
+    got = observe(seen, m, m.indexed, T_pred, cfg)
+    assert got is not None and np.linalg.norm(got[0][:3, 3] - T[:3, 3]) < 0.002
+    assert observation_rejected(seen, m, got[0], cfg) == ""
+    unchecked = observe(plane, m, m.indexed, T_pred, cfg.model_copy(update={"graph_depth_check": False}))
+    assert unchecked is not None and unchecked[1] >= cfg.icp_min_fitness
+    assert observation_rejected(plane, m, unchecked[0], cfg).startswith("object barely visible")
+    assert observe(plane, m, m.indexed, T_pred, cfg) is None

@@ -7,8 +7,9 @@ instance (``T_world_obj``). Edges: consecutive camera nodes (the relative motion
 track, certain, weighted by the chained RGB-D odometry information of its steps' depth
 images) and camera-object observations: each
 view's model-to-depth ICP started from the current Eq. 3 prediction (a few millimetres
-off, so it converges where the 15-degree initial pose did not), marked uncertain so that
-wrong observations are pruned by Open3D's line process. Optimised with Levenberg-Marquardt;
+off, so it converges where the 15-degree initial pose did not), kept only where a label at
+its pose would pass stage 7's depth checks (:func:`observation_rejected`), and marked
+uncertain so that wrong observations are pruned by Open3D's line process. Optimised with Levenberg-Marquardt;
 device or SLAM drift is removed where the object is seen.
 
 The per-frame work (observations, motion-edge information) runs on ``cfg.workers`` threads
@@ -27,6 +28,7 @@ from numpy.typing import NDArray
 from selfpose.annotate.boxes import projected_box
 from selfpose.annotate.collect import Frame
 from selfpose.annotate.initial_pose import segment_by_model
+from selfpose.annotate.labels import depth_check, reject_reason
 from selfpose.annotate.modelset import PreparedModel
 from selfpose.annotate.registration import (
     IndexedTarget,
@@ -75,7 +77,8 @@ def observe(f: Frame, model: PreparedModel, target: IndexedTarget, T_pred: NDArr
     subsampled points, nearest model samples).
     ``wide``: the first round's larger segmentation distance and ICP scales (predictions from
     unrefined cameras may be centimetres off). The ICP uses at most ``graph_icp_max_points``
-    of the voxelised points; the edge's information uses all of them. The pose returned is
+    of the voxelised points; the edge's information uses all of them. With
+    ``cfg.graph_depth_check`` a pose that :func:`observation_rejected` rejects is None. The pose returned is
     the symmetric equivalent of the ICP's nearest ``T_pred``
     (:func:`~selfpose.annotate.symmetry.canonical_representative`)."""
     h, w = f.depth.shape
@@ -97,12 +100,26 @@ def observe(f: Frame, model: PreparedModel, target: IndexedTarget, T_pred: NDArr
                                              invert_transform(T_pred), thresholds, cfg.graph_icp_iterations)
     if fit < cfg.icp_min_fitness or not np.all(np.isfinite(T_oc)):
         return None
+    if cfg.graph_depth_check and observation_rejected(f, model, invert_transform(T_oc), cfg):
+        return None
     # a symmetric object's ICP slides freely along its symmetries (a can turns about its axis):
     # the edge keeps the equivalent nearest the prediction, so the views' edges agree
     T_co = canonical_representative(invert_transform(T_oc), T_pred, model.symmetries)
     # the edge's misalignment is Open3D's X^-1 T_target^-1 T_source, a motion of the source
     # node's frame (the object's): its information comes from the points in that frame
     return T_co, fit, rmse, information_matrix(transform_points(invert_transform(T_co), src)) * cfg.graph_object_weight
+
+
+def observation_rejected(f: Frame, model: PreparedModel, T_cam_obj: NDArray[np.float64], cfg: AnnotateConfig) -> str:
+    """Why the object at an observation's pose ``T_cam_obj`` (4, 4, metres) must not constrain
+    the graph ("" when it may): stage 7's depth checks of a label at that pose
+    (:func:`~selfpose.annotate.labels.reject_reason`: out of view, barely visible, too few
+    visible pixels agreeing with the frame's depth, the sensor seeing through it). ICP fits
+    the model to whatever depth lies near the prediction, so in a frame where the object is
+    out of view or hidden behind the scene it fits the clutter, and its fitness stays high."""
+    h, w = f.depth.shape
+    d_model = model.raycaster.depth(f.K, w, h, T_cam_obj, projected_box(model, T_cam_obj, f.K, w, h, 2))
+    return reject_reason(depth_check(d_model, f.depth, cfg), cfg)
 
 
 def refine_with_objects(

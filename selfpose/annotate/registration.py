@@ -27,6 +27,7 @@ import open3d as o3d
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
+from selfpose.camera import camera_rays
 from selfpose.geometry import axis_angle_to_matrix, make_transform
 
 A = TypeVar("A")
@@ -168,6 +169,21 @@ class ModelRaycaster:
         rays = np.concatenate([np.broadcast_to(origins, directions.shape), directions], axis=1)
         ans = self.scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)), nthreads=1)
         return ans["t_hit"].numpy().astype(np.float64), ans["primitive_normals"].numpy().astype(np.float64)
+
+    def depth(self, K: NDArray, width: int, height: int, T_cam_obj: NDArray, box: Sequence[float] | None
+              ) -> NDArray[np.float32]:
+        """(height, width) float32 depth (metres, 0 = no model) of the model placed at
+        ``T_cam_obj`` (4, 4), cast through the pixel centres of ``box`` ([x, y, w, h], pixels;
+        None: an empty image) only, with intrinsics ``K`` (3, 3)."""
+        out = np.zeros((height, width), np.float32)
+        if box is None:
+            return out
+        x0, y0, w, h = (int(v) for v in box)
+        d_cam = camera_rays(K, width, height)[y0:y0 + h, x0:x0 + w].reshape(-1, 3)
+        T_obj_cam = np.linalg.inv(np.asarray(T_cam_obj, dtype=np.float64))
+        t, _ = self.cast(T_obj_cam[:3, 3], d_cam @ T_obj_cam[:3, :3].T)  # rays with z = 1: t is the depth
+        out[y0:y0 + h, x0:x0 + w] = np.where(np.isfinite(t), t, 0.0).reshape(h, w)
+        return out
 
 
 def projective_residuals(
