@@ -243,6 +243,20 @@ def test_a_global_pose_that_no_confident_view_confirms_is_rejected(models):
     assert out[0]["n_confident_views"] == 12 and rows[0]["accepted"]  # the state's rows are left as they were
 
 
+def test_a_landmark_the_pose_graph_barely_observed_is_rejected(models):
+    """Instances the joint refinement observed in 0, 2 and 3 frames, and one that was no
+    landmark: the first two are rejected (fewer than min_instance_views frames), the others
+    kept; without the graph's depth check the counts decide nothing."""
+    model = next(iter(models.values()))
+    rows = [pose_row("s", i, model.model.obj_id, np.eye(4), np.eye(4), 20, 0, 0.5, 0.001, 1000) for i in range(4)]
+    state = FusionState(rows, {i: FusedInstance(model, [], None) for i in range(4)}, {},
+                        observed={0: 0, 1: 2, 2: 3})
+    out = final_pose_rows(state, RCFG)
+    assert [g["accepted"] for g in out] == [False, False, True, True]
+    assert out[1]["reject_reason"] == "the pose graph observed it in 2 frames (< 3): a false detection"
+    unchecked = final_pose_rows(state, RCFG.model_copy(update={"graph_depth_check": False}))
+    assert all(g["accepted"] for g in unchecked)
+
 def test_depth_check_rejects_a_label_that_disagrees_with_depth():
     d_model = np.zeros((40, 40), np.float32)
     d_model[10:30, 10:30] = 1.0

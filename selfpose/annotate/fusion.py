@@ -307,13 +307,16 @@ class FusionState:
     """Stage 6b's state between steps; each step returns a new one and leaves its input as it
     was. ``rows``: global_pose rows (instance ``i`` is ``rows[i]``). ``fused``: the data
     behind each row, by instance. ``cams``: current ``T_world_cam`` (4x4, metres) by frame_id.
-    ``n_obs``: object observations of the last joint refinement (0: none ran)."""
+    ``n_obs``: object observations of the last joint refinement (0: none ran). ``observed``:
+    {instance: frames} in which the joint refinement observed each of its landmarks (the
+    most over its tries; an instance that was no landmark is absent)."""
 
     rows: list[dict]
     fused: dict[int, FusedInstance]
     cams: dict[int, NDArray[np.float64]]
     n_obs: int = 0
     shares: dict[int, tuple[float, int]] = field(default_factory=dict)
+    observed: dict[int, int] = field(default_factory=dict)
 
     def copy_rows(self) -> list[dict]:
         """The rows as new dicts (their values are replaced, never mutated, by the steps)."""
@@ -496,7 +499,8 @@ def refine_jointly(state: FusionState, inp: FusionInputs, models: Mapping[int, P
     every camera away. It is then tried once more with only each object's instance seen in
     most views, its rescue starts only from the views of its consensus. Without the graph
     (disabled, no instance fit for it, one camera, or both tries break a landmark) the
-    cameras are ``inp.cams`` and ``n_obs`` 0."""
+    cameras are ``inp.cams`` and ``n_obs`` 0. Either way ``observed`` counts the frames each
+    landmark was observed in, over the tries run."""
     fit = [(g["instance"], models[g["obj_id"]], transform_from_list(g["T_world_obj"]))
            for g in state.rows if g["accepted"] and g["fitness"] >= cfg.graph_min_fitness]
     unrefined = replace(state, cams=dict(inp.cams), n_obs=0)
@@ -511,11 +515,13 @@ def refine_jointly(state: FusionState, inp: FusionInputs, models: Mapping[int, P
     graph_in = [(i, m, T) for i, m, T in fit if i in kept or not refuted_by_views(state.rows[i], inp, m, cfg)]
     loaded = ordered_map(lambda fid: frames.peek(fid, with_rgb=False), sorted(inp.cams), cfg.workers)
     od, infos = prepare_odometry_frames(loaded, cfg), {}
+    observed: dict[int, int] = {}
     for landmarks, consensus_priors in ((graph_in, False), (list(most_seen.values()), True)):
         refined = refined_with_landmarks(state, inp, landmarks, loaded, od, infos, cfg, consensus_priors)
+        observed |= {i: max(n, observed.get(i, 0)) for i, n in refined.observed.items()}
         if not breaks_landmarks(refined.rows, state.rows, {i for i, _, _ in landmarks}, cfg.global_min_fitness):
-            return refined
-    return unrefined
+            return replace(refined, observed=observed)
+    return replace(unrefined, observed=observed)
 
 
 def refined_with_landmarks(state: FusionState, inp: FusionInputs,
@@ -559,7 +565,9 @@ def refined_with_landmarks(state: FusionState, inp: FusionInputs,
                                                cfg.global_icp_thresholds_m[-1], model.kdtree)
         fused[g["instance"]] = FusedInstance(model, inst.views_pts, pcd)
         g.update(T_world_obj=transform_to_list(T), fitness=fit, inlier_rmse=rmse, n_fused_points=len(pcd.points))
-    return replace(state, rows=rows, fused=fused, cams=cams_refined, n_obs=len(obs))
+    observed = Counter(o.instance for o in obs)  # one observation per frame and instance
+    return replace(state, rows=rows, fused=fused, cams=cams_refined, n_obs=len(obs),
+                   observed={i: observed[i] for i, _, _ in landmarks})
 
 
 def breaks_landmarks(after: Sequence[dict], before: Sequence[dict], instances: set[int], min_fitness: float) -> bool:
@@ -607,7 +615,7 @@ def retry_weakly_confirmed(state: FusionState, inp: FusionInputs, models: Mappin
     new_best = {oid: max((new[g["instance"]][0] for g in tried.rows if g["instance"] in new and g["obj_id"] == oid),
                          default=-1.0) for oid in weak}
     if all(new_best[oid] > old_best[oid] for oid in weak):
-        return replace(tried, shares=state.shares | new)
+        return replace(tried, shares=state.shares | new, observed=state.observed | tried.observed)
     return state  # the global registration is confirmed no better: the consensus stays
 
 
@@ -616,7 +624,9 @@ def final_pose_rows(state: FusionState, cfg: AnnotateConfig) -> list[dict]:
     ``n_confident_views``; an accepted instance below ``cfg.global_min_fitness`` rejected, and
     one that at least ``cfg.min_instance_views`` confident views check and none of them
     confirms (its pose contradicts every view that sees it well: an instance of false
-    detections fitted to the clutter around them).
+    detections fitted to the clutter around them), and, with ``cfg.graph_depth_check``, a
+    landmark that the joint refinement observed in fewer than ``cfg.min_instance_views``
+    frames (the frames that see where it stands do not show it).
     A symmetric object's ``T_world_obj`` is the symmetric equivalent nearest its first
     estimate (the views' consensus), the one pose every view's label is expressed in."""
     rows = state.copy_rows()
@@ -637,6 +647,11 @@ def final_pose_rows(state: FusionState, cfg: AnnotateConfig) -> list[dict]:
         if g["accepted"] and no_view_confirms(share, n_conf, cfg):
             g["accepted"] = False
             g["reject_reason"] = f"no confident view confirms the global pose (0 of {n_conf})"
+        n_seen = state.observed.get(g["instance"])
+        if g["accepted"] and cfg.graph_depth_check and n_seen is not None and n_seen < cfg.min_instance_views:
+            g["accepted"] = False
+            g["reject_reason"] = (f"the pose graph observed it in {n_seen} frames (< {cfg.min_instance_views}): "
+                                  "a false detection")
     return rows
 
 
