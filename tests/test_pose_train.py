@@ -103,6 +103,30 @@ def test_save_reload_predicts_the_same_and_resume_matches(toy, tmp_path):
         assert torch.allclose(ca["net"][k], cb["net"][k], atol=1e-6), k
 
 
+def test_frames_predicted_together_get_the_poses_each_gets_alone(toy, tmp_path, monkeypatch):
+    """predict_frames over six frames (one with two boxes, one with none), in batches of three
+    crops: each frame's poses, confidences and masks are those predict gives it alone, with
+    the refiner and a re-crop."""
+    from selfpose.pose import inference
+
+    frames, model = toy
+    tc = TINY.train.model_copy(update={"epochs_predict": 2, "epochs_refine": 1})
+    items = build_crop_items(frames[:4], TINY.model, tc, seed=0, train=True)
+    est = PoseEstimator.load(train_pose(items, items[:2], {1: model}, TINY.model, tc, tmp_path / "pose.pt"))
+    est.use_refiner = True
+    est.mcfg = est.mcfg.model_copy(update={"recrop_iterations": 1})
+    boxes = [[(1, f.instances[0].box)] for f in frames[2:8]]
+    boxes[1] = boxes[1] + [(1, [b + 3.0 for b in boxes[1][0][1]])]
+    boxes[3] = []
+    monkeypatch.setattr(inference, "MAX_BATCH_CROPS", 3)
+    together = est.predict_frames([(f.rgb, f.depth_m, f.K, b, None) for f, b in zip(frames[2:8], boxes, strict=True)])
+    assert [len(p) for p in together] == [1, 2, 1, 0, 1, 1]
+    for f, b, got in zip(frames[2:8], boxes, together, strict=True):
+        alone = est.predict(f.rgb, f.depth_m, f.K, boxes=b)
+        for p, q in zip(got, alone, strict=True):
+            assert np.allclose(p.T_cam_obj, q.T_cam_obj, atol=1e-5) and abs(p.confidence - q.confidence) < 1e-5
+            assert np.array_equal(p.mask, q.mask) and p.bbox == q.bbox
+
 def test_cli_train_and_evaluate(tmp_path):
     from typer.testing import CliRunner
 

@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from selfpose.annotate.boxes import projected_box
-from selfpose.annotate.collect import frame_rows, load_frame
+from selfpose.annotate.collect import Frame, frame_rows, load_frame
 from selfpose.annotate.masks import encode_mask
 from selfpose.annotate.modelset import PreparedModel
 from selfpose.annotate.protocols import Detection, PosePredictor
@@ -37,6 +37,9 @@ from selfpose.io.schemas import DETECTIONS, PREDICTIONS
 from selfpose.io.store import read_table, to_table, write_table
 from selfpose.metrics import box_iou
 
+PREDICT_FRAMES_AT_ONCE = 8
+"""Frames stage 3 hands a learned predictor at once (its crops batched: on CPU a batch costs far
+less per crop than one crop alone)."""
 MIN_RANGE_M = 0.05  # a predicted pose nearer than this (or behind the camera) is sized as at this depth
 
 
@@ -181,17 +184,34 @@ def run_initial_pose(
                              ((i.obj_id, i.T_cam_obj) for insts in init_poses.values() for i in insts),
                              focal_px(rows_f)) if init_poses is not None and rows_f else {}
 
-    def frame_predictions(r: dict) -> list[dict]:
-        fid = int(r["frame_id"])
-        f = load_frame(r, cfg, with_rgb=predictor is not None)
-        dets = by_frame.get(fid, [])
-        if init_poses is not None:
-            preds = [(i.obj_id, i.T_cam_obj, 1.0, None, None) for i in init_poses.get(fid, []) if i.obj_id in models]
+    def predictor_input(r: dict) -> tuple:
+        """A frame row's (rgb, depth, K, stage-2 detections) for the predictor, and the frame."""
+        f = load_frame(r, cfg, with_rgb=True)
+        rgb = f.rgb if f.rgb is not None else np.zeros((*f.depth.shape, 3), np.uint8)
+        dd = [Detection(int(d["obj_id"]), list(d["bbox"]), float(d["score"])) for d in by_frame.get(f.frame_id, [])]
+        return (rgb, f.depth, f.K, dd), f
+
+    def predicted_rows(rows: list[dict]) -> list[list[dict]]:
+        """The learned predictor on ``rows``, all at once when it takes several frames."""
+        inputs = [predictor_input(r) for r in rows]
+        if hasattr(predictor, "predict_frames"):
+            hyps = predictor.predict_frames([x for x, _ in inputs])
         else:
-            rgb = f.rgb if f.rgb is not None else np.zeros((*f.depth.shape, 3), np.uint8)
-            dd = [Detection(int(d["obj_id"]), list(d["bbox"]), float(d["score"])) for d in dets]
-            preds = [(p.obj_id, np.asarray(p.T_cam_obj, float), float(p.confidence), p.mask, p.bbox)
-                     for p in predictor.predict(rgb, f.depth, f.K, dd) if p.obj_id in models]
+            hyps = [predictor.predict(*x) for x, _ in inputs]
+        return [frame_predictions(r, f, [(p.obj_id, np.asarray(p.T_cam_obj, float), float(p.confidence), p.mask,
+                                           p.bbox) for p in hs if p.obj_id in models])
+                for r, (_, f), hs in zip(rows, inputs, hyps, strict=True)]
+
+    def given_rows(r: dict) -> list[dict]:
+        fid = int(r["frame_id"])
+        preds = [(i.obj_id, i.T_cam_obj, 1.0, None, None) for i in init_poses.get(fid, []) if i.obj_id in models]
+        return frame_predictions(r, load_frame(r, cfg, with_rgb=False), preds)
+
+    def frame_predictions(r: dict, f: Frame, preds: list[tuple]) -> list[dict]:
+        """The predictions rows of frame row ``r`` (loaded: ``f``) from its hypotheses ``preds``,
+        (obj_id, T_cam_obj, confidence, mask or None, box or None) each."""
+        fid = int(r["frame_id"])
+        dets = by_frame.get(fid, [])
         out = []
         for k, (oid, T, conf, mask, box) in enumerate(preds):
             model = models[oid]
@@ -218,8 +238,11 @@ def run_initial_pose(
     todo = predicted_frames(rows_f, by_frame, cfg.predict_every) if predictor is not None else rows_f
     for m in models.values():  # built here, not lazily inside the worker threads
         _ = m.kdtree
-    # per frame on cfg.workers threads (a learned predictor runs its own torch threads: one at a time)
-    per_frame = ordered_map(frame_predictions, todo, cfg.workers if predictor is None else 1)
+    if init_poses is not None:  # per frame on cfg.workers threads
+        per_frame = ordered_map(given_rows, todo, cfg.workers)
+    else:  # a learned predictor runs its own torch threads: one group of frames at a time
+        n = PREDICT_FRAMES_AT_ONCE
+        per_frame = [rows for k in range(0, len(todo), n) for rows in predicted_rows(todo[k:k + n])]
     out = [p for preds in per_frame for p in preds]
     ref = write_table(store_root, "predictions", to_table(out, PREDICTIONS))
     return StageRecord("initial_pose", {"predictions": ref}, time.perf_counter() - t0, len(rows_f),

@@ -60,7 +60,10 @@ class PosePredictor(Protocol):
     """Stage 3: initial pose and segmentation of the objects of one frame.
 
     ``detections`` are stage 2's boxes of this frame (may be empty; a predictor that
-    detects on its own may ignore them).
+    detects on its own may ignore them). A predictor may also have
+    ``predict_frames(frames)``: ``frames`` a sequence of ``(rgb, depth_m, K, detections)``,
+    returning one such list per frame; stage 3 then hands it several frames at once
+    (:data:`selfpose.annotate.initial_pose.PREDICT_FRAMES_AT_ONCE`), which a network batches.
     """
 
     def predict(

@@ -1,13 +1,14 @@
 """Inference API: one RGB-D frame in, per detected object a pose, confidence, mask and box.
 
 Consumed by the annotation module (stage 2: :meth:`PoseEstimator.detect`; stage 3:
-:meth:`PoseEstimator.predict`) and by online tracking (:meth:`PoseEstimator.refine`,
+:meth:`PoseEstimator.predict`, several frames at once :meth:`PoseEstimator.predict_frames`) and by online tracking (:meth:`PoseEstimator.refine`,
 which refines a given initial pose). Poses are ``T_cam_obj`` (4, 4) float64 in metres,
 camera frame OpenCV; boxes BOP [x, y, w, h] pixels; masks (H, W) bool.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,6 +31,9 @@ from selfpose.pose.checkpoint import (
 from selfpose.pose.data import Crop, make_crop
 from selfpose.pose.detector import Detection, Detector, decode_detections, prepare_images
 
+MAX_BATCH_CROPS = 16
+"""Crops the pose net and refiner take at once in :meth:`PoseEstimator.predict_frames`."""
+
 
 @dataclass
 class PoseEstimate:
@@ -44,6 +48,19 @@ class PoseEstimate:
     mask: NDArray[np.bool_]
     bbox: list[float]
     score: float = 1.0
+
+
+@dataclass
+class _CropJob:
+    """One box of :meth:`PoseEstimator.predict_frames`: its frame's index, obj_id, box
+    [x, y, w, h] px, detector score, given (H, W) mask or None, and its crop."""
+
+    frame: int
+    obj_id: int
+    box: list[float]
+    score: float
+    mask: NDArray[np.bool_] | None
+    crop: Crop
 
 
 def _check_frame(rgb: NDArray, depth_m: NDArray, K: NDArray) -> None:
@@ -212,57 +229,110 @@ class PoseEstimator:
         segmentation for the DenseFusion-style baseline (its points are drawn inside it instead
         of among those its segmenter picks), ignored by 6DPoseCNN. Crops with no depth point
         are dropped. One :class:`PoseEstimate` per kept box."""
-        rgb, depth, K = np.asarray(rgb), np.asarray(depth_m, dtype=np.float32), np.asarray(K, dtype=np.float64)
-        _check_frame(rgb, depth, K)
-        if masks is not None and (boxes is None or len(masks) != len(boxes)):
-            raise InputError("masks", "give one mask per given box")
-        if boxes is None:
-            cand = [(d.obj_id, d.bbox, d.score, None) for d in self.detect(rgb)]
-        else:
-            ms = masks if masks is not None else [None] * len(boxes)
-            cand = [(int(o), list(map(float, b)), 1.0, m) for (o, b), m in zip(boxes, ms, strict=True)
-                    if int(o) in self.system.obj_ids]
-        crops, keep = [], []
-        for o, b, s, m in cand:
-            c = self._crop(rgb, depth, K, o, b, m)
-            if len(c.points) >= 4:
-                crops.append(c)
-                keep.append((o, b, s, m))
-        if not crops:
-            return []
-        batch = self._batch(crops, [k[0] for k in keep], presegmented=masks is not None)
-        est = self.system.estimate(batch, refine=refine and self.use_refiner, generator=torch.Generator().manual_seed(0))
-        preds = []
-        for i, (o, b, s, m) in enumerate(keep):
-            n = len(crops[i].points)
-            target = est["target"][i, :n].cpu().numpy()
-            region = self._point_region(depth, b, o, m)
-            preds.append(PoseEstimate(o, est["T"][i].double().cpu().numpy(), float(est["conf"][i]),
-                                    self._mask_image(crops[i], target, depth, region), b, s))
-        if refine and self.use_refiner:
-            preds = [self._recrop(rgb, depth, K, p, k[3]) for p, k in zip(preds, keep, strict=True)]
-        return preds
+        return self.predict_frames([(rgb, depth_m, K, boxes, masks)], refine)[0]
 
-    def _recrop(self, rgb: NDArray, depth: NDArray, K: NDArray, pred: PoseEstimate,
-                mask: NDArray[np.bool_] | None = None) -> PoseEstimate:
-        """``mcfg.recrop_iterations`` times: crop around the model projected at the current
+    @torch.no_grad()
+    def predict_frames(
+        self,
+        frames: Sequence[tuple[ArrayLike, ArrayLike, ArrayLike, list[tuple[int, list[float]]] | None,
+                               list[NDArray[np.bool_]] | None]],
+        refine: bool = True,
+    ) -> list[list[PoseEstimate]]:
+        """:meth:`predict` for several frames, each ``(rgb, depth_m, K, boxes, masks)`` as there
+        (``boxes`` None: the detector's; ``masks`` None: none). The crops of all frames go
+        through the pose net, the refiner and the re-crops together, at most
+        :data:`MAX_BATCH_CROPS` at once: on CPU a batch costs far less per crop than one crop
+        alone. Each crop is seeded by itself and GroupNorm normalises each sample, so a frame's
+        6DPoseCNN poses are those it gets alone, up to float rounding (a baseline's learned
+        segmenter draws its points from one generator per batch). One list per frame."""
+        arrays, jobs = [], []
+        for fi, (rgb, depth_m, K, boxes, masks) in enumerate(frames):
+            rgb, depth, K = np.asarray(rgb), np.asarray(depth_m, dtype=np.float32), np.asarray(K, dtype=np.float64)
+            _check_frame(rgb, depth, K)
+            if masks is not None and (boxes is None or len(masks) != len(boxes)):
+                raise InputError("masks", "give one mask per given box")
+            arrays.append((rgb, depth, K))
+            if boxes is None:
+                cand = [(d.obj_id, d.bbox, d.score, None) for d in self.detect(rgb)]
+            else:
+                ms = masks if masks is not None else [None] * len(boxes)
+                cand = [(int(o), list(map(float, b)), 1.0, m) for (o, b), m in zip(boxes, ms, strict=True)
+                        if int(o) in self.system.obj_ids]
+            for o, b, sc, m in cand:
+                c = self._crop(rgb, depth, K, o, b, m)
+                if len(c.points) >= 4:
+                    jobs.append(_CropJob(fi, o, b, sc, m, c))
+        use_refiner = refine and self.use_refiner
+        outs = self._run_crops([j.crop for j in jobs], [j.obj_id for j in jobs], [j.mask is not None for j in jobs],
+                               refine=use_refiner)
+        preds = []
+        for j, (T, conf, target) in zip(jobs, outs, strict=True):
+            _, depth, _ = arrays[j.frame]
+            preds.append(PoseEstimate(j.obj_id, T, conf,
+                                      self._mask_image(j.crop, target, depth, self._point_region(depth, j.box, j.obj_id,
+                                                                                                 j.mask)),
+                                      j.box, j.score))
+        if use_refiner:
+            preds = self._recrop(arrays, jobs, preds)
+        out: list[list[PoseEstimate]] = [[] for _ in frames]
+        for j, p in zip(jobs, preds, strict=True):
+            out[j.frame].append(p)
+        return out
+
+    def _run_crops(self, crops: list[Crop], obj_ids: list[int], presegmented: list[bool], refine: bool = True,
+                   T_init: list[NDArray[np.float64]] | None = None, iterations: int | None = None
+                   ) -> list[tuple[NDArray[np.float64], float, NDArray[np.bool_]]]:
+        """:meth:`PoseSystem.run` over ``crops`` in batches of at most :data:`MAX_BATCH_CROPS`
+        (crops with and without a given mask, ``presegmented``, in batches of their own), from
+        the net's poses or ``T_init`` ((4, 4) each). Per crop, in order: (T_cam_obj (4, 4)
+        float64 m, confidence, (n,) bool its points segmented as target)."""
+        res: list = [None] * len(crops)
+        for flag in (False, True):
+            idx = [i for i, f in enumerate(presegmented) if f == flag]
+            for k in range(0, len(idx), MAX_BATCH_CROPS):
+                part = idx[k:k + MAX_BATCH_CROPS]
+                batch = self._batch([crops[i] for i in part], [obj_ids[i] for i in part], presegmented=flag)
+                T0 = None if T_init is None else torch.as_tensor(
+                    np.stack([T_init[i] for i in part]).astype(np.float32)).to(self.device)
+                est = self.system.run(batch, refine=refine, T_init=T0, iterations=iterations,
+                                      generator=torch.Generator().manual_seed(0))
+                for b, i in enumerate(part):
+                    res[i] = (est["T"][b].double().cpu().numpy(), float(est["conf"][b]),
+                              est["target"][b, :len(crops[i].points)].cpu().numpy())
+        return res
+
+    def _recrop(self, arrays: list[tuple[NDArray, NDArray, NDArray]], jobs: list[_CropJob],
+                preds: list[PoseEstimate]) -> list[PoseEstimate]:
+        """``mcfg.recrop_iterations`` times: crop around the model projected at each current
         estimate (a box as tight as the labelled boxes the net trained on), with
         ``mcfg.recrop_points`` depth points, and run the segmentation and the refiner from
-        that estimate (both models; ``mask``: the baseline's given oracle mask). The
-        prediction keeps its box and score (the detection); a crop without depth points
-        keeps the estimate."""
-        if pred.obj_id not in self.model_points:  # a checkpoint without stored model points
-            return pred
+        that estimate (both models; a job's ``mask``: the baseline's given oracle mask), all
+        crops batched. A prediction keeps its box and score (the detection); one whose crop
+        has no depth points, or whose model is not stored, keeps its estimate from then on."""
+        preds = list(preds)
+        active = [p.obj_id in self.model_points for p in preds]
         for _ in range(self.mcfg.recrop_iterations):
-            box = self.box_from_pose(pred.obj_id, pred.T_cam_obj, K, depth.shape)
-            if box[2] < 2 or box[3] < 2:
-                break
-            q = self.refine(rgb, depth, K, pred.obj_id, pred.T_cam_obj, box=box, points=self.mcfg.recrop_points,
-                            mask=mask)
-            if q is None:
-                break
-            pred = PoseEstimate(pred.obj_id, q.T_cam_obj, q.confidence, q.mask, pred.bbox, pred.score)
-        return pred
+            todo = []
+            for i, (j, p) in enumerate(zip(jobs, preds, strict=True)):
+                if not active[i]:
+                    continue
+                rgb, depth, K = arrays[j.frame]
+                box = self.box_from_pose(p.obj_id, p.T_cam_obj, K, depth.shape)
+                crop = self._crop(rgb, depth, K, p.obj_id, box, mask=j.mask, points=self.mcfg.recrop_points) \
+                    if box[2] >= 2 and box[3] >= 2 else None
+                if crop is None or len(crop.points) < 4:
+                    active[i] = False
+                    continue
+                todo.append((i, box, crop))
+            outs = self._run_crops([c for _, _, c in todo], [preds[i].obj_id for i, _, _ in todo],
+                                   [jobs[i].mask is not None for i, _, _ in todo],
+                                   T_init=[preds[i].T_cam_obj for i, _, _ in todo])
+            for (i, box, crop), (T, conf, target) in zip(todo, outs, strict=True):
+                _, depth, _ = arrays[jobs[i].frame]
+                mask_img = self._mask_image(crop, target, depth, self._point_region(depth, box, preds[i].obj_id,
+                                                                                   jobs[i].mask))
+                preds[i] = PoseEstimate(preds[i].obj_id, T, conf, mask_img, preds[i].bbox, preds[i].score)
+        return preds
 
     def box_from_pose(self, obj_id: int, T_cam_obj: ArrayLike, K: ArrayLike, shape: tuple[int, int]) -> list[float]:
         """Box [x, y, w, h] of the stored model points projected with ``T_cam_obj``, clipped to the image."""
@@ -297,9 +367,7 @@ class PoseEstimator:
         crop = self._crop(rgb, depth, K, obj_id, box, mask=mask, points=points)
         if len(crop.points) < 4:
             return None
-        batch = self._batch([crop], [obj_id], presegmented=mask is not None)
-        T0 = torch.as_tensor(np.asarray(T_init, dtype=np.float32))[None].to(self.device)
-        est = self.system.run(batch, T_init=T0, iterations=iterations, generator=torch.Generator().manual_seed(0))
-        t_np = est["target"][0, : len(crop.points)].cpu().numpy()
-        mask_img = self._mask_image(crop, t_np, depth, self._point_region(depth, box, obj_id, mask))
-        return PoseEstimate(obj_id, est["T"][0].double().cpu().numpy(), float(est["conf"][0]), mask_img, box)
+        (T, conf, target), = self._run_crops([crop], [obj_id], [mask is not None],
+                                             T_init=[np.asarray(T_init, dtype=np.float64)], iterations=iterations)
+        return PoseEstimate(obj_id, T, conf, self._mask_image(crop, target, depth,
+                                                              self._point_region(depth, box, obj_id, mask)), box)

@@ -75,10 +75,15 @@ class LearnedAnnotator:
 
     def predict(self, rgb, depth_m, K, detections=()):  # noqa: ANN001
         """Pose, confidence, mask and box per detection (the detector runs if none are given)."""
+
+        return self.predict_frames([(rgb, depth_m, K, detections)])[0]
+
+    def predict_frames(self, frames):  # noqa: ANN001
+        """:meth:`predict` for several frames, ``(rgb, depth_m, K, detections)`` each, their
+        crops batched through the network (:meth:`PoseEstimator.predict_frames`)."""
         from selfpose.annotate.protocols import PoseHypothesis
 
-        boxes = [(d.obj_id, list(d.bbox)) for d in detections] if detections else None
-        return [
-            PoseHypothesis(p.obj_id, p.T_cam_obj, float(p.confidence) * float(p.score), p.mask, list(p.bbox))
-            for p in self.estimator.predict(rgb, depth_m, K, boxes=boxes)
-        ]
+        jobs = [(rgb, depth_m, K, [(d.obj_id, list(d.bbox)) for d in dets] if dets else None, None)
+                for rgb, depth_m, K, dets in frames]
+        return [[PoseHypothesis(p.obj_id, p.T_cam_obj, float(p.confidence) * float(p.score), p.mask, list(p.bbox))
+                 for p in preds] for preds in self.estimator.predict_frames(jobs)]
