@@ -3,9 +3,11 @@
 Stage 2's boxes come from the champion's detector and stage 3's poses and masks from its
 6DPoseCNN (``detector.pt`` beside ``pose.pt``), as in a self-learning round, instead of
 perturbed ground-truth poses (``bench_annotate``). Each scene is annotated from scratch (a
-fresh output folder) with the config's annotate section.
+fresh output folder) with the config's annotate section. This re-measures Table 2 of
+``bench_round`` (which annotates inside its rounds) for a champion that a round has already
+made, without training again; it needs one, so ``run_all`` does not run it.
 
-``python -m benchmarks.bench_annotate_champion --checkpoint CKPT/pose.pt --scene SCENE_DIR
+``python -m benchmarks.annotate_champion --checkpoint CKPT/pose.pt --scene SCENE_DIR
 [--scene ...] [--config FILE] [--name NAME]``: the models are ``SCENE_DIR/../../models``
 (a BOP dataset's layout). Writes ``results/NAME.{json,md}`` (default ``annotate_champion``).
 """
