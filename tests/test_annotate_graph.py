@@ -150,6 +150,10 @@ def test_an_observation_of_clutter_where_the_object_is_not_is_rejected():
     T = make_transform(axis_angle_to_matrix(np.array([-2.2, 0.3, 0.2])), np.array([0.05, -0.02, 2.4]))
     T_pred = T @ make_transform(axis_angle_to_matrix(np.deg2rad([0.5, -0.5, 0.3])), np.array([0.006, -0.004, 0.003]))
     seen = Frame(0, None, m.raycaster.depth(K, W, H, T, [0, 0, W, H]), K, None)
+    box = [100, 90, 80, 60]  # a box's depth is the whole image's, inside the box
+    part = m.raycaster.depth(K, W, H, T, box)
+    assert np.allclose(part[90:150, 100:180], seen.depth[90:150, 100:180], atol=1e-6)
+    assert (seen.depth[90:150, 100:180] > 0).any() and not part[:90].any() and not part[:, :100].any()
     normal, on_top = T[:3, 2], T[:3, :3] @ [0.0, 0.0, m.points[:, 2].max()] + T[:3, 3]
     rays = camera_rays(K, W, H)
     t = (on_top @ normal) / (rays @ normal)  # each pixel's ray meets the plane at depth t (rays have z = 1)

@@ -29,6 +29,7 @@ from scipy.spatial import cKDTree
 
 from selfpose.camera import camera_rays
 from selfpose.geometry import axis_angle_to_matrix, make_transform
+from selfpose.render import box_intrinsics
 
 A = TypeVar("A")
 B = TypeVar("B")
@@ -179,7 +180,7 @@ class ModelRaycaster:
         if box is None:
             return out
         x0, y0, w, h = (int(v) for v in box)
-        d_cam = camera_rays(K, width, height)[y0:y0 + h, x0:x0 + w].reshape(-1, 3)
+        d_cam = camera_rays(box_intrinsics(K, (x0, y0, x0 + w, y0 + h)), w, h).reshape(-1, 3)  # the box's rays only
         T_obj_cam = np.linalg.inv(np.asarray(T_cam_obj, dtype=np.float64))
         t, _ = self.cast(T_obj_cam[:3, 3], d_cam @ T_obj_cam[:3, :3].T)  # rays with z = 1: t is the depth
         out[y0:y0 + h, x0:x0 + w] = np.where(np.isfinite(t), t, 0.0).reshape(h, w)
