@@ -488,6 +488,9 @@ class AnnotateConfig(Strict):
     min_confirmed_view_share: float = Field(
         0.75, ge=0, le=1, description="a global pose that fewer of its confident views confirm (after the pose "
         "graph) gets the global-registration fall-back, and the better-confirmed pose is kept")
+    view_check_depth: bool = Field(
+        True, description="the weakly-confirmed check (and its global-registration retry) counts only confident "
+        "views whose own local ICP pose passes stage 7's depth checks")
     view_check_min_views: int = Field(
         10, ge=1, description="the confirmed-view check needs at least this many confident views")
     max_see_through_fraction: float = Field(0.25, ge=0, le=1, description="more px seen behind the model: rejected")

@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 
 from selfpose.annotate import collect, slam
 from selfpose.annotate.collect import Frame
+from selfpose.annotate.fusion import FrameCache, depth_checked_views
 from selfpose.annotate.modelset import PreparedModel
 from selfpose.annotate.objectgraph import (
     Observation,
@@ -24,7 +25,13 @@ from selfpose.annotate.objectgraph import (
 from selfpose.annotate.scale import resolve_lengths
 from selfpose.camera import camera_rays
 from selfpose.config import AnnotateConfig
-from selfpose.geometry import axis_angle_to_matrix, invert_transform, make_transform, rotation_angle
+from selfpose.geometry import (
+    axis_angle_to_matrix,
+    invert_transform,
+    make_transform,
+    rotation_angle,
+    transform_to_list,
+)
 from selfpose.io.models import surface_points
 from selfpose.metrics import ate_rmse
 from selfpose.sim.robot import make_robot_model
@@ -136,12 +143,10 @@ def test_two_odometry_chains_track_like_one(tmp_path):
 
 
 
-def test_an_observation_of_clutter_where_the_object_is_not_is_rejected():
-    """The robot predicted 2.4 m ahead, seen obliquely from above. Where the frame shows it,
-    ICP from 8 mm off observes it. Where it is gone and only a plane against its top face
-    remains, ICP pulls the model behind the plane onto the few points near its outline and
-    passes its fitness gate; the depth check rejects that observation: at that pose the
-    robot would be hidden."""
+def _robot_and_plane():
+    """The robot 2.4 m ahead, seen obliquely from above: (model, cfg, T_cam_obj, a start 8 mm
+    off, the frame that shows it, a frame where it is gone and only a plane against its top
+    face remains)."""
     K = np.array([[250.0, 0, 160], [0, 250.0, 144], [0, 0, 1]])
     W, H = 320, 288
     robot = make_robot_model()
@@ -150,14 +155,23 @@ def test_an_observation_of_clutter_where_the_object_is_not_is_rejected():
     T = make_transform(axis_angle_to_matrix(np.array([-2.2, 0.3, 0.2])), np.array([0.05, -0.02, 2.4]))
     T_pred = T @ make_transform(axis_angle_to_matrix(np.deg2rad([0.5, -0.5, 0.3])), np.array([0.006, -0.004, 0.003]))
     seen = Frame(0, None, m.raycaster.depth(K, W, H, T, [0, 0, W, H]), K, None)
+    normal, on_top = T[:3, 2], T[:3, :3] @ [0.0, 0.0, m.points[:, 2].max()] + T[:3, 3]
+    t = (on_top @ normal) / (camera_rays(K, W, H) @ normal)  # each pixel's ray meets the plane at depth t (z = 1)
+    plane = Frame(1, None, np.where(t > 0, t, 0.0).astype(np.float32), K, None)
+    return m, cfg, T, T_pred, seen, plane
+
+
+def test_an_observation_of_clutter_where_the_object_is_not_is_rejected():
+    """Where the frame shows the robot, ICP from 8 mm off observes it. Where only a plane
+    against its top face remains, ICP pulls the model behind the plane onto the few points
+    near its outline and passes its fitness gate; the depth check rejects that observation:
+    at that pose the robot would be hidden."""
+    m, cfg, T, T_pred, seen, plane = _robot_and_plane()
+    K, (H, W) = seen.K, seen.depth.shape
     box = [100, 90, 80, 60]  # a box's depth is the whole image's, inside the box
     part = m.raycaster.depth(K, W, H, T, box)
     assert np.allclose(part[90:150, 100:180], seen.depth[90:150, 100:180], atol=1e-6)
     assert (seen.depth[90:150, 100:180] > 0).any() and not part[:90].any() and not part[:, :100].any()
-    normal, on_top = T[:3, 2], T[:3, :3] @ [0.0, 0.0, m.points[:, 2].max()] + T[:3, 3]
-    rays = camera_rays(K, W, H)
-    t = (on_top @ normal) / (rays @ normal)  # each pixel's ray meets the plane at depth t (rays have z = 1)
-    plane = Frame(1, None, np.where(t > 0, t, 0.0).astype(np.float32), K, None)
     got = observe(seen, m, m.indexed, T_pred, cfg)
     assert got is not None and np.linalg.norm(got[0][:3, 3] - T[:3, 3]) < 0.002
     assert observation_rejected(seen, m, got[0], cfg) == ""
@@ -165,3 +179,17 @@ def test_an_observation_of_clutter_where_the_object_is_not_is_rejected():
     assert unchecked is not None and unchecked[1] >= cfg.icp_min_fitness
     assert observation_rejected(plane, m, unchecked[0], cfg).startswith("object barely visible")
     assert observe(plane, m, m.indexed, T_pred, cfg) is None
+
+
+def test_the_weak_confirmation_check_counts_only_views_that_explain_their_depth():
+    """depth_checked_views keeps a confident local pose that fits its frame, drops one that
+    the plane's frame does not show (the clutter fit above) and one below the confidence."""
+    m, cfg, T, T_pred, seen, plane = _robot_and_plane()
+    clutter = observe(plane, m, m.indexed, T_pred, cfg.model_copy(update={"graph_depth_check": False}))[0]
+    frames = FrameCache({}, cfg)
+    frames.keep(0, seen)
+    frames.keep(1, plane)
+    rows = [{"frame_id": 0, "obj_id": 1, "fitness": 0.95, "T_cam_obj": transform_to_list(T)},
+            {"frame_id": 1, "obj_id": 1, "fitness": 0.95, "T_cam_obj": transform_to_list(clutter)},
+            {"frame_id": 0, "obj_id": 1, "fitness": 0.5, "T_cam_obj": transform_to_list(T)}]
+    assert depth_checked_views(rows, frames, {1: m}, cfg) == rows[:1]

@@ -39,7 +39,7 @@ from selfpose.annotate.icp import multiscale_icp, point_to_plane_quality
 from selfpose.annotate.masks import decode_mask
 from selfpose.annotate.modelset import PreparedModel
 from selfpose.annotate.object_runs import anchor_corrections, apply_corrections, best_views
-from selfpose.annotate.objectgraph import refine_with_objects
+from selfpose.annotate.objectgraph import observation_rejected, refine_with_objects
 from selfpose.annotate.records import StageRecord
 from selfpose.annotate.registration import open3d_single_threaded, ordered_map
 from selfpose.annotate.scale import resolve_for_rows
@@ -586,12 +586,32 @@ def view_shares(state: FusionState, inp: FusionInputs, models: Mapping[int, Prep
             for g in state.rows if g["accepted"] and g["instance"] not in skip}
 
 
-def weakly_confirmed_objects(state: FusionState, cfg: AnnotateConfig) -> set[int]:
+def weakly_confirmed_objects(state: FusionState, cfg: AnnotateConfig,
+                             shares: Mapping[int, tuple[float, int]] | None = None) -> set[int]:
     """Objects with an accepted instance that at least ``cfg.view_check_min_views`` confident
-    views check and fewer than ``cfg.min_confirmed_view_share`` of them confirm."""
-    return {g["obj_id"] for g in state.rows if g["accepted"]
-            and state.shares[g["instance"]][1] >= cfg.view_check_min_views
-            and state.shares[g["instance"]][0] < cfg.min_confirmed_view_share}
+    views check and fewer than ``cfg.min_confirmed_view_share`` of them confirm (by
+    ``shares``, default ``state.shares``: {instance: (share, n)})."""
+    shares = state.shares if shares is None else shares
+    return {g["obj_id"] for g in state.rows if g["accepted"] and g["instance"] in shares
+            and shares[g["instance"]][1] >= cfg.view_check_min_views
+            and shares[g["instance"]][0] < cfg.min_confirmed_view_share}
+
+
+def depth_checked_views(loc: Sequence[dict], frames: FrameCache, models: Mapping[int, PreparedModel],
+                        cfg: AnnotateConfig, cfgs: Mapping[int, AnnotateConfig] | None = None) -> list[dict]:
+    """The confident local ICP rows of ``loc`` (fitness >= ``cfg.view_check_min_fitness``) whose
+    own pose passes stage 7's depth checks in their frame
+    (:func:`~selfpose.annotate.objectgraph.observation_rejected`, with each object's lengths from
+    ``cfgs``): a confident pose pulled onto the table or the clutter explains the depth worse."""
+    out = []
+    for r in loc:
+        oid = int(r["obj_id"])
+        if r["fitness"] < cfg.view_check_min_fitness or oid not in models:
+            continue
+        f = frames.peek(int(r["frame_id"]), with_rgb=False)
+        if not observation_rejected(f, models[oid], transform_from_list(r["T_cam_obj"]), (cfgs or {}).get(oid, cfg)):
+            out.append(r)
+    return out
 
 
 def retry_weakly_confirmed(state: FusionState, inp: FusionInputs, models: Mapping[int, PreparedModel],
@@ -599,12 +619,18 @@ def retry_weakly_confirmed(state: FusionState, inp: FusionInputs, models: Mappin
                            cfgs: Mapping[int, AnnotateConfig] | None = None,
                            registrations: dict[int, tuple | None] | None = None) -> FusionState:
     """A global pose that too few of its views' own confident local ICP poses confirm (the
-    track drifted): the global registration gets a chance for its object (with its own
+    track drifted; with ``cfg.view_check_depth`` counting only the views whose pose passes
+    stage 7's depth checks, :func:`depth_checked_views`): the global registration gets a chance for its object (with its own
     lengths from ``cfgs``, and the ``registrations`` already made: :func:`with_global_fallback`),
     then the joint refinement runs again. The new state is kept only if, for every such
     object, its new instances' best share beats its old accepted instances' best; otherwise
     ``state``."""
     weak = weakly_confirmed_objects(state, cfg)
+    if weak and cfg.view_check_depth:  # the views against it must explain their own depth
+        checked = depth_checked_views([r for r in inp.local_icp if int(r["obj_id"]) in weak], frames, models, cfg, cfgs)
+        weak = weakly_confirmed_objects(state, cfg, {
+            g["instance"]: confirmed_view_share(g, checked, state.cams, models[g["obj_id"]], cfg)
+            for g in state.rows if g["accepted"] and g["obj_id"] in weak})
     if not (cfg.global_registration_fallback and weak):
         return state
     tried = refine_jointly(with_global_fallback(state, inp, models, frames, cfg, frozenset(weak), cfgs,
