@@ -75,7 +75,6 @@ class LearnedAnnotator:
 
     def predict(self, rgb, depth_m, K, detections=()):  # noqa: ANN001
         """Pose, confidence, mask and box per detection (the detector runs if none are given)."""
-
         return self.predict_frames([(rgb, depth_m, K, detections)])[0]
 
     def predict_frames(self, frames):  # noqa: ANN001
