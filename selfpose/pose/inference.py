@@ -192,6 +192,12 @@ class PoseEstimator:
             out["presegmented"] = torch.tensor(True)
         return out
 
+    def _crop_mask(self, crop: Crop, target: NDArray[np.bool_], depth: NDArray, box: list[float], obj_id: int,
+                   mask: NDArray[np.bool_] | None) -> NDArray[np.bool_]:
+        """(H, W) bool mask image of a crop of ``box`` whose (n,) points ``target`` were segmented
+        as the object: :meth:`_mask_image` within the crop's :meth:`_point_region`."""
+        return self._mask_image(crop, target, depth, self._point_region(depth, box, obj_id, mask))
+
     @staticmethod
     def _mask_image(crop: Crop, target: NDArray[np.bool_], depth: NDArray,
                     region: NDArray[np.bool_] | None = None) -> NDArray[np.bool_]:
@@ -268,9 +274,7 @@ class PoseEstimator:
         preds = []
         for j, (T, conf, target) in zip(jobs, outs, strict=True):
             _, depth, _ = arrays[j.frame]
-            preds.append(PoseEstimate(j.obj_id, T, conf,
-                                      self._mask_image(j.crop, target, depth, self._point_region(depth, j.box, j.obj_id,
-                                                                                                 j.mask)),
+            preds.append(PoseEstimate(j.obj_id, T, conf, self._crop_mask(j.crop, target, depth, j.box, j.obj_id, j.mask),
                                       j.box, j.score))
         if use_refiner:
             preds = self._recrop(arrays, jobs, preds)
@@ -329,8 +333,7 @@ class PoseEstimator:
                                    T_init=[preds[i].T_cam_obj for i, _, _ in todo])
             for (i, box, crop), (T, conf, target) in zip(todo, outs, strict=True):
                 _, depth, _ = arrays[jobs[i].frame]
-                mask_img = self._mask_image(crop, target, depth, self._point_region(depth, box, preds[i].obj_id,
-                                                                                   jobs[i].mask))
+                mask_img = self._crop_mask(crop, target, depth, box, preds[i].obj_id, jobs[i].mask)
                 preds[i] = PoseEstimate(preds[i].obj_id, T, conf, mask_img, preds[i].bbox, preds[i].score)
         return preds
 
@@ -369,5 +372,4 @@ class PoseEstimator:
             return None
         (T, conf, target), = self._run_crops([crop], [obj_id], [mask is not None],
                                              T_init=[np.asarray(T_init, dtype=np.float64)], iterations=iterations)
-        return PoseEstimate(obj_id, T, conf, self._mask_image(crop, target, depth,
-                                                              self._point_region(depth, box, obj_id, mask)), box)
+        return PoseEstimate(obj_id, T, conf, self._crop_mask(crop, target, depth, box, obj_id, mask), box)
