@@ -15,6 +15,11 @@ alignment, RPE between consecutive tracked frames) on all of them, on 500-749 (w
 that have depth (a covered frame cannot be placed: it must be in ``lost``); ms per frame is
 wall time over all frames of the variant, on a shared machine (load in the header).
 
+Beside ATE, each row has a check against the depth alone
+(:mod:`selfpose.annotate.track_consistency`): how far point-to-plane ICP of frames 30 apart
+moves the track's relative pose. The reference trajectory (KinectFusion) gets the same check
+in rows of its own: it is a track too, good to about 2-3 cm (the data's README).
+
 Results: ``benchmarks/results/tracking.{json,md}``. ``SELFPOSE_BENCH_TRACKING_METHODS``
 (comma-separated method names) runs a subset.
 """
@@ -35,6 +40,7 @@ from selfpose.annotate.camera_track import first_segment_only, track_accuracy
 from selfpose.annotate.collect import Frame, clean_depth
 from selfpose.annotate.registration import open3d_single_threaded
 from selfpose.annotate.slam import CameraTrack, estimate_camera_poses, frame_to_frame_track
+from selfpose.annotate.track_consistency import track_pair_shifts
 from selfpose.capture.sevenscenes import open_sevenscenes
 from selfpose.config import AnnotateConfig, load_config
 
@@ -131,6 +137,18 @@ def score(track: CameraTrack, fr: list[Frame], ref: dict, lo: int, hi: int, cove
             "rpe_deg": round(a["rpe_rot_deg"], 2)}
 
 
+def pair_shift_columns(fr: list[Frame], poses: dict[int, np.ndarray], lo: int, hi: int, clouds: dict) -> dict:
+    """Median and 90th percentile (mm) of the correction pairwise ICP applies to the track's
+    relative poses of frames 30 apart in [lo, hi] (:mod:`selfpose.annotate.track_consistency`):
+    a check against the depth itself, which the reference trajectory takes too."""
+    shifts = [1000 * p.shift_m for p in track_pair_shifts([f for f in fr if lo <= f.frame_id <= hi], poses,
+                                                          clouds=clouds)]
+    if not shifts:
+        return {"pairs": 0, "pair_shift_mm": None, "pair_shift_p90_mm": None}
+    return {"pairs": len(shifts), "pair_shift_mm": round(float(np.median(shifts)), 1),
+            "pair_shift_p90_mm": round(float(np.percentile(shifts, 90)), 1)}
+
+
 def main() -> None:
     if not RAW.is_dir():
         print(f"bench_tracking: {RAW} not present; skipped", flush=True)
@@ -140,8 +158,16 @@ def main() -> None:
     frames, ref = load_kitchen(cfg)
     only = [m for m in os.environ.get("SELFPOSE_BENCH_TRACKING_METHODS", "").split(",") if m]
     records = []
+    segments = (("500-999", (500, 999)), ("500-749 (chosen on)", CHOOSE), ("750-999 (reported)", REPORT))
     for vname in ("normal", "stride4_drop10", "covered50_early", "covered50"):
         fr = variant(frames, vname)
+        clouds: dict = {}
+        if vname == "normal":  # the reference's own pairwise check (it has no ATE against itself)
+            for seg, (lo, hi) in segments:
+                rec = {"variant": vname, "method": "reference (KinectFusion)", "segment": seg,
+                       **pair_shift_columns(fr, ref, lo, hi, clouds)}
+                print(rec, flush=True)
+                records.append(rec)
         for mname, fn in methods(cfg).items():
             if only and mname not in only:
                 continue
@@ -149,16 +175,16 @@ def main() -> None:
             track = fn(fr)
             ms = 1000 * (time.perf_counter() - t0) / len(fr)
             reasons = Counter(r.split(" (")[0].split(":")[0] for r in track.lost.values())
-            for seg, (lo, hi) in (("500-999", (500, 999)), ("500-749 (chosen on)", CHOOSE),
-                                  ("750-999 (reported)", REPORT)):
+            for seg, (lo, hi) in segments:
                 rec = {"variant": vname, "method": mname, "segment": seg, **score(track, fr, ref, lo, hi, COVERS.get(vname)),
+                       **pair_shift_columns(fr, track.T_world_cam, lo, hi, clouds),
                        "ms_per_frame": round(ms, 1), "lost_reasons": dict(reasons) if seg == "500-999" else {}}
                 print(rec, flush=True)
                 records.append(rec)
     cols = ["variant", "method", "segment", "frames", "tracked", "placeable", "covered_given_a_pose", "ate_rmse_mm", "rpe_mm",
-            "rpe_deg", "ms_per_frame"]
+            "rpe_deg", "pair_shift_mm", "pair_shift_p90_mm", "ms_per_frame"]
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    lines += ["| " + " | ".join(str(r[c]) for c in cols) + " |" for r in records]
+    lines += ["| " + " | ".join(str(r.get(c, "")) for c in cols) + " |" for r in records]
     md = ("Real 7-Scenes kitchen frames 500-999 (`../shared/data/7scenes_kitchen_raw_500_999`), read with "
           "`selfpose/capture/sevenscenes.py`. Each (variant, method) is tracked once over all 500 frames; scored on "
           "all, on 500-749 (parameters and the default SLAM method were chosen there) and on 750-999 (reported "
@@ -166,7 +192,11 @@ def main() -> None:
           f"{cfg.model_voxel_m} m for both frame-to-model rows. `placeable`: frames with depth (covered ones must be "
           "lost); `covered_given_a_pose` must be 0. ATE after rigid alignment; RPE between consecutive tracked "
           "frames; ms per frame is wall time on a 2-core machine shared with other jobs (see load), "
-          "single-threaded Open3D.\n\n" + "\n".join(lines) + "\n")
+          "single-threaded Open3D. `pair_shift_mm` / `pair_shift_p90_mm`: median / 90th percentile of the "
+          "correction that point-to-plane ICP of one frame's depth onto another's, 30 frames apart (every 10th "
+          "frame), applies to the method's relative pose; a check against the depth alone, which the reference "
+          "(KinectFusion) rows take too. The reference is itself such a track: where its own correction exceeds "
+          "a method's, ATE against it cannot rank the two.\n\n" + "\n".join(lines) + "\n")
     write_results("tracking", records, md)
 
 

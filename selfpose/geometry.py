@@ -29,6 +29,22 @@ def invert_transform(T: ArrayLike) -> F64:
     return make_transform(R.T, -R.T @ t)
 
 
+def nearest_rotation(M: ArrayLike) -> F64:
+    """The rotation nearest to a (3, 3) matrix in the Frobenius norm (the polar factor, by SVD),
+    for rotations stored with rounding or scale, e.g. 7-Scenes' reference poses (singular
+    values 0.9998-0.9999). Returns (3, 3) float64 with det +1.
+
+    Raises:
+        ValueError: when ``M`` is not (3, 3) or not finite.
+    """
+    M = np.asarray(M, dtype=np.float64)
+    if M.shape != (3, 3) or not np.all(np.isfinite(M)):
+        raise ValueError(f"expected a finite (3, 3) matrix, got shape {M.shape}")
+    U, _, Vt = np.linalg.svd(M)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ D @ Vt
+
+
 def transform_points(T: ArrayLike, points: ArrayLike) -> F64:
     """Apply ``T_a_b`` (4, 4) to (N, 3) points of frame b; returns (N, 3) float64 in frame a."""
     T = np.asarray(T, dtype=np.float64)

@@ -10,7 +10,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
-from selfpose.geometry import invert_transform, rotation_angle, transform_points
+from selfpose.geometry import invert_transform, nearest_rotation, rotation_angle, transform_points
 
 AUC_MAX_DISTANCE_M = 0.1
 ACCURACY_THRESHOLD_M = 0.02
@@ -167,13 +167,24 @@ def ate_rmse(T_world_cam_est: ArrayLike, T_world_cam_ref: ArrayLike) -> float:
     return float(np.sqrt(np.mean(np.sum((aligned - G[:, :3, 3]) ** 2, axis=1))))
 
 
+def rigid_poses(T: ArrayLike) -> NDArray[np.float64]:
+    """(M, 4, 4) float64 copies of camera poses with each rotation replaced by its nearest
+    rotation (:func:`selfpose.geometry.nearest_rotation`); translations as given."""
+    out = np.array(T, dtype=np.float64).reshape(-1, 4, 4)
+    for P in out:
+        P[:3, :3] = nearest_rotation(P[:3, :3])
+    return out
+
+
 def rpe(
     T_world_cam_est: ArrayLike, T_world_cam_ref: ArrayLike, delta: int = 1
 ) -> tuple[float, float]:
     """Relative pose error over frame pairs (i, i + delta): (translation RMSE in metres,
-    mean rotation error in degrees). Independent of the world frames."""
-    E = np.asarray(T_world_cam_est, dtype=np.float64)
-    G = np.asarray(T_world_cam_ref, dtype=np.float64)
+    mean rotation error in degrees). Independent of the world frames. Each pose's rotation is
+    taken as its nearest rotation (:func:`selfpose.geometry.nearest_rotation`): a stored rotation
+    scaled by 1 - 1e-4 would otherwise read as a rotation error of about 1.4 deg per pair."""
+    E = rigid_poses(T_world_cam_est)
+    G = rigid_poses(T_world_cam_ref)
     if len(E) <= delta:
         return 0.0, 0.0
     t_err, r_err = [], []

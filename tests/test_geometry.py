@@ -16,6 +16,7 @@ from selfpose.geometry import (
     make_transform,
     matrix_to_axis_angle,
     matrix_to_quaternion,
+    nearest_rotation,
     perturb_pose,
     quaternion_to_matrix,
     random_rotation,
@@ -179,3 +180,20 @@ def test_fit_rigid_transforms_rejects_mismatched_shapes():
         fit_rigid_transforms(np.zeros((2, 4, 3)), np.zeros((2, 5, 3)))
     with pytest.raises(ValueError, match="B, k, 3"):
         fit_rigid_transforms(np.zeros((4, 3)), np.zeros((4, 3)))
+
+
+@settings(max_examples=30, deadline=None)
+@given(seeds, st.floats(0.99, 1.01))
+def test_nearest_rotation_undoes_scale_and_keeps_a_rotation(seed, scale):
+    R = random_rotation(np.random.default_rng(seed))
+    assert np.allclose(nearest_rotation(scale * R), R, atol=1e-9)
+    assert np.allclose(nearest_rotation(R), R, atol=1e-9)
+    mirrored = R @ np.diag([1.0, 1.0, -1.0])
+    assert np.linalg.det(nearest_rotation(mirrored)) == pytest.approx(1.0)
+
+
+def test_nearest_rotation_rejects_bad_input():
+    with pytest.raises(ValueError, match="finite"):
+        nearest_rotation(np.zeros((4, 4)))
+    with pytest.raises(ValueError, match="finite"):
+        nearest_rotation(np.full((3, 3), np.nan))

@@ -303,3 +303,15 @@ def test_rpe_of_identical_trajectories_is_zero(seed: int) -> None:
     G = np.stack([make_transform(random_rotation(rng), rng.uniform(-2, 2, 3)) for _ in range(5)])
     t_err, r_err = rpe(G, G)
     assert t_err == pytest.approx(0.0, abs=1e-9) and r_err == pytest.approx(0.0, abs=1e-4)
+
+
+def test_rpe_reads_slightly_scaled_stored_rotations_as_the_rotations_they_are() -> None:
+    # 7-Scenes' reference rotations have singular values 0.9998-0.9999; read as exact, a
+    # pair of such poses looked about 1.4 deg apart from the same motion.
+    G = trajectory()
+    E = G.copy()
+    G_stored = G.copy()
+    G_stored[:, :3, :3] *= 1.0 - 1e-4
+    t_err, r_err = rpe(E, G_stored)
+    assert r_err == pytest.approx(0.0, abs=1e-3)
+    assert t_err == pytest.approx(0.0, abs=1e-5)

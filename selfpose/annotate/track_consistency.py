@@ -1,0 +1,100 @@
+"""A camera track checked against the depth it was tracked on, without a reference trajectory.
+
+For frame pairs ``gap`` frames apart, frame ``b``'s depth is registered onto frame ``a``'s by
+point-to-plane ICP, started from the track's relative pose ``T_a_b = inv(T_world_a) @ T_world_b``.
+The correction ICP applies to that pose (translation in metres, rotation in degrees) says how
+far the track is from where the two frames' own geometry puts them. A reference trajectory
+gets the same check: on the 7-Scenes kitchen, its KinectFusion poses of frames 780-920 are
+moved 80-100 mm by ICP of frames 30-130 apart, where the odometry chain's are not
+(docs/experiments.md).
+
+Geometry that lets a frame slide (one plane, a corridor) leaves ICP free along it, so a small
+correction is necessary for a consistent track, not sufficient.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, MutableMapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+from numpy.typing import NDArray
+
+from selfpose.annotate.collect import Frame
+from selfpose.annotate.slam import frame_points
+from selfpose.geometry import invert_transform, nearest_rotation, rotation_angle
+
+reg = o3d.pipelines.registration
+
+
+@dataclass(frozen=True)
+class PairShift:
+    """ICP's correction of a track's relative pose of frames ``a`` < ``b``: ``shift_m``
+    (metres) and ``shift_deg`` (degrees) of ``inv(T_a_b_track) @ T_a_b_icp``, and ICP's
+    fitness (share of ``b``'s points with a match within the last threshold)."""
+
+    a: int
+    b: int
+    shift_m: float
+    shift_deg: float
+    fitness: float
+
+
+def depth_cloud(f: Frame, stride: int = 2, voxel_m: float = 0.01) -> o3d.geometry.PointCloud:
+    """Frame ``f``'s depth as a camera-frame point cloud (metres), every ``stride``-th pixel,
+    voxel-downsampled by ``voxel_m``, with normals from a 5-voxel neighbourhood."""
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(frame_points(f, stride))).voxel_down_sample(voxel_m)
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel_m, max_nn=30))
+    return pcd
+
+
+def pair_shift(src: o3d.geometry.PointCloud, dst: o3d.geometry.PointCloud, T_dst_src: NDArray[np.float64],
+               thresholds_m: Sequence[float] = (0.05, 0.02), iterations: int = 30) -> tuple[float, float, float]:
+    """ICP (point-to-plane, one scale per threshold) of ``src`` onto ``dst`` from ``T_dst_src``
+    (4, 4); returns (translation metres, rotation degrees, fitness) of its correction."""
+    if not thresholds_m:
+        raise ValueError("thresholds_m must not be empty")
+    T = np.asarray(T_dst_src, dtype=np.float64).copy()
+    res = None
+    for thr in thresholds_m:
+        res = reg.registration_icp(src, dst, thr, T, reg.TransformationEstimationPointToPlane(),
+                                   reg.ICPConvergenceCriteria(max_iteration=iterations))
+        T = np.asarray(res.transformation)
+    D = invert_transform(T_dst_src) @ T
+    return float(np.linalg.norm(D[:3, 3])), float(np.rad2deg(rotation_angle(np.eye(3), D[:3, :3]))), float(res.fitness)
+
+
+def track_pair_shifts(
+    frames: Sequence[Frame],
+    T_world_cam: Mapping[int, NDArray[np.float64]],
+    gap: int = 30,
+    every: int = 10,
+    clouds: MutableMapping[int, o3d.geometry.PointCloud] | None = None,
+    voxel_m: float = 0.01,
+    thresholds_m: Sequence[float] = (0.05, 0.02),
+) -> list[PairShift]:
+    """:class:`PairShift` of each pair (a, b): ``a`` every ``every``-th frame of ``frames``
+    (in their order) and ``b`` the frame ``gap`` positions after it, both in ``T_world_cam``
+    ({frame_id: (4, 4) T_world_cam}; rotations taken as their nearest rotation). ``clouds``:
+    a cache {frame_id: :func:`depth_cloud`} (voxel ``voxel_m``) shared between tracks of the
+    same frames; ``thresholds_m``: ICP's correspondence distance per scale (:func:`pair_shift`)."""
+    if gap < 1 or every < 1:
+        raise ValueError(f"gap and every must be >= 1, got {gap} and {every}")
+    cache: MutableMapping[int, o3d.geometry.PointCloud] = clouds if clouds is not None else {}
+    by_id = {f.frame_id: f for f in frames}
+    ids = [f.frame_id for f in frames]
+    out = []
+    for k in range(0, len(ids) - gap, every):
+        a, b = ids[k], ids[k + gap]
+        if a not in T_world_cam or b not in T_world_cam:
+            continue
+        for fid in (a, b):
+            if fid not in cache:
+                cache[fid] = depth_cloud(by_id[fid], voxel_m=voxel_m)
+        if len(cache[a].points) < 10 or len(cache[b].points) < 10:
+            continue
+        Ta, Tb = (np.asarray(T_world_cam[i], dtype=np.float64).copy() for i in (a, b))
+        Ta[:3, :3], Tb[:3, :3] = nearest_rotation(Ta[:3, :3]), nearest_rotation(Tb[:3, :3])
+        out.append(PairShift(a, b, *pair_shift(cache[b], cache[a], invert_transform(Ta) @ Tb, thresholds_m)))
+    return out
