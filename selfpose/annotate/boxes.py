@@ -32,9 +32,13 @@ def projected_box(
     model: PreparedModel, T_cam_obj: np.ndarray, K: np.ndarray, width: int, height: int, margin_px: int
 ) -> list[float] | None:
     """Box [x, y, w, h] (pixels) of the model's surface samples projected at ``T_cam_obj``,
-    grown by ``margin_px`` and clipped to the image; None when nothing lies in view."""
-    p = transform_points(T_cam_obj, model.points)
-    p = p[p[:, 2] > 1e-3]
+    grown by ``margin_px`` and clipped to the image; None when nothing lies in view. With the
+    whole model in front of the camera only its hull's samples are projected
+    (:attr:`PreparedModel.hull_points`, the same box); else every sample in front."""
+    p = transform_points(T_cam_obj, model.hull_points)
+    if not np.all(p[:, 2] > 1e-3):
+        p = transform_points(T_cam_obj, model.points)
+        p = p[p[:, 2] > 1e-3]
     if len(p) == 0:
         return None
     uv = project_points(p, K)

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 from numpy.typing import NDArray
-from scipy.spatial import cKDTree
+from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from selfpose.annotate.symmetry import Symmetries, model_symmetries
 from selfpose.errors import InputError
@@ -28,6 +28,17 @@ class PreparedModel:
     @cached_property
     def kdtree(self) -> cKDTree:
         return cKDTree(self.points)
+
+    @cached_property
+    def hull_points(self) -> NDArray[np.float64]:
+        """(M, 3) the samples that are vertices of their convex hull (object frame, metres);
+        all samples when the hull is degenerate (a flat model). Projected from in front of the
+        camera, these span the same image box as all samples: perspective projection maps a
+        convex body in front of the camera onto a convex region spanned by its vertices."""
+        try:
+            return self.points[ConvexHull(self.points).vertices]
+        except (QhullError, ValueError):
+            return self.points
 
     @cached_property
     def o3d_cloud(self) -> o3d.geometry.PointCloud:
