@@ -320,19 +320,24 @@ class CorrespondenceRefiner(IterativeRefiner):
         """Index (B, N) long of each point's nearest model point (p_obj (B, N, 3) m, object
         frame). Exact: on the CPU a k-d tree per object (SciPy; kept until the model buffer
         changes), 0.2 ms for 384 points where the brute-force distances to 6144 samples took
-        6 ms; on a GPU the brute-force distances, one sample at a time. A non-finite point is searched at the origin."""
+        6 ms, queried once per object for all its samples on torch's intra-op threads; on a GPU
+        the brute-force distances, one sample at a time. A non-finite point is searched at the
+        origin."""
         if p_obj.is_cuda:  # one sample at a time: N x M distances
             return torch.stack([torch.cdist(p[None], self.model_xyz[o][None])[0].argmin(dim=-1)
                                 for p, o in zip(p_obj, obj_index, strict=True)])
         key = (self.model_xyz._version, self.model_xyz.data_ptr())
         P = np.nan_to_num(p_obj.detach().numpy().astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0)
         out = np.empty(P.shape[:2], dtype=np.int64)
-        for b, o in enumerate(obj_index.tolist()):
+        objs = np.asarray(obj_index.tolist(), dtype=np.int64)
+        for o in np.unique(objs).tolist():
             cached = self._trees.get(o)
             if cached is None or cached[0] != key:
                 cached = (key, cKDTree(self.model_xyz[o].numpy().astype(np.float64)))
                 self._trees[o] = cached
-            out[b] = cached[1].query(P[b])[1]
+            rows = np.flatnonzero(objs == o)
+            idx = cached[1].query(P[rows].reshape(-1, 3), workers=torch.get_num_threads())[1]
+            out[rows] = idx.reshape(len(rows), P.shape[1])
         return torch.from_numpy(out)
 
     @torch.no_grad()
