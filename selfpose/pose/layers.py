@@ -75,8 +75,9 @@ def knn(query: Tensor, support: Tensor, k: int, support_mask: Tensor | None = No
     is padded. Returns (idx (B, M, k) long, dist (B, M, k) metres), nearest first.
     """
     d = torch.cdist(query, support)
-    if support_mask is not None:
-        d = d.masked_fill(~support_mask[:, None, :], float("inf"))
+    if support_mask is not None:  # in place where no gradient flows: no second (B, M, N) tensor
+        fill = d.masked_fill if d.requires_grad else d.masked_fill_
+        d = fill(~support_mask[:, None, :], float("inf"))
     if d.shape[-1] < k:
         d = F.pad(d, (0, k - d.shape[-1]), value=float("inf"))
     dist, idx = torch.topk(d, k, dim=-1, largest=False)
