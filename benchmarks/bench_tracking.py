@@ -40,7 +40,7 @@ from selfpose.annotate.camera_track import first_segment_only, track_accuracy
 from selfpose.annotate.collect import Frame, clean_depth
 from selfpose.annotate.registration import open3d_single_threaded
 from selfpose.annotate.slam import CameraTrack, estimate_camera_poses, frame_to_frame_track
-from selfpose.annotate.track_consistency import track_pair_shifts
+from selfpose.annotate.track_consistency import shift_summary, track_pair_shifts
 from selfpose.capture.sevenscenes import open_sevenscenes
 from selfpose.config import AnnotateConfig, load_config
 
@@ -141,12 +141,11 @@ def pair_shift_columns(fr: list[Frame], poses: dict[int, np.ndarray], lo: int, h
     """Median and 90th percentile (mm) of the correction pairwise ICP applies to the track's
     relative poses of frames 30 apart in [lo, hi] (:mod:`selfpose.annotate.track_consistency`):
     a check against the depth itself, which the reference trajectory takes too."""
-    shifts = [1000 * p.shift_m for p in track_pair_shifts([f for f in fr if lo <= f.frame_id <= hi], poses,
-                                                          clouds=clouds)]
-    if not shifts:
+    s = shift_summary(track_pair_shifts([f for f in fr if lo <= f.frame_id <= hi], poses, clouds=clouds))
+    if not s["pairs"]:
         return {"pairs": 0, "pair_shift_mm": None, "pair_shift_p90_mm": None}
-    return {"pairs": len(shifts), "pair_shift_mm": round(float(np.median(shifts)), 1),
-            "pair_shift_p90_mm": round(float(np.percentile(shifts, 90)), 1)}
+    return {"pairs": s["pairs"], "pair_shift_mm": round(s["median_shift_mm"], 1),
+            "pair_shift_p90_mm": round(s["p90_shift_mm"], 1)}
 
 
 def main() -> None:

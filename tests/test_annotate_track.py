@@ -30,3 +30,6 @@ def test_track_camera_on_the_kitchen(prefect_server, kitchen_scene, tmp_path):
     rows = read_table(r["camera_poses"]["path"], CAMERA_POSES).to_pylist()
     assert all(row["tracked"] and row["source"] == "slam" for row in rows)
     assert json.loads((out / "tracking.json").read_text())["accuracy"]["ate_rmse_m"] == acc["ate_rmse_m"]
+    con = r["consistency"]  # frames 30 apart, every 10th: (0, 30), (10, 40) of the 50
+    assert con["pairs"] == 2 and con["median_shift_mm"] < 15.0
+    assert json.loads((out / "tracking.json").read_text())["consistency"] == con

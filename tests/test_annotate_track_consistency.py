@@ -52,3 +52,15 @@ def test_untracked_frames_are_left_out_and_bad_arguments_refused(orbit):
     assert len(track_pair_shifts(frames, part, **KW)) == 2
     with pytest.raises(ValueError, match="gap"):
         track_pair_shifts(frames, cams, gap=0)
+
+
+def test_frame_pairs_follow_the_capture_order_and_the_summary_counts_them():
+    from selfpose.annotate.track_consistency import PairShift, frame_pairs, shift_summary
+
+    assert frame_pairs([5, 7, 9, 11, 13, 15], gap=2, every=3) == [(5, 9), (11, 15)]
+    assert frame_pairs([1, 2], gap=2) == []
+    with pytest.raises(ValueError, match="every"):
+        frame_pairs([1, 2, 3], gap=1, every=0)
+    s = shift_summary([PairShift(0, 1, 0.001 * k, 0.1, 0.9) for k in (1, 2, 3, 10)])
+    assert s["pairs"] == 4 and s["median_shift_mm"] == pytest.approx(2.5) and s["p90_shift_mm"] > 3.0
+    assert shift_summary([])["median_shift_mm"] is None

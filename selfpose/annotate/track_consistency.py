@@ -65,6 +65,44 @@ def pair_shift(src: o3d.geometry.PointCloud, dst: o3d.geometry.PointCloud, T_dst
     return float(np.linalg.norm(D[:3, 3])), float(np.rad2deg(rotation_angle(np.eye(3), D[:3, :3]))), float(res.fitness)
 
 
+def frame_pairs(frame_ids: Sequence[int], gap: int = 30, every: int = 10) -> list[tuple[int, int]]:
+    """Pairs (a, b) of a capture's frame ids in their order: ``a`` every ``every``-th id and
+    ``b`` the id ``gap`` positions after it. ValueError unless both are at least 1."""
+    if gap < 1 or every < 1:
+        raise ValueError(f"gap and every must be >= 1, got {gap} and {every}")
+    ids = list(frame_ids)
+    return [(ids[k], ids[k + gap]) for k in range(0, len(ids) - gap, every)]
+
+
+def pair_shifts(
+    pairs: Sequence[tuple[int, int]],
+    frames: Mapping[int, Frame],
+    T_world_cam: Mapping[int, NDArray[np.float64]],
+    clouds: MutableMapping[int, o3d.geometry.PointCloud] | None = None,
+    voxel_m: float = 0.01,
+    thresholds_m: Sequence[float] = (0.05, 0.02),
+) -> list[PairShift]:
+    """:class:`PairShift` of each pair (a, b) whose frames are both in ``T_world_cam``
+    ({frame_id: (4, 4) T_world_cam}; rotations taken as their nearest rotation) and both have
+    depth; ``frames`` {frame_id: frame} holds at least those. ``clouds``: a cache
+    {frame_id: :func:`depth_cloud`} (voxel ``voxel_m``) shared between tracks of the same
+    frames; ``thresholds_m``: ICP's correspondence distance per scale (:func:`pair_shift`)."""
+    cache: MutableMapping[int, o3d.geometry.PointCloud] = clouds if clouds is not None else {}
+    out = []
+    for a, b in pairs:
+        if a not in T_world_cam or b not in T_world_cam:
+            continue
+        for fid in (a, b):
+            if fid not in cache:
+                cache[fid] = depth_cloud(frames[fid], voxel_m=voxel_m)
+        if len(cache[a].points) < 10 or len(cache[b].points) < 10:
+            continue
+        Ta, Tb = (np.asarray(T_world_cam[i], dtype=np.float64).copy() for i in (a, b))
+        Ta[:3, :3], Tb[:3, :3] = nearest_rotation(Ta[:3, :3]), nearest_rotation(Tb[:3, :3])
+        out.append(PairShift(a, b, *pair_shift(cache[b], cache[a], invert_transform(Ta) @ Tb, thresholds_m)))
+    return out
+
+
 def track_pair_shifts(
     frames: Sequence[Frame],
     T_world_cam: Mapping[int, NDArray[np.float64]],
@@ -74,27 +112,17 @@ def track_pair_shifts(
     voxel_m: float = 0.01,
     thresholds_m: Sequence[float] = (0.05, 0.02),
 ) -> list[PairShift]:
-    """:class:`PairShift` of each pair (a, b): ``a`` every ``every``-th frame of ``frames``
-    (in their order) and ``b`` the frame ``gap`` positions after it, both in ``T_world_cam``
-    ({frame_id: (4, 4) T_world_cam}; rotations taken as their nearest rotation). ``clouds``:
-    a cache {frame_id: :func:`depth_cloud`} (voxel ``voxel_m``) shared between tracks of the
-    same frames; ``thresholds_m``: ICP's correspondence distance per scale (:func:`pair_shift`)."""
-    if gap < 1 or every < 1:
-        raise ValueError(f"gap and every must be >= 1, got {gap} and {every}")
-    cache: MutableMapping[int, o3d.geometry.PointCloud] = clouds if clouds is not None else {}
-    by_id = {f.frame_id: f for f in frames}
-    ids = [f.frame_id for f in frames]
-    out = []
-    for k in range(0, len(ids) - gap, every):
-        a, b = ids[k], ids[k + gap]
-        if a not in T_world_cam or b not in T_world_cam:
-            continue
-        for fid in (a, b):
-            if fid not in cache:
-                cache[fid] = depth_cloud(by_id[fid], voxel_m=voxel_m)
-        if len(cache[a].points) < 10 or len(cache[b].points) < 10:
-            continue
-        Ta, Tb = (np.asarray(T_world_cam[i], dtype=np.float64).copy() for i in (a, b))
-        Ta[:3, :3], Tb[:3, :3] = nearest_rotation(Ta[:3, :3]), nearest_rotation(Tb[:3, :3])
-        out.append(PairShift(a, b, *pair_shift(cache[b], cache[a], invert_transform(Ta) @ Tb, thresholds_m)))
-    return out
+    """:func:`pair_shifts` over :func:`frame_pairs` of ``frames`` (in their order)."""
+    pairs = frame_pairs([f.frame_id for f in frames], gap, every)
+    return pair_shifts(pairs, {f.frame_id: f for f in frames}, T_world_cam, clouds, voxel_m, thresholds_m)
+
+
+def shift_summary(shifts: Sequence[PairShift]) -> dict[str, float | int | None]:
+    """{"pairs", "median_shift_mm", "p90_shift_mm", "median_shift_deg"} of ``shifts`` (None
+    without pairs)."""
+    if not shifts:
+        return {"pairs": 0, "median_shift_mm": None, "p90_shift_mm": None, "median_shift_deg": None}
+    mm = np.array([1000.0 * p.shift_m for p in shifts])
+    return {"pairs": len(shifts), "median_shift_mm": round(float(np.median(mm)), 2),
+            "p90_shift_mm": round(float(np.percentile(mm, 90)), 2),
+            "median_shift_deg": round(float(np.median([p.shift_deg for p in shifts])), 3)}

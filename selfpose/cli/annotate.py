@@ -100,6 +100,8 @@ def track_camera(
     if r["accuracy"]:
         a = r["accuracy"]
         msg += f"; ATE RMSE {a['ate_rmse_m'] * 1000:.1f} mm, RPE {a['rpe_trans_m'] * 1000:.1f} mm/{a['rpe_rot_deg']:.2f} deg"
+    if r["consistency"]["pairs"]:
+        msg += f"; pairwise ICP moves it {r['consistency']['median_shift_mm']:.1f} mm (median)"
     typer.echo(msg + f"; wrote {out / 'scene_camera.json'}")
 
 

@@ -127,3 +127,20 @@ def summary_task(records: list[dict], labels: dict, scene_dir: str, models_dir: 
     summary = build_summary(recs, labels["path"], scene_dir, prepare_models(models_dir, 2000, seed),
                             {"tables": tables, **extra})
     return {"summary": summary, "markdown": summary_markdown(summary)}
+
+
+@task(name="track-consistency", cache_key_fn=content_cache_key(), persist_result=True, retries=0)
+def track_consistency_task(frames: dict, camera_poses: dict, cfg: AnnotateConfig) -> dict:
+    """The tracked cameras (the first track segment, as ``track-camera`` writes them) checked
+    against the frames' own depth: :func:`~selfpose.annotate.track_consistency.shift_summary`
+    of ICP between frames 30 apart, every 10th (:mod:`selfpose.annotate.track_consistency`).
+    ``frames`` and ``camera_poses``: table references."""
+    from selfpose.annotate.camera_track import camera_track_from_table, first_segment_only
+    from selfpose.annotate.collect import frame_rows, load_frame
+    from selfpose.annotate.track_consistency import frame_pairs, pair_shifts, shift_summary
+
+    poses = first_segment_only(camera_track_from_table(camera_poses["path"])).T_world_cam
+    rows = {int(r["frame_id"]): r for r in frame_rows(frames["path"])}
+    pairs = [(a, b) for a, b in frame_pairs(list(rows)) if a in poses and b in poses]
+    loaded = {f: load_frame(rows[f], cfg, with_rgb=False) for f in {f for p in pairs for f in p}}
+    return shift_summary(pair_shifts(pairs, loaded, poses))
