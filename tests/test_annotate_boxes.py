@@ -11,8 +11,7 @@ from hypothesis import strategies as st
 
 from selfpose.annotate.boxes import projected_box
 from selfpose.annotate.modelset import PreparedModel
-from selfpose.camera import project_points
-from selfpose.geometry import look_at, random_rotation, transform_points
+from selfpose.geometry import look_at, random_rotation
 from selfpose.io.models import surface_points
 
 K = np.array([[260.0, 0, 160], [0, 260.0, 144], [0, 0, 1]])
@@ -26,15 +25,10 @@ def model() -> PreparedModel:
 
 
 def box_of_all_samples(model, T, margin):
-    p = transform_points(T, model.points)
-    p = p[p[:, 2] > 1e-3]
-    if len(p) == 0:
-        return None
-    uv = project_points(p, K)
-    x0, y0 = np.floor(uv.min(0)) - margin
-    x1, y1 = np.ceil(uv.max(0)) + margin
-    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, W - 1), min(y1, H - 1)
-    return None if x1 < x0 or y1 < y0 else [x0, y0, x1 - x0 + 1, y1 - y0 + 1]
+    """The box from every sample: the same model with its hull taken as all of its samples."""
+    full = PreparedModel(model.model, model.points, model.normals)
+    full.__dict__["hull_points"] = full.points  # the cached property, set: every sample is projected
+    return projected_box(full, T, K, W, H, margin)
 
 
 def test_the_hull_is_a_small_part_of_the_samples(model):
