@@ -35,6 +35,7 @@ from selfpose.capture.frames import (
 )
 from selfpose.capture.tum import DEFAULT_TOLERANCE_S
 from selfpose.errors import InputError
+from selfpose.geometry import nearest_rotation
 
 BOP_FORMAT = "bop"
 _BOP_NO_POSE = "no cam_R_w2c/cam_t_w2c in scene_camera.json"
@@ -91,12 +92,8 @@ def orthonormalized(T: NDArray[np.float64]) -> NDArray[np.float64]:
     """(4, 4) rigid transform with the rotation of ``T`` projected onto the nearest rotation
     (SVD); 7-Scenes' reference rotations are orthonormal only to about 1e-4, and a pose
     written as w2c and read back must give the same camera."""
-    U, _, Vt = np.linalg.svd(T[:3, :3])
-    R = U @ Vt
-    if np.linalg.det(R) < 0:
-        R = U @ np.diag([1.0, 1.0, -1.0]) @ Vt
     out = np.asarray(T, dtype=np.float64).copy()
-    out[:3, :3] = R
+    out[:3, :3] = nearest_rotation(out[:3, :3])
     out[3] = [0, 0, 0, 1]
     return out
 
