@@ -4,9 +4,7 @@ For frame pairs ``gap`` frames apart, frame ``b``'s depth is registered onto fra
 point-to-plane ICP, started from the track's relative pose ``T_a_b = inv(T_world_a) @ T_world_b``.
 The correction ICP applies to that pose (translation in metres, rotation in degrees) says how
 far the track is from where the two frames' own geometry puts them. A reference trajectory
-gets the same check: on the 7-Scenes kitchen, its KinectFusion poses of frames 780-920 are
-moved 80-100 mm by ICP of frames 30-130 apart, where the odometry chain's are not
-(docs/experiments.md).
+can take the same check: it is a track too (docs/experiments.md has what it found).
 
 Geometry that lets a frame slide (one plane, a corridor) leaves ICP free along it, so a small
 correction is necessary for a consistent track, not sufficient.
@@ -23,7 +21,8 @@ from numpy.typing import NDArray
 
 from selfpose.annotate.collect import Frame
 from selfpose.annotate.slam import frame_points
-from selfpose.geometry import invert_transform, nearest_rotation, rotation_angle
+from selfpose.geometry import invert_transform, rotation_angle
+from selfpose.metrics import rigid_poses
 
 reg = o3d.pipelines.registration
 
@@ -97,8 +96,7 @@ def pair_shifts(
                 cache[fid] = depth_cloud(frames[fid], voxel_m=voxel_m)
         if len(cache[a].points) < 10 or len(cache[b].points) < 10:
             continue
-        Ta, Tb = (np.asarray(T_world_cam[i], dtype=np.float64).copy() for i in (a, b))
-        Ta[:3, :3], Tb[:3, :3] = nearest_rotation(Ta[:3, :3]), nearest_rotation(Tb[:3, :3])
+        Ta, Tb = rigid_poses([T_world_cam[a], T_world_cam[b]])
         out.append(PairShift(a, b, *pair_shift(cache[b], cache[a], invert_transform(Ta) @ Tb, thresholds_m)))
     return out
 
