@@ -25,7 +25,7 @@ from selfpose.config import load_config
 from selfpose.selflearn.champion import LearnedAnnotator
 
 COLUMNS = ["scene", "frames", "frames_with_target", "labelled", "median_add_mm", "share_add_lt_1cm", "mean_box_iou",
-           "label_auc", "frames_per_min_2_7", "capture_frames_per_min_2_7", "seconds_2_7", "s_detect_boxes",
+           "label_auc", "wrong_labels", "frames_per_min_2_7", "capture_frames_per_min_2_7", "seconds_2_7", "s_detect_boxes",
            "s_initial_pose", "s_select", "s_local_icp", "s_camera_poses", "s_fusion", "s_labels"]
 
 
@@ -43,7 +43,8 @@ def bench_scene(scene_dir: Path, checkpoint: Path, cfg_path: Path | None, work: 
             "labelled": s["frames_labelled"],
             "median_add_mm": None if a.get("median_add_m") is None else 1000 * a["median_add_m"],
             "share_add_lt_1cm": a.get("share_add_below_1cm"), "mean_box_iou": a.get("mean_box_iou"),
-            "label_auc": a.get("label_auc"), "frames_per_min_2_7": s["frames_per_min_stages_2_7"],
+            "label_auc": a.get("label_auc"), "wrong_labels": a.get("n_wrong_labels"),
+            "frames_per_min_2_7": s["frames_per_min_stages_2_7"],
             "capture_frames_per_min_2_7": round(60.0 * n_frames / s["seconds_stages_2_7"], 1),
             "seconds_2_7": s["seconds_stages_2_7"], "reject_reasons": s["label_quality"]["reject_reasons"]} \
         | {f"s_{st}": v for st, v in sec.items() if st != "collect"}
@@ -66,7 +67,8 @@ def main(argv: list[str] | None = None) -> None:
           + markdown(recs, COLUMNS)
           + "\n\nframes_per_min_2_7: frames labelled per minute of stages 2-7 (the annotation summary's rate); "
             "capture_frames_per_min_2_7: the capture's frames per minute of stages 2-7. Label accuracy against "
-            "the scene's ground truth over all its frames. Target (issue 18): 600 frames/min for stages 2-7. "
+            "the scene's ground truth over its evaluation targets (visib_fract >= 0.1); wrong_labels: accepted labels "
+            "further than 1 cm or 3 % of the diameter from the ground truth (or with none), at any visibility. Target (issue 18): 600 frames/min for stages 2-7. "
             "s_* = seconds per stage (Table 2 rows).\n")
     write_results(args.name, recs, md)
     print(md)

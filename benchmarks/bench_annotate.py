@@ -77,7 +77,8 @@ def bench_stages(work: Path, names: list[str]) -> list[dict]:
                    "labelled": s["frames_labelled"],
                    "median_add_mm": None if a.get("median_add_m") is None else 1000 * a["median_add_m"],
                    "share_add_lt_1cm": a.get("share_add_below_1cm"), "mean_box_iou": a.get("mean_box_iou"),
-                   "label_auc": a.get("label_auc"), "frames_per_min_2_7": s["frames_per_min_stages_2_7"],
+                   "label_auc": a.get("label_auc"), "wrong_labels": a.get("n_wrong_labels"),
+                   "frames_per_min_2_7": s["frames_per_min_stages_2_7"],
                    "seconds_2_7": s["seconds_stages_2_7"]} | {f"s_{st}": v for st, v in sec.items()}
             print(rec, flush=True)
             recs.append(rec)
@@ -115,12 +116,13 @@ def main() -> None:
     kitchen = bench_kitchen(work)
     stages = bench_stages(work, names)
     stage_cols = ["stage", "camera_poses", "frames", "labelled", "median_add_mm", "share_add_lt_1cm",
-                  "mean_box_iou", "label_auc", "frames_per_min_2_7", "seconds_2_7", "s_collect", "s_detect_boxes",
+                  "mean_box_iou", "label_auc", "wrong_labels", "frames_per_min_2_7", "seconds_2_7", "s_collect", "s_detect_boxes",
                   "s_initial_pose", "s_select", "s_local_icp", "s_camera_poses", "s_fusion", "s_labels"]
     md = ("## Labels on the synthetic captured stages (init poses 15 deg / 2 cm off)\n\n"
           + markdown(stages, stage_cols)
           + "\n\nTargets: median ADD <= 3 mm, share ADD < 1 cm >= 0.98, mean box IoU >= 0.98, label AUC >= 98.5, "
-            ">= 600 frames/min for stages 2-7. s_* = seconds per stage (Table 2 rows).\n\n"
+            ">= 600 frames/min for stages 2-7. wrong_labels: accepted labels further than 1 cm or 3 % of the "
+            "diameter from the ground truth (or with none), at any visibility. s_* = seconds per stage (Table 2 rows).\n\n"
           + "## Camera tracking, 7-Scenes kitchen (50 frames)\n\n"
           + markdown(kitchen, ["sequence", "method", "odometry", "tracked", "ate_rmse_mm", "rpe_mm", "rpe_deg",
                                "seconds"]))

@@ -276,7 +276,8 @@ def _run(cfg, cfg_path: Path, work: Path, env: dict[str, str], env_temporary_ser
         row = {"table": 2, "round": k, "stage": st, "frames": s["frames_labelled"],
                "gt_targets": a.get("n_gt_instances"), "frames_per_min_2_7": s["frames_per_min_stages_2_7"],
                "label_auc": a.get("label_auc"), "median_add_mm": 1000 * (a.get("median_add_m") or float("nan")),
-               "share_add_below_1cm": a.get("share_add_below_1cm"), "mean_box_iou": a.get("mean_box_iou")}
+               "share_add_below_1cm": a.get("share_add_below_1cm"), "mean_box_iou": a.get("mean_box_iou"),
+               "wrong_labels": a.get("n_wrong_labels")}
         row.update({f"s_{x['stage']}": x["seconds"] for x in s["stages"]})
         t2.append(row)
     choices = [{"table": "choices", "choice": c, "made_on": m} for c, m in CHOICES.items()]

@@ -74,7 +74,13 @@ def label_accuracy(
     (bbox_visib and bbox_obj vs scene_gt_info.json), label AUC over all GT instances that
     are evaluation targets (visib_fract >= ``MIN_TARGET_VISIB_FRACT`` where scene_gt_info.json
     gives it; a target without a label counts as missed). Labels are matched to GT instances
-    one to one (:func:`match_labels`)."""
+    one to one (:func:`match_labels`).
+
+    Every accepted label is also checked, target or not: ``n_labels`` counts them and
+    ``n_wrong_labels`` those further from their GT instance than ``max(1 cm, 3 % of the
+    object's diameter)`` (:func:`label_tolerance_m`) or with no GT instance of their object
+    left to match, so that a wrong label on a frame where the object is all but hidden is
+    not left out of the figures; ``share_labels_within_tolerance`` is the rest's share."""
     scene_dir = Path(scene_dir)
     if not (scene_dir / "scene_gt.json").is_file():
         return None
@@ -85,8 +91,16 @@ def label_accuracy(
         if lab["accepted"]:
             by_frame.setdefault(int(lab["frame_id"]), []).append(lab)
     errs_all, errs_lab, iou_v, iou_o = [], [], [], []
+    n_labels = n_wrong = 0
+    for fid in set(by_frame) - set(gt):  # labels on frames without ground truth match nothing
+        n_labels += len(by_frame[fid])
+        n_wrong += len(by_frame[fid])
     for fid, insts in gt.items():
-        match = match_labels(insts, by_frame.get(fid, []), models)
+        mine = by_frame.get(fid, [])
+        match = match_labels(insts, mine, models)
+        n_labels += len(mine)
+        n_wrong += len(mine) - len(match)  # labels left without a GT instance
+        n_wrong += sum(e > label_tolerance_m(models[insts[k].obj_id]) for k, (_, e) in match.items())
         for k, g in enumerate(insts):
             if g.obj_id not in models:
                 continue
@@ -112,7 +126,16 @@ def label_accuracy(
         "mean_box_iou": float(np.mean(iou_v)) if iou_v else None,
         "mean_box_iou_obj": float(np.mean(iou_o)) if iou_o else None,
         "label_auc": float(vocap_auc(errs_all)) if errs_all else None,
+        "n_labels": n_labels,
+        "n_wrong_labels": n_wrong,
+        "share_labels_within_tolerance": float(1.0 - n_wrong / n_labels) if n_labels else None,
     }
+
+
+def label_tolerance_m(model: PreparedModel) -> float:
+    """The error (metres) beyond which a label is wrong: 1 cm or 3 % of the object's
+    diameter, whichever is larger (issue 17's label criterion)."""
+    return max(0.01, 0.03 * model.model.diameter_m)
 
 
 def build_summary(
@@ -175,5 +198,7 @@ def summary_markdown(s: dict) -> str:
                   f"| median ADD (mm) | {fmt(a['median_add_m'], 1000, 2)} |",
                   f"| share ADD < 1 cm | {fmt(a['share_add_below_1cm'])} |",
                   f"| mean box IoU (visib) | {fmt(a['mean_box_iou'])} |",
-                  f"| label AUC | {fmt(a['label_auc'], 1, 2)} |"]
+                  f"| label AUC | {fmt(a['label_auc'], 1, 2)} |",
+                  f"| wrong labels (> 1 cm or 3 % of the diameter, any visibility) | {a['n_wrong_labels']} of "
+                  f"{a['n_labels']} |"]
     return "\n".join(lines) + "\n"
