@@ -485,6 +485,10 @@ class AnnotateConfig(Strict):
     max_view_disagreement_m: float | None = Field(None, gt=0, description="max_view_disagreement in metres")
     view_check_min_fitness: float = Field(
         0.85, ge=0, le=1, description="local ICP poses at least this fit are confident enough to veto a label")
+    refutation_window_frames: int = Field(
+        30, ge=0, description="a label is rejected when a frame at most this many frames away (capture order) "
+        "sees at least as much of the same instance and its depth contradicts most of it (labels."
+        "refuted_by_neighbours); 0: off")
     min_confirmed_view_share: float = Field(
         0.75, ge=0, le=1, description="a global pose that fewer of its confident views confirm (after the pose "
         "graph) gets the global-registration fall-back, and the better-confirmed pose is kept")

@@ -17,13 +17,19 @@ from it and explains the observed depth better (:func:`explains_depth_better`): 
 drifted along the object's surface passes the depth check. A local pose that is fit but wrong
 (ICP pulled onto the support surface, or slid along the object) explains the depth worse than
 an accurate label and vetoes nothing.
+
+A label is also rejected when a frame near it in the capture (``refutation_window_frames``)
+sees at least as much of the same instance and most of that frame's visible model pixels
+see behind the object (:func:`refuted_by_neighbours`): the two cameras share the track's
+drift, so a world pose that one frame's depth refutes is wrong in the other too, even where
+only a sliver of the object is visible there and happens to agree with the depth.
 """
 
 from __future__ import annotations
 
 import shutil
 import time
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -172,6 +178,59 @@ def reject_reason(chk: dict, cfg: AnnotateConfig, view_fitness: float = NAN, vie
     return ""
 
 
+# a frame refutes a label of its neighbours when fewer than this share of its own visible
+# model pixels agree with its depth: the depth contradicts most of the object
+REFUTING_MAX_INLIER_FRACTION = 0.5
+
+
+def refutes(chk: dict, cfg: AnnotateConfig) -> bool:
+    """Whether a label's :func:`depth_check` ``chk`` refutes its pose: the object is visible
+    enough to be checked (the visibility gates of :func:`reject_reason`) and fewer than
+    :data:`REFUTING_MAX_INLIER_FRACTION` of its visible pixels agree with the observed depth."""
+    return (chk["px_count_all"] > 0 and chk["px_count_visib"] >= cfg.min_visib_px
+            and chk["visib_fract"] >= cfg.min_visib_fract
+            and chk["depth_inlier_fraction"] < REFUTING_MAX_INLIER_FRACTION)
+
+
+def refuted_by_neighbours(
+    rows: Sequence[Mapping], refuting: Collection[tuple[int, int]], position: Mapping[int, int], window: int
+) -> dict[tuple[int, int], str]:
+    """The accepted labels that a nearby frame refutes.
+
+    Args:
+        rows: label rows (``frame_id``, ``instance``, ``accepted``, ``px_count_visib``).
+        refuting: (frame_id, instance) of the rows whose own depth refutes the label pose
+            (:func:`refutes`).
+        position: {frame_id: index in capture order}.
+        window: frames either side that are searched (0: none).
+
+    Returns:
+        {(frame_id, instance): reason} for each accepted row with a refuting row of the same
+        instance at most ``window`` positions away that has at least as many visible pixels
+        (the nearest such one is named).
+    """
+    if window <= 0 or not refuting:
+        return {}
+    by_instance: dict[int, list[tuple[int, int, int]]] = {}
+    for r in rows:
+        key = (int(r["frame_id"]), int(r["instance"]))
+        if key in refuting:
+            by_instance.setdefault(key[1], []).append((position[key[0]], key[0], int(r["px_count_visib"])))
+    out = {}
+    for r in rows:
+        inst, fid = int(r["instance"]), int(r["frame_id"])
+        if not r["accepted"] or inst not in by_instance:
+            continue
+        p = position[fid]
+        near = [(abs(q - p), f) for q, f, px in by_instance[inst]
+                if abs(q - p) <= window and px >= int(r["px_count_visib"])]
+        if near:
+            gap, f = min(near)
+            out[(fid, inst)] = (f"label refuted by frame {f}, {gap} frames away: it sees at least as much of the "
+                                f"object and its depth contradicts most of it")
+    return out
+
+
 def view_depth_check(renderer: BoxRenderer, model: PreparedModel, T_world_obj: NDArray, T_cam_obj: NDArray,
                      K: NDArray, frame_row: dict, depth_obs: NDArray[np.float32], cfg: AnnotateConfig) -> dict:
     """:func:`depth_check` of the object at a view's own pose ``T_cam_obj`` (4x4, metres, e.g.
@@ -232,8 +291,12 @@ def run_labels(
     for sub in ("mask", "mask_visib"):
         shutil.rmtree(out_dir / sub, ignore_errors=True)
     cfgs = instance_lengths(cfg, insts, cam_rows, rows_f, models)
-    def frame_labels(r: dict) -> tuple[int, bop.FrameCamera, list[dict], list, list]:
+    def frame_labels(r: dict) -> tuple[int, bop.FrameCamera, list[dict], dict[int, tuple], set[tuple[int, int]]]:
+        """One frame's label rows, its accepted labels' masks {row index: (mask, mask_visib)}
+        and the (frame_id, instance) of its rows whose depth refutes their pose."""
         rows: list[dict] = []
+        masks: dict[int, tuple] = {}
+        refuting: set[tuple[int, int]] = set()
         fid = int(r["frame_id"])
         c = cam_rows.get(fid)
         K = np.asarray(r["cam_K"], dtype=np.float64).reshape(3, 3)
@@ -241,7 +304,6 @@ def run_labels(
         T_wc = transform_from_list(c["T_world_cam"]) if tracked else None
         cam = bop.FrameCamera(K, float(r["depth_scale_m"]), T_wc)
         f = load_frame(r, cfg, with_rgb=False) if tracked and renderers else None
-        gts, infos = [], []
         for g in insts:
             T_wo = transform_from_list(g["T_world_obj"])
             row = {"scene_id": r["scene_id"], "frame_id": fid, "instance": g["instance"], "gt_id": -1,
@@ -280,6 +342,8 @@ def run_labels(
                 if same[k]["fitness"] >= icfg.view_check_min_fitness and adds_[k] > icfg.max_view_disagreement_m:
                     view_chk = view_depth_check(renderers[int(g["instance"])], model, T_wo,
                                                 transform_from_list(same[k]["T_cam_obj"]), K, r, f.depth, icfg)
+            if refutes(chk, icfg):
+                refuting.add((fid, int(g["instance"])))
             row.update({k: v for k, v in chk.items() if k in LABELS.names})
             row["bbox_obj"] = [float(v) for v in mask_bbox(chk["mask"])]
             row["bbox_visib"] = [float(v) for v in mask_bbox(chk["mask_visib"])]
@@ -288,20 +352,43 @@ def run_labels(
                 reason = "manual: dropped" + (f" ({reason})" if reason else "")
             row["reject_reason"] = reason
             if not reason:
-                gt_id = len(gts)
-                row["gt_id"], row["accepted"] = gt_id, True
-                gts.append(bop.GtInstance(int(g["obj_id"]), T_co))
-                infos.append(bop.GtInfo([int(v) for v in row["bbox_obj"]], [int(v) for v in row["bbox_visib"]],
-                                        chk["px_count_all"], chk["px_count_valid"], chk["px_count_visib"],
-                                        chk["visib_fract"]))
-                bop.write_mask(out_dir, fid, gt_id, chk["mask"], visib=False)
-                bop.write_mask(out_dir, fid, gt_id, chk["mask_visib"], visib=True)
+                row["accepted"] = True
+                masks[len(rows)] = (chk["mask"], chk["mask_visib"])
             rows.append(row)
-        return fid, cam, rows, gts, infos
+        return fid, cam, rows, masks, refuting
 
-    # per frame on cfg.workers threads (ray casts, depth checks and mask PNGs of distinct frames)
+    # per frame on cfg.workers threads (ray casts and depth checks of distinct frames)
+    per_frame = ordered_map(frame_labels, rows_f, cfg.workers)
+    refuted = refuted_by_neighbours([row for _, _, rs, _, _ in per_frame for row in rs],
+                                    set().union(*(ref for *_, ref in per_frame)),
+                                    {int(r["frame_id"]): i for i, r in enumerate(rows_f)},
+                                    cfg.refutation_window_frames)
+
+    def write_frame(item: tuple) -> tuple[int, bop.FrameCamera, list[dict], list, list]:
+        """The frame's rows with the refuted labels rejected, its accepted labels numbered
+        (gt_id) with their masks written; (frame_id, camera, rows, GT instances, GT infos)."""
+        fid, cam, rows_, masks, _ = item
+        gts, infos = [], []
+        for i, row in enumerate(rows_):
+            if not row["accepted"]:
+                continue
+            why = refuted.get((fid, int(row["instance"])))
+            if why:
+                rows_[i] = {**row, "accepted": False, "reject_reason": why}
+                continue
+            gt_id = len(gts)
+            row["gt_id"] = gt_id
+            gts.append(bop.GtInstance(int(row["obj_id"]), transform_from_list(row["T_cam_obj"])))
+            infos.append(bop.GtInfo([int(v) for v in row["bbox_obj"]], [int(v) for v in row["bbox_visib"]],
+                                    row["px_count_all"], row["px_count_valid"], row["px_count_visib"],
+                                    row["visib_fract"]))
+            bop.write_mask(out_dir, fid, gt_id, masks[i][0], visib=False)
+            bop.write_mask(out_dir, fid, gt_id, masks[i][1], visib=True)
+        return fid, cam, rows_, gts, infos
+
+    # mask PNGs of distinct frames on cfg.workers threads
     rows, scene_gt, scene_info, cams_out = [], {}, {}, {}
-    for fid, cam, frame_rows_, gts, infos in ordered_map(frame_labels, rows_f, cfg.workers):
+    for fid, cam, frame_rows_, gts, infos in ordered_map(write_frame, per_frame, cfg.workers):
         cams_out[fid], scene_gt[fid], scene_info[fid] = cam, gts, infos
         rows += frame_rows_
     bop.write_scene_gt(out_dir / "scene_gt.json", scene_gt)
