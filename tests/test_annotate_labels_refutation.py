@@ -63,3 +63,17 @@ def test_depth_that_sees_behind_most_of_the_object_refutes_and_a_near_miss_does_
     assert far["depth_inlier_fraction"] < 0.5 and labels.refutes(far, CFG)
     near = check(0.01)  # 1 cm off: may fail the 0.9 inlier gate, but most of it still agrees
     assert near["depth_inlier_fraction"] >= 0.5 and not labels.refutes(near, CFG)
+
+
+def test_masks_kept_cropped_come_back_as_they_were():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        mask = np.zeros((30, 40), dtype=bool)
+        r0, c0 = rng.integers(0, 20), rng.integers(0, 30)
+        mask[r0:r0 + rng.integers(1, 10), c0:c0 + rng.integers(1, 10)] = rng.random((1, 1)) < 2
+        mask &= rng.random(mask.shape) < 0.8
+        visib = mask & (rng.random(mask.shape) < 0.5)
+        back = labels.uncropped_masks(labels.cropped_masks(mask, visib), mask.shape)
+        assert np.array_equal(back[0], mask) and np.array_equal(back[1], visib)
+    empty = np.zeros((5, 6), dtype=bool)
+    assert not labels.uncropped_masks(labels.cropped_masks(empty, empty), empty.shape)[0].any()

@@ -231,6 +231,26 @@ def refuted_by_neighbours(
     return out
 
 
+def cropped_masks(mask: NDArray[np.bool_], mask_visib: NDArray[np.bool_]) -> tuple:
+    """(row0, col0, mask crop, mask_visib crop): two (H, W) bool masks cut to ``mask``'s
+    bounding rows and columns (``mask_visib`` lies inside ``mask``), to keep a capture's masks
+    in memory until stage 7 has decided every label."""
+    rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
+    if len(rows) == 0:
+        return 0, 0, mask[:0, :0], mask_visib[:0, :0]
+    r0, r1, c0, c1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+    return int(r0), int(c0), mask[r0:r1, c0:c1].copy(), mask_visib[r0:r1, c0:c1].copy()
+
+
+def uncropped_masks(cropped: tuple, shape: tuple[int, int]) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    """The two (H, W) = ``shape`` bool masks of :func:`cropped_masks`' result."""
+    r0, c0, m, mv = cropped
+    out = np.zeros(shape, dtype=bool), np.zeros(shape, dtype=bool)
+    out[0][r0:r0 + m.shape[0], c0:c0 + m.shape[1]] = m
+    out[1][r0:r0 + m.shape[0], c0:c0 + m.shape[1]] = mv
+    return out
+
+
 def view_depth_check(renderer: BoxRenderer, model: PreparedModel, T_world_obj: NDArray, T_cam_obj: NDArray,
                      K: NDArray, frame_row: dict, depth_obs: NDArray[np.float32], cfg: AnnotateConfig) -> dict:
     """:func:`depth_check` of the object at a view's own pose ``T_cam_obj`` (4x4, metres, e.g.
@@ -353,15 +373,15 @@ def run_labels(
             row["reject_reason"] = reason
             if not reason:
                 row["accepted"] = True
-                masks[len(rows)] = (chk["mask"], chk["mask_visib"])
+                masks[len(rows)] = cropped_masks(chk["mask"], chk["mask_visib"])
             rows.append(row)
         return fid, cam, rows, masks, refuting
 
     # per frame on cfg.workers threads (ray casts and depth checks of distinct frames)
     per_frame = ordered_map(frame_labels, rows_f, cfg.workers)
+    position = {int(r["frame_id"]): i for i, r in enumerate(rows_f)}
     refuted = refuted_by_neighbours([row for _, _, rs, _, _ in per_frame for row in rs],
-                                    set().union(*(ref for *_, ref in per_frame)),
-                                    {int(r["frame_id"]): i for i, r in enumerate(rows_f)},
+                                    set().union(*(ref for *_, ref in per_frame)), position,
                                     cfg.refutation_window_frames)
 
     def write_frame(item: tuple) -> tuple[int, bop.FrameCamera, list[dict], list, list]:
@@ -382,8 +402,10 @@ def run_labels(
             infos.append(bop.GtInfo([int(v) for v in row["bbox_obj"]], [int(v) for v in row["bbox_visib"]],
                                     row["px_count_all"], row["px_count_valid"], row["px_count_visib"],
                                     row["visib_fract"]))
-            bop.write_mask(out_dir, fid, gt_id, masks[i][0], visib=False)
-            bop.write_mask(out_dir, fid, gt_id, masks[i][1], visib=True)
+            mask, mask_visib = uncropped_masks(masks[i], (int(rows_f[position[fid]]["height"]),
+                                                          int(rows_f[position[fid]]["width"])))
+            bop.write_mask(out_dir, fid, gt_id, mask, visib=False)
+            bop.write_mask(out_dir, fid, gt_id, mask_visib, visib=True)
         return fid, cam, rows_, gts, infos
 
     # mask PNGs of distinct frames on cfg.workers threads
