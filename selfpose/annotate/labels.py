@@ -162,7 +162,7 @@ def reject_reason(chk: dict, cfg: AnnotateConfig, view_fitness: float = NAN, vie
     taken to explain it better)."""
     if chk["px_count_all"] == 0 or not chk["mask"].any():
         return "object out of view"
-    if chk["px_count_visib"] < cfg.min_visib_px or chk["visib_fract"] < cfg.min_visib_fract:
+    if not visible_enough(chk, cfg):
         return f"object barely visible ({chk['px_count_visib']} px, visib_fract {chk['visib_fract']:.2f})"
     if chk["depth_inlier_fraction"] < cfg.min_depth_inlier_fraction:
         return (f"label disagrees with observed depth: {chk['depth_inlier_fraction']:.2f} of visible px agree "
@@ -183,12 +183,17 @@ def reject_reason(chk: dict, cfg: AnnotateConfig, view_fitness: float = NAN, vie
 REFUTING_MAX_INLIER_FRACTION = 0.5
 
 
+def visible_enough(chk: dict, cfg: AnnotateConfig) -> bool:
+    """Whether a label's :func:`depth_check` ``chk`` shows enough of the object to be checked:
+    at least ``cfg.min_visib_px`` visible pixels and a visible share ``cfg.min_visib_fract``."""
+    return chk["px_count_visib"] >= cfg.min_visib_px and chk["visib_fract"] >= cfg.min_visib_fract
+
+
 def refutes(chk: dict, cfg: AnnotateConfig) -> bool:
-    """Whether a label's :func:`depth_check` ``chk`` refutes its pose: the object is visible
-    enough to be checked (the visibility gates of :func:`reject_reason`) and fewer than
-    :data:`REFUTING_MAX_INLIER_FRACTION` of its visible pixels agree with the observed depth."""
-    return (chk["px_count_all"] > 0 and chk["px_count_visib"] >= cfg.min_visib_px
-            and chk["visib_fract"] >= cfg.min_visib_fract
+    """Whether a label's :func:`depth_check` ``chk`` refutes its pose: the object is in view
+    and :func:`visible_enough`, and fewer than :data:`REFUTING_MAX_INLIER_FRACTION` of its
+    visible pixels agree with the observed depth."""
+    return (chk["px_count_all"] > 0 and visible_enough(chk, cfg)
             and chk["depth_inlier_fraction"] < REFUTING_MAX_INLIER_FRACTION)
 
 
