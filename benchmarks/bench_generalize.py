@@ -41,6 +41,7 @@ import numpy as np
 from benchmarks.bench_annotate import _init_poses
 from benchmarks.common import RESULTS_DIR, markdown, write_results
 from selfpose.annotate.pipeline import AnnotateInputs, run_annotation
+from selfpose.annotate.summary import label_tolerance_m
 from selfpose.annotate.symmetry import model_symmetries, symmetric_add
 from selfpose.config import AppearanceConfig, SelfposeConfig, StageConfig, load_config
 from selfpose.geometry import rotation_angle, transform_from_list
@@ -175,7 +176,7 @@ def score(labels: list[dict], scene_dir: Path, model: ObjectModel) -> dict:
         errs.append(symmetric_add(transform_from_list(lab["T_cam_obj"]), gt[fid][0].T_cam_obj, pts, syms))
     e = np.asarray(errs)
     d = model.diameter_m
-    tol = max(0.01, 0.03 * d)
+    tol = label_tolerance_m(d)
     med = float(np.median(e)) if e.size else None
     share_lab = len(labelled & visible) / len(visible) if visible else 0.0
     share_tol = float(np.mean(e < tol)) if e.size else 0.0

@@ -100,7 +100,7 @@ def label_accuracy(
         match = match_labels(insts, mine, models)
         n_labels += len(mine)
         n_wrong += len(mine) - len(match)  # labels left without a GT instance
-        n_wrong += sum(e > label_tolerance_m(models[insts[k].obj_id]) for k, (_, e) in match.items())
+        n_wrong += sum(e > label_tolerance_m(models[insts[k].obj_id].model.diameter_m) for k, (_, e) in match.items())
         for k, g in enumerate(insts):
             if g.obj_id not in models:
                 continue
@@ -132,10 +132,10 @@ def label_accuracy(
     }
 
 
-def label_tolerance_m(model: PreparedModel) -> float:
-    """The error (metres) beyond which a label is wrong: 1 cm or 3 % of the object's
-    diameter, whichever is larger (issue 17's label criterion)."""
-    return max(0.01, 0.03 * model.model.diameter_m)
+def label_tolerance_m(diameter_m: float) -> float:
+    """The error (metres) beyond which a label of an object of ``diameter_m`` (metres) is
+    wrong: 1 cm or 3 % of the diameter, whichever is larger."""
+    return max(0.01, 0.03 * diameter_m)
 
 
 def build_summary(
