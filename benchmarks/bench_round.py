@@ -261,7 +261,9 @@ def _run(cfg, cfg_path: Path, work: Path, env: dict[str, str], env_temporary_ser
         sp = r["split"] or {}  # None: the round ended before its split (too few labels), its reason recorded
         records.append({"table": 1, "round": k, "stage": st, "auc_no_finetune": r["test_auc_before"],
                         "auc_finetune": r["test_auc_after"], "acc2cm_no_finetune": r["test_acc_2cm_before"],
-                        "acc2cm_finetune": r["test_acc_2cm_after"], "val_auc_no_finetune": r["val_auc_before"],
+                        "acc2cm_finetune": r["test_acc_2cm_after"],
+                        "icp_auc_no_finetune": r.get("test_icp_auc_before"), "icp_auc_finetune": r.get("test_icp_auc_after"),
+                        "val_auc_no_finetune": r["val_auc_before"],
                         "val_auc_finetune": r["val_auc_after"], "n_train": sp.get("n_train"), "n_val": sp.get("n_val"),
                         "n_test": sp.get("n_test"), "n_test_unlabelled": sp.get("n_test_unlabelled"),
                         "block_order": "/".join(sp.get("block_order", [])), "test_labels": sp.get("test_labels"),
@@ -284,11 +286,12 @@ def _run(cfg, cfg_path: Path, work: Path, env: dict[str, str], env_temporary_ser
     md = ("## Table 1: test-block AUC without / with fine-tuning (paper: 87.30 -> 95.76, 87.98 -> 95.75)\n\n"
           "Each stage split in contiguous blocks (train / validation / test); AUC and ADD < 2 cm from the test "
           "block, scored once per model against ground truth, frames the champion did not label included "
-          "(n_test_unlabelled; a model finding nothing there counts a miss); the promotion decided on the "
-          "validation AUCs (val_auc_*).\n\n"
+          "(n_test_unlabelled; a model finding nothing there counts a miss); icp_auc_*: the same test block with "
+          "each pose refined by depth ICP; the promotion decided on the validation AUCs (val_auc_*).\n\n"
           + markdown(records, ["round", "stage", "n_train", "n_val", "n_test", "n_test_unlabelled", "block_order",
                                "auc_no_finetune", "auc_finetune", "paper_no_finetune", "paper_finetune",
-                               "acc2cm_no_finetune", "acc2cm_finetune", "val_auc_no_finetune", "val_auc_finetune",
+                               "acc2cm_no_finetune", "acc2cm_finetune", "icp_auc_no_finetune", "icp_auc_finetune",
+                               "val_auc_no_finetune", "val_auc_finetune",
                                "promotion_decided_on", "promoted", "n_labelled", "round_s"])
           + "\n\n## Choices and the split each was made on\n\n" + markdown(choices, ["choice", "made_on"])
           + "\n\n## Table 2: annotation seconds per stage (detector boxes from the champion)\n\n"
