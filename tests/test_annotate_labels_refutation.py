@@ -12,6 +12,7 @@ from selfpose.annotate.scale import resolve_lengths
 from selfpose.config import ROBOT_DIAMETER_M, ROBOT_FOCAL_PX, ROBOT_RANGE_M, AnnotateConfig
 from selfpose.geometry import axis_angle_to_matrix, make_transform, transform_points
 from selfpose.io.models import save_model
+from selfpose.render import mask_bbox
 
 CFG = resolve_lengths(AnnotateConfig(), ROBOT_DIAMETER_M, ROBOT_RANGE_M, ROBOT_FOCAL_PX)
 K = np.array([[200.0, 0, 80], [0, 200.0, 72], [0, 0, 1]])
@@ -73,7 +74,7 @@ def test_masks_kept_cropped_come_back_as_they_were():
         mask[r0:r0 + rng.integers(1, 10), c0:c0 + rng.integers(1, 10)] = rng.random((1, 1)) < 2
         mask &= rng.random(mask.shape) < 0.8
         visib = mask & (rng.random(mask.shape) < 0.5)
-        back = labels.uncropped_masks(labels.cropped_masks(mask, visib), mask.shape)
+        back = labels.uncropped_masks(labels.cropped_masks(mask, visib, mask_bbox(mask)), mask.shape)
         assert np.array_equal(back[0], mask) and np.array_equal(back[1], visib)
     empty = np.zeros((5, 6), dtype=bool)
-    assert not labels.uncropped_masks(labels.cropped_masks(empty, empty), empty.shape)[0].any()
+    assert not labels.uncropped_masks(labels.cropped_masks(empty, empty, mask_bbox(empty)), empty.shape)[0].any()

@@ -236,15 +236,15 @@ def refuted_by_neighbours(
     return out
 
 
-def cropped_masks(mask: NDArray[np.bool_], mask_visib: NDArray[np.bool_]) -> tuple:
-    """(row0, col0, mask crop, mask_visib crop): two (H, W) bool masks cut to ``mask``'s
-    bounding rows and columns (``mask_visib`` lies inside ``mask``), to keep a capture's masks
-    in memory until stage 7 has decided every label."""
-    rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
-    if len(rows) == 0:
+def cropped_masks(mask: NDArray[np.bool_], mask_visib: NDArray[np.bool_], box: list[float]) -> tuple:
+    """(row0, col0, mask crop, mask_visib crop): two (H, W) bool masks cut to ``box``
+    (``mask``'s :func:`~selfpose.render.mask_bbox`, [x, y, w, h]; ``mask_visib`` lies inside
+    ``mask``), to keep a capture's masks in memory until stage 7 has decided every label. An
+    empty box ([-1, -1, -1, -1]) keeps nothing."""
+    x, y, w, h = (int(v) for v in box)
+    if w <= 0 or h <= 0:
         return 0, 0, mask[:0, :0], mask_visib[:0, :0]
-    r0, r1, c0, c1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
-    return int(r0), int(c0), mask[r0:r1, c0:c1].copy(), mask_visib[r0:r1, c0:c1].copy()
+    return y, x, mask[y:y + h, x:x + w].copy(), mask_visib[y:y + h, x:x + w].copy()
 
 
 def uncropped_masks(cropped: tuple, shape: tuple[int, int]) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
@@ -378,7 +378,7 @@ def run_labels(
             row["reject_reason"] = reason
             if not reason:
                 row["accepted"] = True
-                masks[len(rows)] = cropped_masks(chk["mask"], chk["mask_visib"])
+                masks[len(rows)] = cropped_masks(chk["mask"], chk["mask_visib"], row["bbox_obj"])
             rows.append(row)
         return fid, cam, rows, masks, refuting
 
